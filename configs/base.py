@@ -1,0 +1,18 @@
+"""The project-wide config type that every file in configs/ returns.
+
+Each section is the config dataclass of the module that uses it, with its fields commented
+there; the files next to this one only choose values.
+"""
+
+import dataclasses
+
+from vrlpap_jax.calibration import CameraConfig
+from vrlpap_jax.projection import BevSpec, TileSpec
+
+
+@dataclasses.dataclass(frozen=True)
+class Config:
+    seed: int = 0  # root of every random key in a run
+    camera: CameraConfig = CameraConfig()  # the robot's camera (vrlpap_jax/calibration.py)
+    bev: BevSpec = BevSpec()  # bird's-eye views for people to look at (vrlpap_jax/projection.py)
+    tiles: TileSpec = TileSpec()  # patch size and the per-frame tile grid (vrlpap_jax/projection.py)

@@ -1,0 +1,15 @@
+"""CI-sized: a 320x180 image, small patches, so everything compiles and runs in seconds on 2 CPUs."""
+
+import dataclasses
+
+from configs.base import Config
+from vrlpap_jax.calibration import CameraConfig
+from vrlpap_jax.projection import PatchSpec, TileSpec
+
+
+def get_config() -> Config:
+    return dataclasses.replace(
+        Config(),
+        camera=CameraConfig(image_scale=0.25),  # 1280x720 -> 320x180
+        tiles=TileSpec(x_range_m=(0.6, 3.0), y_range_m=(-1.2, 1.2), patch=PatchSpec(size_px=16, resolution_m=0.025)),
+    )
