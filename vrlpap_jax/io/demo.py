@@ -90,6 +90,49 @@ class Demo:
             return {k: f[k] for k in f.files}
 
 
+@dataclasses.dataclass(frozen=True)
+class InMemoryDemo:
+    """A demo held in memory (e.g. straight from the simulator, no disk round trip).
+
+    Same interface as `Demo`: training code accepts either.
+    """
+
+    name: str
+    frames_rgb: np.ndarray  # (T, height, width, 3) uint8
+    timestamps_s: np.ndarray  # (T,) float64
+    odom_poses: np.ndarray  # (T, 3) float64
+    calibration: Calibration
+    provenance: dict = dataclasses.field(default_factory=dict)
+    ground_truth_arrays: dict = dataclasses.field(default_factory=dict)  # evaluation only
+
+    def __post_init__(self):
+        validate_poses(np.asarray(self.timestamps_s), np.asarray(self.odom_poses), f"in-memory demo {self.name}")
+        if len(self.frames_rgb) != len(self.timestamps_s):
+            raise DemoFormatError(f"in-memory demo {self.name}: {len(self.frames_rgb)} frames but "
+                                  f"{len(self.timestamps_s)} timestamps/poses (they must match)")
+
+    @property
+    def num_frames(self) -> int:
+        return len(self.timestamps_s)
+
+    @property
+    def duration_s(self) -> float:
+        return float(self.timestamps_s[-1] - self.timestamps_s[0]) if self.num_frames else 0.0
+
+    @property
+    def image_size(self) -> tuple[int, int]:
+        return (int(self.calibration.width), int(self.calibration.height))
+
+    def frame(self, index: int) -> np.ndarray:
+        return np.asarray(self.frames_rgb[index])
+
+    def frames(self, indices: Sequence[int] | None = None) -> np.ndarray:
+        return np.asarray(self.frames_rgb if indices is None else self.frames_rgb[np.asarray(indices, dtype=int)])
+
+    def ground_truth(self) -> dict[str, np.ndarray]:
+        return dict(self.ground_truth_arrays)
+
+
 def _fail(path: Path, message: str):
     raise DemoFormatError(f"{path}: {message}")
 
