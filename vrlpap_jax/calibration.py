@@ -155,7 +155,7 @@ def _read_opencv(path: Path) -> Calibration:
 
         def integer(name):
             node = fs.getNode(name)
-            if node.empty() or not node.isReal() and not node.isInt():
+            if node.empty() or (not node.isReal() and not node.isInt()):
                 raise CalibrationError(f"{where}: missing field {name} (an integer)")
             return int(node.real())
 

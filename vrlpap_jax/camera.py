@@ -352,4 +352,5 @@ def project_points_base(K, dist, base_from_camera, points) -> tuple[jax.Array, j
     p = points @ camera_from_base[:3, :3].T + camera_from_base[:3, 3]
     z = p[..., 2]
     xy = p[..., :2] / jnp.where(jnp.abs(z) > 1e-9, z, 1e-9)[..., None]
-    return pixels_from_normalized(jnp.asarray(K, jnp.float32), distort_normalized(xy, jnp.asarray(dist, jnp.float32))), z
+    uv = pixels_from_normalized(jnp.asarray(K, jnp.float32), distort_normalized(xy, jnp.asarray(dist, jnp.float32)))
+    return uv, z

@@ -67,7 +67,7 @@ def _coerce(value: str, current, field: str):
             raise ConfigError(f"override {field}={value}: expected a list like {list(current)}")
         return tuple(type(c)(p) if current else p for c, p in zip(current or parsed, parsed, strict=False))
     if isinstance(current, str) or current is None:
-        return value if isinstance(parsed, int | float | bool) or parsed is None and current is not None else parsed
+        return value if isinstance(parsed, int | float | bool) or (parsed is None and current is not None) else parsed
     raise ConfigError(f"override {field}: cannot override a field of type {type(current).__name__}")
 
 

@@ -24,6 +24,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from vrlpap_jax.camera import Camera, distort_normalized, normalized_from_pixels, pixels_from_normalized, project_ground
+from vrlpap_jax.errors import CalibrationError
 
 
 @dataclasses.dataclass(frozen=True)
@@ -148,6 +149,15 @@ def bilinear_sample(image: jax.Array, uv: jax.Array) -> tuple[jax.Array, jax.Arr
     return top * (1 - fv) + bottom * fv, inside
 
 
+def check_image_size(camera: Camera, image) -> None:
+    """Shapes are static under jit, so this check costs nothing at run time."""
+    if image.ndim != 3 or tuple(image.shape[:2]) != (camera.height, camera.width):
+        raise CalibrationError(
+            f"image has shape {tuple(image.shape)}; the calibration expects (height, width, channels) = "
+            f"({camera.height}, {camera.width}, C)"
+        )
+
+
 def _as_image_dtype(values: jax.Array, dtype) -> jax.Array:
     if jnp.issubdtype(dtype, jnp.integer):
         info = jnp.iinfo(dtype)
@@ -158,6 +168,7 @@ def _as_image_dtype(values: jax.Array, dtype) -> jax.Array:
 def sample_ground(camera: Camera, image: jax.Array, xy_base: jax.Array) -> tuple[jax.Array, jax.Array]:
     """Colours of base-frame ground points (..., 2) in the raw image: (..., C) float32 and
     visible (...,): in front of the camera and inside the image. Invisible points read 0."""
+    check_image_size(camera, image)
     uv, in_front = project_ground(camera, xy_base)
     values, inside = bilinear_sample(image, uv)
     visible = in_front & inside
@@ -169,6 +180,7 @@ def undistort_image(camera: Camera, image: jax.Array) -> jax.Array:
 
     Equal to cv2.undistort(image, K, D) within interpolation error. image: (H, W, C).
     """
+    check_image_size(camera, image)
     v, u = jnp.meshgrid(jnp.arange(camera.height, dtype=jnp.float32),
                         jnp.arange(camera.width, dtype=jnp.float32), indexing="ij")
     xy = normalized_from_pixels(camera.K, jnp.stack([u, v], axis=-1))

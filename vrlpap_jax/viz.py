@@ -22,12 +22,12 @@ def draw_metric_grid(image: np.ndarray, bev: BevSpec, step_m: float = 0.5) -> np
     rows, cols = bev.shape
     scale = max(0.35, min(rows, cols) / 900)
     for x in np.arange(np.ceil(bev.x_range_m[0] / step_m) * step_m, bev.x_range_m[1] + 1e-9, step_m):
-        r = int(round(ground_to_bev_pixel(bev, [x, 0.0])[1]))
+        r = round(float(ground_to_bev_pixel(bev, [x, 0.0])[1]))
         cv2.line(out, (0, r), (cols - 1, r), (255, 255, 255), 1, cv2.LINE_AA)
         cv2.putText(out, f"x={x:.1f}", (3, max(r - 3, 10)), cv2.FONT_HERSHEY_SIMPLEX, scale, (255, 255, 0), 1,
                     cv2.LINE_AA)
     for y in np.arange(np.ceil(bev.y_range_m[0] / step_m) * step_m, bev.y_range_m[1] + 1e-9, step_m):
-        c = int(round(ground_to_bev_pixel(bev, [0.0, y])[0]))
+        c = round(float(ground_to_bev_pixel(bev, [0.0, y])[0]))
         cv2.line(out, (c, 0), (c, rows - 1), (255, 255, 255), 1, cv2.LINE_AA)
         cv2.putText(out, f"y={y:.1f}", (c + 2, rows - 4), cv2.FONT_HERSHEY_SIMPLEX, scale, (255, 255, 0), 1,
                     cv2.LINE_AA)

@@ -148,7 +148,8 @@ def validate_poses(timestamps_s: np.ndarray, odom_poses: np.ndarray, where: str)
         _fail(where, "field timestamps_s must be finite and strictly increasing")
     bad = np.flatnonzero(~np.all(np.isfinite(odom_poses), axis=1))
     if bad.size:
-        _fail(where, f"field odom_poses has non-finite values at frames {bad[:5].tolist()} (expected finite x, y, theta)")
+        _fail(where, f"field odom_poses has non-finite values at frames {bad[:5].tolist()} "
+                     "(expected finite x, y, theta)")
 
 
 def write_demo(
@@ -185,7 +186,7 @@ def write_demo(
                 if img.shape != (calibration.height, calibration.width, 3) or img.dtype != np.uint8:
                     _fail(path, f"frame {i} must be ({calibration.height}, {calibration.width}, 3) uint8 RGB "
                                 f"to match the calibration, got {img.shape} {img.dtype}")
-                ok, buf = cv2.imencode(".png", cv2.cvtColor(img, cv2.COLOR_RGB2BGR))
+                _, buf = cv2.imencode(".png", cv2.cvtColor(img, cv2.COLOR_RGB2BGR))
                 data = buf.tobytes()
             else:
                 data, e = encoded_frames[i]
@@ -214,7 +215,8 @@ def load_demo(path: str | os.PathLike) -> Demo:
     except json.JSONDecodeError as e:
         _fail(meta_path, f"not valid JSON ({e})")
     if meta.get("format") != FORMAT or meta.get("version") != VERSION:
-        _fail(meta_path, f"field format/version must be {FORMAT!r}/{VERSION}, got {meta.get('format')!r}/{meta.get('version')!r}")
+        _fail(meta_path, f"field format/version must be {FORMAT!r}/{VERSION}, "
+                         f"got {meta.get('format')!r}/{meta.get('version')!r}")
     for field in ("num_frames", "image_size", "frame_pattern"):
         if field not in meta:
             _fail(meta_path, f"missing field {field}")
@@ -234,7 +236,8 @@ def load_demo(path: str | os.PathLike) -> Demo:
         raise DemoFormatError(str(e)) from e
     size = tuple(int(v) for v in meta["image_size"])
     if size != (calibration.width, calibration.height):
-        _fail(meta_path, f"image_size {list(size)} differs from the calibration's {calibration.width}x{calibration.height}")
+        _fail(meta_path, f"image_size {list(size)} differs from the calibration's "
+                         f"{calibration.width}x{calibration.height}")
     missing = [i for i in (0, len(timestamps_s) - 1) if not (path / meta["frame_pattern"].format(i)).is_file()]
     if missing and len(timestamps_s):
         _fail(path, f"frame files missing, e.g. {meta['frame_pattern'].format(missing[0])}")
