@@ -100,7 +100,7 @@ class Calibration:
             K=jnp.asarray(self.K, jnp.float32),
             dist=jnp.asarray(self.dist, jnp.float32),
             ground_to_pixel=jnp.asarray(H, jnp.float32),
-            max_radius2=jnp.asarray(image_max_radius2(self.K, self.dist, self.width, self.height)),
+            max_radius2=jnp.asarray(image_max_radius2(self.K, self.dist, self.width, self.height), jnp.float32),
             width=int(self.width),
             height=int(self.height),
         )
