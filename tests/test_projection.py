@@ -19,6 +19,7 @@ from vrlpap_jax.projection import (
     bev_image_homography,
     extract_patches,
     project_patch,
+    project_patches_from_frames,
     tile_frame,
     undistort_image,
     warp_to_bev,
@@ -251,3 +252,18 @@ def test_synthetic_texture_sampler_matches_opencv_remap(texture):
     uv = ((pts - np.asarray(ORIGIN)) / TEXEL_M - 0.5).astype(np.float32)
     ref = cv2.remap(np.asarray(texture), uv[:, :1], uv[:, 1:], cv2.INTER_LINEAR)[:, 0].astype(float)
     np.testing.assert_allclose(ours, ref, atol=1.0)
+
+
+def test_patches_from_a_frame_stack_equal_per_image_patches():
+    rng = np.random.default_rng(11)
+    frames = jnp.asarray(np.stack([smooth_image(CAL.height, CAL.width, 20 + i) for i in range(4)]))
+    index = jnp.asarray(rng.integers(0, 4, 9))
+    cams = jnp.asarray(rng.uniform(-0.2, 0.2, (9, 3)), jnp.float32)
+    grounds = jnp.asarray(np.column_stack([rng.uniform(1.2, 2.5, 9), rng.uniform(-0.5, 0.5, 9),
+                                           rng.uniform(-3, 3, 9)]), jnp.float32)
+    stacked, v_stacked = jax.jit(project_patches_from_frames, static_argnums=5)(CAMERA, frames, index, cams, grounds,
+                                                                                SPEC)
+    for n in range(9):
+        single, v = project_patch(CAMERA, frames[int(index[n])], cams[n], grounds[n], SPEC)
+        np.testing.assert_array_equal(np.asarray(stacked[n]), np.asarray(single))
+        assert float(v_stacked[n]) == float(v)

@@ -121,13 +121,16 @@ def base_to_world(pose: jax.Array, xy_base: jax.Array) -> jax.Array:
 # --------------------------------------------------------------------------- sampling
 
 
-def bilinear_sample(image: jax.Array, uv: jax.Array) -> tuple[jax.Array, jax.Array]:
+def bilinear_sample(image: jax.Array, uv: jax.Array, frame: jax.Array | None = None) -> tuple[jax.Array, jax.Array]:
     """Samples `image` (H, W, C) at pixel coordinates uv (..., 2) = (col, row).
 
     Like cv2.remap with INTER_LINEAR and BORDER_CONSTANT 0: neighbours outside the image count as
-    zero. Returns float32 values (..., C) and inside (...,): the point lies within the image.
+    zero. With `frame` (an int index, broadcastable to uv's leading shape), `image` is a stack
+    (F, H, W, C) and each point reads its own frame: one flat gather, so that vmapping over
+    points never copies whole frames. Returns float32 values (..., C) and inside (...,): the
+    point lies within the image.
     """
-    height, width = image.shape[:2]
+    height, width = image.shape[-3:-1]
     u, v = uv[..., 0], uv[..., 1]
     inside = (u >= 0) & (u <= width - 1) & (v >= 0) & (v <= height - 1)
     # Clamp far-off coordinates first so that floor/int conversion stays well defined.
@@ -136,12 +139,13 @@ def bilinear_sample(image: jax.Array, uv: jax.Array) -> tuple[jax.Array, jax.Arr
     u0, v0 = jnp.floor(u), jnp.floor(v)
     fu, fv = (u - u0)[..., None], (v - v0)[..., None]
     u0, v0 = u0.astype(jnp.int32), v0.astype(jnp.int32)
-    flat = image.reshape(height * width, -1)
+    flat = image.reshape(-1, image.shape[-1])
+    base = 0 if frame is None else jnp.asarray(frame, jnp.int32) * (height * width)
 
     def tap(du, dv):
         uu, vv = u0 + du, v0 + dv
         ok = (uu >= 0) & (uu < width) & (vv >= 0) & (vv < height)
-        idx = jnp.clip(vv, 0, height - 1) * width + jnp.clip(uu, 0, width - 1)
+        idx = base + jnp.clip(vv, 0, height - 1) * width + jnp.clip(uu, 0, width - 1)
         return jnp.where(ok[..., None], flat[idx].astype(jnp.float32), 0.0)
 
     top = tap(0, 0) * (1 - fu) + tap(1, 0) * fu
@@ -149,12 +153,13 @@ def bilinear_sample(image: jax.Array, uv: jax.Array) -> tuple[jax.Array, jax.Arr
     return top * (1 - fv) + bottom * fv, inside
 
 
-def check_image_size(camera: Camera, image) -> None:
+def check_image_size(camera: Camera, image, stacked: bool = False) -> None:
     """Shapes are static under jit, so this check costs nothing at run time."""
-    if image.ndim != 3 or tuple(image.shape[:2]) != (camera.height, camera.width):
+    if image.ndim != 3 + stacked or tuple(image.shape[-3:-1]) != (camera.height, camera.width):
+        expected = "(frames, height, width, channels)" if stacked else "(height, width, channels)"
         raise CalibrationError(
-            f"image has shape {tuple(image.shape)}; the calibration expects (height, width, channels) = "
-            f"({camera.height}, {camera.width}, C)"
+            f"image has shape {tuple(image.shape)}; the calibration expects {expected} = "
+            f"({'F, ' if stacked else ''}{camera.height}, {camera.width}, C)"
         )
 
 
@@ -165,12 +170,14 @@ def _as_image_dtype(values: jax.Array, dtype) -> jax.Array:
     return values.astype(dtype)
 
 
-def sample_ground(camera: Camera, image: jax.Array, xy_base: jax.Array) -> tuple[jax.Array, jax.Array]:
+def sample_ground(camera: Camera, image: jax.Array, xy_base: jax.Array,
+                  frame: jax.Array | None = None) -> tuple[jax.Array, jax.Array]:
     """Colours of base-frame ground points (..., 2) in the raw image: (..., C) float32 and
-    visible (...,): in front of the camera and inside the image. Invisible points read 0."""
-    check_image_size(camera, image)
+    visible (...,): in front of the camera and inside the image. Invisible points read 0.
+    With `frame`, `image` is a stack of frames and the points read that frame (bilinear_sample)."""
+    check_image_size(camera, image, stacked=frame is not None)
     uv, in_front = project_ground(camera, xy_base)
-    values, inside = bilinear_sample(image, uv)
+    values, inside = bilinear_sample(image, uv, frame)
     visible = in_front & inside
     return jnp.where(visible[..., None], values, 0.0), visible
 
@@ -242,11 +249,27 @@ def project_patch(camera: Camera, image: jax.Array, camera_pose: jax.Array, grou
     Returns patch: (size, size, C) in the image's dtype, pixels out of view set to 0, and
     validity: () share of the patch's samples that are in front of the camera and in the image.
     """
+    return _project_patch(camera, image, None, camera_pose, ground_pose, spec)
+
+
+def _project_patch(camera, image, frame, camera_pose, ground_pose, spec):
     heading = ground_pose[2] if spec.heading_aligned else jnp.zeros_like(ground_pose[2])
-    frame = jnp.stack([ground_pose[0], ground_pose[1], heading])
-    xy_world = base_to_world(frame, jnp.asarray(patch_offsets(spec)))
-    values, visible = sample_ground(camera, image, world_to_base(camera_pose, xy_world))
+    patch_frame = jnp.stack([ground_pose[0], ground_pose[1], heading])
+    xy_world = base_to_world(patch_frame, jnp.asarray(patch_offsets(spec)))
+    values, visible = sample_ground(camera, image, world_to_base(camera_pose, xy_world), frame)
     return _patch_from_samples(values, visible, spec, image.dtype)
+
+
+def project_patches_from_frames(camera: Camera, frames: jax.Array, frame_index: jax.Array, camera_poses: jax.Array,
+                                ground_poses: jax.Array, spec: PatchSpec = PatchSpec()) -> tuple[jax.Array, jax.Array]:
+    """P(s1_n, s2_n) for N pairs over a stack of frames, as training cuts triplet patches on device.
+
+    frames: (F, H, W, C); frame_index: (N,) int, the frame each pair reads; camera_poses: (N, 3)
+    the pose s2 that frame was taken at; ground_poses: (N, 3). Returns (N, size, size, C), (N,).
+    Reads pixels straight from the stack (no per-pair frame copies).
+    """
+    return jax.vmap(_project_patch, in_axes=(None, None, 0, 0, 0, None))(
+        camera, frames, frame_index, camera_poses, ground_poses, spec)
 
 
 def extract_patches(camera: Camera, image: jax.Array, camera_pose: jax.Array, ground_poses: jax.Array,
