@@ -1,0 +1,209 @@
+"""The planner step: sensors in, velocity command out, as one pure function.
+
+    planner = make_planner(config.planner, camera, cost_fn, config.tiles)
+    state = planner.init()
+    step = jax.jit(planner.step)
+    state, (v, omega) = step(params, state, image, odometry, scan, goal)
+
+`Planner` holds only static settings (Hydrax style); `PlannerState` is a pytree (cost map,
+previous pose and command, the last tick's arc scores for inspection), so `jax.vmap(planner.step,
+in_axes=(None, 0, 0, 0, 0, 0))` plans for many robots at once.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from collections.abc import Callable
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from flax import struct
+
+from vrlpap_jax.camera import Camera
+from vrlpap_jax.lidar import scan_to_points
+from vrlpap_jax.planner.arcs import arc_length, arc_pose, arc_samples, candidates
+from vrlpap_jax.planner.config import PlannerConfig, validate_planner_config
+from vrlpap_jax.planner.costmap import CostMap, init_costmap, lookup, recentre, update_from_tiles
+from vrlpap_jax.planner.costs import blur_neighbours, clearance, free_path_length, preference_cost, progress_cost
+from vrlpap_jax.planner.speed import next_speed, speed_cap
+from vrlpap_jax.projection import TileSpec, base_to_world, tile_frame, world_to_base
+
+# cost_fn(params, patches (N, S, S, 3) uint8) -> (N,) costs >= 0
+CostFn = Callable[[object, jax.Array], jax.Array]
+
+# Positions farther than this from the odometry origin (metres) are clamped: float32 keeps
+# ~1 cm resolution up to here and the cost-map cell indices stay far inside int32.
+MAX_POSITION_M = 1e5
+
+
+@struct.dataclass
+class ArcScores:
+    """Every candidate's terms at the last tick (num_candidates,) each; chosen (): its index
+    (-1 while stopped, or at the goal); free (): any arc was free."""
+
+    curvature: jax.Array
+    length: jax.Array
+    free_length: jax.Array
+    progress: jax.Array
+    free_path: jax.Array
+    clearance: jax.Array
+    preference: jax.Array
+    total: jax.Array
+    chosen: jax.Array
+    free: jax.Array
+
+
+@struct.dataclass
+class PlannerState:
+    """costmap: CostMap; pose: (3,) odometry pose at the last tick; command: (2,) last (v, omega);
+    started: () False until the first tick; scores: ArcScores of the last tick."""
+
+    costmap: CostMap
+    pose: jax.Array
+    command: jax.Array
+    started: jax.Array
+    scores: ArcScores
+
+
+def evaluate_arcs(config: PlannerConfig, points: jax.Array, hit: jax.Array, goal_base: jax.Array,
+                  sample_cost: Callable[[jax.Array], jax.Array] | None) -> ArcScores:
+    """Scores all candidates (vmapped), blurs J_p over neighbour arcs, picks the cheapest free one.
+
+    points: (P, 2) base-frame obstacle points, hit: (P,); goal_base: (2,); sample_cost maps
+    base-frame points (K, 2) to cost-map values (K,), None in geometric mode.
+    """
+    cand = candidates(config)
+    front, rear, half_width = config.footprint_box
+
+    def one(curvature, option_speed):
+        length = arc_length(config, curvature, option_speed, goal_base)
+        free = free_path_length(curvature, points, hit, (front, rear, half_width), length)
+        end = arc_pose(curvature, free)[:2]
+        cl = clearance(curvature, points, hit, half_width, free, config.clearance_max_m)
+        if sample_cost is None:
+            pref = jnp.zeros(())
+        else:
+            xy, s = arc_samples(curvature, length, config.samples_per_arc)
+            pref = preference_cost(sample_cost(xy), s, config.discount)
+        return length, free, progress_cost(end, goal_base), cl, pref
+
+    curv, speeds = jnp.asarray(cand.curvature), jnp.asarray(cand.speed_cap)
+    length, free, progress, cl, pref = jax.vmap(one)(curv, speeds)
+    if config.arc_blur > 0 and sample_cost is not None:
+        pref = blur_neighbours(pref.reshape(len(config.speed_options), config.num_arcs), config.arc_blur).ravel()
+    free_path = config.horizon_m - free
+    clear_cost = config.clearance_max_m - cl
+    total = (config.weight_progress * progress + config.weight_free_path * free_path
+             + config.weight_clearance * clear_cost + config.weight_preference * pref)
+    is_free = (free >= jnp.minimum(config.min_free_length_m, length)) & (length > 0)
+    total = jnp.where(jnp.isfinite(total), total, jnp.finfo(jnp.float32).max)
+    chosen = jnp.argmin(jnp.where(is_free, total, jnp.inf)).astype(jnp.int32)
+    any_free = jnp.any(is_free)
+    return ArcScores(curv, length, free, progress, free_path, cl, pref, total,
+                     jnp.where(any_free, chosen, -1), any_free)
+
+
+def _empty_scores(config: PlannerConfig) -> ArcScores:
+    z = jnp.zeros(config.num_candidates, jnp.float32)
+    return ArcScores(jnp.asarray(candidates(config).curvature), z, z, z, z, z, z, z, jnp.asarray(-1, jnp.int32),
+                     jnp.asarray(False))
+
+
+def _sanitise_pose(pose: jax.Array) -> jax.Array:
+    pose = jnp.nan_to_num(jnp.asarray(pose, jnp.float32))
+    xy = jnp.clip(pose[:2], -MAX_POSITION_M, MAX_POSITION_M)
+    theta = jnp.mod(pose[2] + jnp.pi, 2 * jnp.pi) - jnp.pi
+    return jnp.concatenate([xy, theta[None]])
+
+
+@dataclasses.dataclass(frozen=True, eq=False)
+class Planner:
+    """Static settings of the planner; `step` is pure and meant to be jitted by the caller.
+
+    cost_fn None (or config.geometric) plans without J_p: the geometric baseline.
+    """
+
+    config: PlannerConfig
+    camera: Camera | None
+    cost_fn: CostFn | None = None
+    tiles: TileSpec = TileSpec()
+
+    @property
+    def geometric(self) -> bool:
+        return self.cost_fn is None or self.config.geometric or self.camera is None
+
+    def init(self) -> PlannerState:
+        return PlannerState(costmap=init_costmap(self.config), pose=jnp.zeros(3, jnp.float32),
+                            command=jnp.zeros(2, jnp.float32), started=jnp.asarray(False),
+                            scores=_empty_scores(self.config))
+
+    def update_costmap(self, params, costmap: CostMap, image: jax.Array, pose: jax.Array) -> CostMap:
+        """Scores every patch of the frame with cost_fn and writes the valid ones into the map."""
+        tiles = tile_frame(self.camera, image, self.tiles)
+        costs = self.cost_fn(params, tiles.patches).reshape(-1).astype(jnp.float32)
+        costs = jnp.maximum(jnp.nan_to_num(costs, nan=self.config.uncertainty_cost), 0.0)
+        valid = tiles.validity >= self.tiles.patch.min_validity
+        return update_from_tiles(costmap, costs, valid, pose, self.tiles, self.config)
+
+    def step(self, params, state: PlannerState, image: jax.Array, odometry: jax.Array, scan: jax.Array,
+             goal: jax.Array) -> tuple[PlannerState, jax.Array]:
+        """One control tick.
+
+        params: cost_fn's parameters (ignored in geometric mode). image: (H, W, 3) uint8 raw camera
+        frame. odometry: (3,) base pose (x, y, theta) in the odometry frame. scan: (num_beams,)
+        lidar ranges on config.lidar's beams (misses: inf, NaN or >= range_max). goal: (2,)
+        odometry-frame goal. Returns the new state and command (2,) = (v m/s, omega rad/s).
+        """
+        cfg = self.config
+        pose = _sanitise_pose(odometry)
+        goal = jnp.clip(jnp.nan_to_num(jnp.asarray(goal, jnp.float32)), -MAX_POSITION_M, MAX_POSITION_M)
+        costmap = recentre(state.costmap, pose[:2], cfg)
+        if self.geometric:
+            sample_cost = None
+        else:
+            costmap = self.update_costmap(params, costmap, image, pose)
+
+            def sample_cost(xy_base):
+                return lookup(costmap, base_to_world(pose, xy_base), cfg)
+
+        points, hit = scan_to_points(cfg.lidar, jnp.asarray(scan, jnp.float32))
+        goal_base = world_to_base(pose, goal)
+        scores = evaluate_arcs(cfg, points, hit, goal_base, sample_cost)
+        command = self.command(state.command[0], scores, goal_base)
+        scores = scores.replace(chosen=jnp.where(command[0] > 0, scores.chosen, -1))
+        new_state = PlannerState(costmap=costmap, pose=pose, command=command, started=jnp.asarray(True),
+                                 scores=scores)
+        return new_state, command
+
+    def command(self, v_now: jax.Array, scores: ArcScores, goal_base: jax.Array) -> jax.Array:
+        """(v, omega) (2,) along the chosen arc; (0, 0) when no arc is free or at the goal."""
+        cfg = self.config
+        k = jnp.maximum(scores.chosen, 0)
+        curvature = scores.curvature[k]
+        v_cap = speed_cap(curvature, jnp.asarray(candidates(cfg).speed_cap)[k], cfg.max_angular_speed_radps)
+        v = next_speed(v_now, scores.free_length[k], v_cap, cfg.max_accel_mps2, cfg.max_decel_mps2,
+                       cfg.control_period_s)
+        go = scores.free & (jnp.linalg.norm(goal_base) > cfg.goal_tolerance_m)
+        v = jnp.where(go, v, 0.0)
+        return jnp.stack([v, v * curvature]).astype(jnp.float32)
+
+
+def make_planner(config, camera: Camera | None, cost_fn: CostFn | None = None,
+                 tiles: TileSpec | None = None) -> Planner:
+    """Builds the planner once. config: a PlannerConfig, or the top-level Config (its planner and
+    tiles sections are used). camera: the robot's Camera (None: geometric only)."""
+    if hasattr(config, "planner"):
+        tiles = tiles or config.tiles
+        config = config.planner
+    validate_planner_config(config)
+    return Planner(config=config, camera=camera, cost_fn=cost_fn, tiles=tiles or TileSpec())
+
+
+def chosen_arc_points(config: PlannerConfig, scores: ArcScores, num: int = 40) -> np.ndarray:
+    """Host-side helper: (num_candidates, num, 2) base-frame points of every candidate arc up to
+    its length (for drawing)."""
+    curv = np.asarray(scores.curvature)
+    length = np.asarray(scores.length)
+    s = np.linspace(0.0, 1.0, num)[None, :] * length[:, None]
+    return np.asarray(arc_pose(jnp.asarray(curv)[:, None], jnp.asarray(s, jnp.float32)))[..., :2]
