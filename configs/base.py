@@ -7,6 +7,7 @@ there; the files next to this one only choose values.
 import dataclasses
 
 from vrlpap_jax.calibration import CameraConfig
+from vrlpap_jax.planner.config import PlannerConfig
 from vrlpap_jax.projection import BevSpec, TileSpec
 
 
@@ -16,3 +17,4 @@ class Config:
     camera: CameraConfig = CameraConfig()  # the robot's camera (vrlpap_jax/calibration.py)
     bev: BevSpec = BevSpec()  # bird's-eye views for people to look at (vrlpap_jax/projection.py)
     tiles: TileSpec = TileSpec()  # patch size and the per-frame tile grid (vrlpap_jax/projection.py)
+    planner: PlannerConfig = PlannerConfig()  # arcs, costs, robot limits, cost map (vrlpap_jax/planner/config.py)
