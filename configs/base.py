@@ -7,6 +7,7 @@ there; the files next to this one only choose values.
 import dataclasses
 
 from vrlpap_jax.calibration import CameraConfig
+from vrlpap_jax.io.bags import BagImportConfig
 from vrlpap_jax.planner.config import PlannerConfig
 from vrlpap_jax.projection import BevSpec, TileSpec
 
@@ -18,3 +19,4 @@ class Config:
     bev: BevSpec = BevSpec()  # bird's-eye views for people to look at (vrlpap_jax/projection.py)
     tiles: TileSpec = TileSpec()  # patch size and the per-frame tile grid (vrlpap_jax/projection.py)
     planner: PlannerConfig = PlannerConfig()  # arcs, costs, robot limits, cost map (vrlpap_jax/planner/config.py)
+    bag_import: BagImportConfig = BagImportConfig()  # ROS bag -> demos: rate, clocks, splits (vrlpap_jax/io/bags.py)

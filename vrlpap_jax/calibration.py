@@ -409,23 +409,6 @@ def calibration_from_camera_info(msg, *, base_from_camera: np.ndarray | None = N
                        image_points=None if image_points is None else np.asarray(image_points, float), name=name)
 
 
-def with_intrinsics_of(extrinsic_source: Calibration, intrinsics: Calibration) -> Calibration:
-    """`intrinsics` (e.g. from camera_info) with the camera pose or point pairs of `extrinsic_source`.
-
-    Point pairs are raw pixels, so they carry over only between images of the same size.
-    """
-    same_size = (extrinsic_source.width, extrinsic_source.height) == (intrinsics.width, intrinsics.height)
-    if extrinsic_source.base_from_camera is None and not same_size:
-        raise CalibrationError(
-            f"calibration: its ground/image point pairs are for {extrinsic_source.width}x{extrinsic_source.height} "
-            f"images, but the camera is {intrinsics.width}x{intrinsics.height}")
-    pairs = same_size and extrinsic_source.ground_points is not None
-    return dataclasses.replace(
-        intrinsics, base_from_camera=extrinsic_source.base_from_camera,
-        ground_points=extrinsic_source.ground_points if pairs else None,
-        image_points=extrinsic_source.image_points if pairs else None)
-
-
 @dataclasses.dataclass(frozen=True)
 class CameraConfig:
     """Which camera: a calibration file, or the built-in Jackal one, optionally resized."""

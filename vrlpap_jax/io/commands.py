@@ -1,0 +1,172 @@
+"""`vrlpap import-bag`, `vrlpap bag-info` and `vrlpap export-costmap`.
+
+`register_*` only declare arguments (no rosbags/JAX import); `run_*` do the work.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import sys
+from pathlib import Path
+
+from vrlpap_jax.commands import add_config_arguments, config_from_args
+from vrlpap_jax.errors import VrlpapError
+
+# --------------------------------------------------------------------------- bag-info
+
+
+def register_bag_info(sub) -> None:
+    p = sub.add_parser("bag-info", help="topics, types, counts and duration of a ROS bag, and whether it can "
+                                        "become demos",
+                       description="Reads a ROS 1 (.bag) or ROS 2 (directory, .db3, .mcap) bag without a ROS "
+                                   "install and lists its topics; says whether it holds camera frames and poses.")
+    p.add_argument("bags", nargs="+", type=Path, metavar="BAG",
+                   help="a ROS 2 bag, or the .bag files of one ROS 1 recording")
+    p.add_argument("--json", action="store_true", help="print the summary as JSON")
+    p.set_defaults(run=run_bag_info)
+
+
+def run_bag_info(args: argparse.Namespace) -> int:
+    from vrlpap_jax.io.bags import bag_info, format_bag_info
+
+    summary = bag_info(args.bags)
+    if args.json:
+        doc = dataclasses.asdict(summary)
+        doc.update(duration_s=summary.duration_s, ready=summary.ready)
+        print(json.dumps(doc, indent=2))
+    else:
+        print(format_bag_info(summary))
+    return 0
+
+
+# --------------------------------------------------------------------------- import-bag
+
+
+def _mounting(pairs: list[str]) -> dict:
+    out = {}
+    for pair in pairs:
+        key, sep, value = pair.partition("=")
+        if not sep:
+            raise VrlpapError(f"--mounting {pair}: expected KEY=VALUE (height_m, pitch_deg, roll_deg, yaw_deg, "
+                              "x_m, y_m)")
+        try:
+            out[key.strip()] = float(value)
+        except ValueError as e:
+            raise VrlpapError(f"--mounting {pair}: {value!r} is not a number") from e
+    return out
+
+
+def register_import_bag(sub) -> None:
+    p = sub.add_parser(
+        "import-bag", help="ROS bag(s) -> demos: camera frames with time-aligned odometry, split at gaps and stops",
+        description="Reads camera frames (sensor_msgs/Image or CompressedImage) and poses (nav_msgs/Odometry, "
+                    "PoseStamped, PoseWithCovarianceStamped) from ROS 1 or ROS 2 bags (no ROS install), "
+                    "interpolates the poses to the frame stamps in SE(2), cuts the recording at gaps and stops "
+                    "and writes demos in the project's format. The camera: --calibration FILE, or "
+                    "--camera-info-topic (intrinsics) with --mounting/--extrinsics/--calibration (extrinsics); "
+                    "without either, <image topic namespace>/camera_info is used if the bag has it.")
+    p.add_argument("bags", nargs="+", type=Path, metavar="BAG", help="ROS 1 .bag files and/or ROS 2 bags")
+    p.add_argument("--out", type=Path, required=True, help="directory the demos are written into")
+    p.add_argument("--image-topic", required=True, help="camera topic (sensor_msgs/Image or CompressedImage)")
+    p.add_argument("--odom-topic", "--pose-topic", dest="pose_topic", required=True,
+                   help="nav_msgs/Odometry, geometry_msgs/PoseStamped or PoseWithCovarianceStamped topic")
+    p.add_argument("--camera-info-topic", help="sensor_msgs/CameraInfo topic for the intrinsics")
+    p.add_argument("--calibration", type=Path,
+                   help="calibration file (ROS YAML, OpenCV YAML, or the original runtime's K/D/H file); with "
+                        "--camera-info-topic only its extrinsics are used")
+    p.add_argument("--extrinsics", type=Path, help="YAML with the camera's extrinsics block (height_m, pitch_deg, ...)")
+    p.add_argument("--mounting", nargs="+", metavar="KEY=VALUE", default=None,
+                   help="camera mounting in the base frame: height_m=0.6 pitch_deg=25 [roll_deg= yaw_deg= x_m= y_m=] "
+                        "(metres, degrees; positive pitch looks down)")
+    p.add_argument("--rectified", action="store_true",
+                   help="the image topic is rectified (image_rect): intrinsics from camera_info's P, no distortion")
+    p.add_argument("--start", type=float, help="start of the window, seconds after the bag's first message")
+    p.add_argument("--end", type=float, help="end of the window, seconds after the bag's first message")
+    p.add_argument("--max-rate", type=float, help="keep at most this many frames per second "
+                                                  "(default: the config's bag_import.max_rate_hz)")
+    p.add_argument("--time-source", choices=("header", "bag"),
+                   help="stamp frames and poses by header stamps or by the bag's receive times")
+    p.add_argument("--name", help="demo name prefix (default: the bag's file name)")
+    p.add_argument("--overwrite", action="store_true", help="replace demos that already exist")
+    add_config_arguments(p)
+    p.set_defaults(run=run_import_bag)
+
+
+def run_import_bag(args: argparse.Namespace) -> int:
+    from vrlpap_jax.calibration import extrinsics_from_mounting, load_calibration, load_extrinsics
+    from vrlpap_jax.config import save_config
+    from vrlpap_jax.io.bags import import_bag
+
+    config = config_from_args(args)
+    settings = config.bag_import
+    if args.max_rate is not None:
+        settings = dataclasses.replace(settings, max_rate_hz=args.max_rate)
+    if args.time_source is not None:
+        settings = dataclasses.replace(settings, time_source=args.time_source)
+    given = [n for n, v in (("--extrinsics", args.extrinsics), ("--mounting", args.mounting)) if v]
+    if len(given) > 1:
+        raise VrlpapError("pass only one of --extrinsics and --mounting")
+    base_from_camera = (load_extrinsics(args.extrinsics) if args.extrinsics else
+                        extrinsics_from_mounting(_mounting(args.mounting), "--mounting") if args.mounting else None)
+    if base_from_camera is not None and args.camera_info_topic is None and args.calibration is None:
+        raise VrlpapError(f"{given[0]} gives the extrinsics only: pass --camera-info-topic for the intrinsics")
+    calibration = load_calibration(args.calibration) if args.calibration else None
+    if args.start is not None and args.end is not None and args.end <= args.start:
+        raise VrlpapError(f"--end ({args.end}) must be after --start ({args.start})")
+
+    def progress(done: int, total: int) -> None:
+        print(f"  frames {done}/{total}", file=sys.stderr, flush=True)
+
+    report = import_bag(args.bags, args.out, args.image_topic, args.pose_topic,
+                        camera_info_topic=args.camera_info_topic, calibration=calibration,
+                        base_from_camera=base_from_camera, start_s=args.start, end_s=args.end, config=settings,
+                        rectified=args.rectified, name=args.name, overwrite=args.overwrite, progress=progress)
+    print(report.summary())
+    if not report.demos:
+        raise VrlpapError("no demo written: every piece of the recording was too short, stopped or without poses "
+                          f"(dropped: {report.dropped}); see --set bag_import.split.min_frames=... and friends")
+    for demo in report.demos:
+        save_config(dataclasses.replace(config, bag_import=settings), Path(demo["path"]) / "config.json")
+    return 0
+
+
+# --------------------------------------------------------------------------- export-costmap
+
+
+def register_export_costmap(sub) -> None:
+    p = sub.add_parser("export-costmap", help="a float cost map (.npy) -> Nav2 / map_server image + YAML",
+                       description="Writes a cost map (2-D float .npy, rows along +y as in nav_msgs/OccupancyGrid, "
+                                   "NaN = unknown) as Nav2 cost bytes (0 free .. 252, 254 lethal, 255 unknown) in "
+                                   "a PNG or PGM with a map_server YAML, plus the float .npy and the mapping.")
+    p.add_argument("cost", type=Path, help="2-D float .npy cost map")
+    p.add_argument("--out", type=Path, required=True,
+                   help="output stem (STEM.png/.pgm, STEM.yaml, STEM.npy, STEM.json)")
+    p.add_argument("--resolution", type=float, required=True, help="metres per cell")
+    p.add_argument("--origin", type=float, nargs=3, default=(0.0, 0.0, 0.0), metavar=("X", "Y", "YAW"),
+                   help="map-frame pose of cell [0, 0]'s lower-left corner (metres, radians; default 0 0 0)")
+    p.add_argument("--max-cost", type=float, help="learned cost mapped to 252 (default: the map's largest)")
+    p.add_argument("--lethal-cost", type=float, help="learned costs at or above this become lethal (254)")
+    p.add_argument("--format", choices=("png", "pgm"), default="png", help="image format (default png: keeps "
+                                                                             "unknown cells unknown via alpha)")
+    p.set_defaults(run=run_export_costmap)
+
+
+def run_export_costmap(args: argparse.Namespace) -> int:
+    import numpy as np
+
+    from vrlpap_jax.io.costmap_export import Nav2CostMapping, write_nav2_costmap
+
+    try:
+        cost = np.load(args.cost, allow_pickle=False)
+    except (OSError, ValueError) as e:
+        raise VrlpapError(f"{args.cost}: not a readable .npy array ({e})") from e
+    if args.out.with_suffix(".npy").resolve() == args.cost.resolve():
+        raise VrlpapError(f"--out {args.out} would overwrite the input {args.cost}; choose another stem")
+    paths = write_nav2_costmap(args.out, cost, args.resolution, args.origin,
+                               mapping=Nav2CostMapping(args.max_cost, args.lethal_cost), image_format=args.format)
+    meta = json.loads(paths["json"].read_text())
+    print(f"wrote {paths['image']} + {paths['yaml'].name} ({cost.shape[1]}x{cost.shape[0]} cells at "
+          f"{args.resolution} m, max_cost {meta['max_cost']:.4g}, {meta['unknown_cells']} unknown)")
+    return 0
