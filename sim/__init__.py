@@ -4,6 +4,10 @@ The MJX Jackal model, the demonstrator and demo generation live in their own mod
 import these.
 """
 
+from sim.lidar import lidar_scan
+from sim.odometry import OdometryNoise, odometry_step, odometry_track
+from sim.render import CameraRays, RenderSpec, camera_rays, render_camera, render_rays
+from sim.textures import parse_assignments, texture_from_folder
 from sim.worlds import (
     BOX,
     CYLINDER,
@@ -30,15 +34,26 @@ __all__ = [
     "CYLINDER",
     "EMPTY",
     "WORLD_NAMES",
+    "CameraRays",
+    "OdometryNoise",
+    "RenderSpec",
     "World",
     "blend_at",
+    "camera_rays",
     "cost_at",
     "is_unsafe_at",
+    "lidar_scan",
     "make_world",
     "obstacle_distance",
+    "odometry_step",
+    "odometry_track",
+    "parse_assignments",
+    "render_camera",
+    "render_rays",
     "sample_start_goal",
     "stack_worlds",
     "terrain_at",
+    "texture_from_folder",
     "unstack_world",
     "world_bounds",
     "world_class_names",

@@ -1,0 +1,86 @@
+"""Wheel odometry with realistic drift, integrated alongside the true pose.
+
+Each control period the robot's true motion is the body-frame increment (dx, dy, dtheta) between
+consecutive true poses. Odometry sees that increment corrupted the way wheel odometry of a
+skid-steer robot is: a systematic scale error (wheel radius) and heading bias (uneven slip),
+plus random errors whose variance grows linearly with the distance driven and the angle turned
+(a random walk, so the drift's std grows with the square root of distance on top of the bias,
+which grows linearly). The corrupted increment is composed onto the odometry pose, so errors in
+heading turn into growing position errors, as on a real robot.
+
+Pure JAX: `odometry_step` for one step, `odometry_track` for a whole trajectory (lax.scan).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+
+import jax
+import jax.numpy as jnp
+
+
+@dataclasses.dataclass(frozen=True)
+class OdometryNoise:
+    """Drift model of wheel odometry (all zero: odometry equals the true pose)."""
+
+    translation_std_per_sqrt_m: float = 0.02  # std (m) of the distance error after 1 m driven; grows with sqrt(d)
+    lateral_std_per_sqrt_m: float = 0.01  # std (m) of the sideways error after 1 m driven
+    heading_std_per_sqrt_m: float = 0.01  # std (rad) of the heading error after 1 m driven
+    heading_std_per_sqrt_rad: float = 0.03  # std (rad) of the heading error after turning 1 rad
+    scale_bias: float = 0.01  # odometry reports (1 + scale_bias) times the distance driven
+    heading_bias_per_m: float = 0.002  # systematic heading drift, rad per metre driven (uneven slip)
+
+    def scaled(self, factor: float) -> OdometryNoise:
+        """The same model with every term multiplied by `factor` (0: perfect odometry)."""
+        return OdometryNoise(**{f.name: getattr(self, f.name) * factor for f in dataclasses.fields(self)})
+
+
+def relative_pose(pose_a: jax.Array, pose_b: jax.Array) -> jax.Array:
+    """Pose b in the frame of pose a: (..., 3) (dx, dy, dtheta), dtheta wrapped to (-pi, pi]."""
+    c, s = jnp.cos(pose_a[..., 2]), jnp.sin(pose_a[..., 2])
+    d = pose_b[..., :2] - pose_a[..., :2]
+    dtheta = wrap_angle(pose_b[..., 2] - pose_a[..., 2])
+    return jnp.stack([c * d[..., 0] + s * d[..., 1], -s * d[..., 0] + c * d[..., 1], dtheta], -1)
+
+
+def compose(pose: jax.Array, delta: jax.Array) -> jax.Array:
+    """pose (+) delta: apply a body-frame increment (dx, dy, dtheta) to a pose, (..., 3)."""
+    c, s = jnp.cos(pose[..., 2]), jnp.sin(pose[..., 2])
+    x = pose[..., 0] + c * delta[..., 0] - s * delta[..., 1]
+    y = pose[..., 1] + s * delta[..., 0] + c * delta[..., 1]
+    return jnp.stack([x, y, wrap_angle(pose[..., 2] + delta[..., 2])], -1)
+
+
+def wrap_angle(a: jax.Array) -> jax.Array:
+    return jnp.arctan2(jnp.sin(a), jnp.cos(a))
+
+
+def noisy_delta(key: jax.Array, true_delta: jax.Array, noise: OdometryNoise) -> jax.Array:
+    """The increment (3,) odometry reports for the true body-frame increment (3,)."""
+    dist = jnp.linalg.norm(true_delta[:2])
+    turn = jnp.abs(true_delta[2])
+    eps = jax.random.normal(key, (3,))
+    forward = true_delta[0] * (1 + noise.scale_bias) + noise.translation_std_per_sqrt_m * jnp.sqrt(dist) * eps[0]
+    lateral = true_delta[1] * (1 + noise.scale_bias) + noise.lateral_std_per_sqrt_m * jnp.sqrt(dist) * eps[1]
+    heading_std = jnp.sqrt(noise.heading_std_per_sqrt_m**2 * dist + noise.heading_std_per_sqrt_rad**2 * turn)
+    dtheta = true_delta[2] + noise.heading_bias_per_m * dist + heading_std * eps[2]
+    return jnp.stack([forward, lateral, dtheta])
+
+
+def odometry_step(key: jax.Array, odom_pose: jax.Array, true_delta: jax.Array, noise: OdometryNoise) -> jax.Array:
+    """Next odometry pose (3,): odom_pose (+) the noisy version of true_delta (body frame)."""
+    return compose(odom_pose, noisy_delta(key, true_delta, noise))
+
+
+def odometry_track(key: jax.Array, true_poses: jax.Array, noise: OdometryNoise) -> jax.Array:
+    """Odometry poses (T, 3) for a true trajectory (T, 3), starting at the true first pose."""
+    deltas = relative_pose(true_poses[:-1], true_poses[1:])
+    keys = jax.random.split(key, deltas.shape[0])
+
+    def step(pose, inputs):
+        k, delta = inputs
+        nxt = odometry_step(k, pose, delta, noise)
+        return nxt, nxt
+
+    _, poses = jax.lax.scan(step, true_poses[0], (keys, deltas))
+    return jnp.concatenate([true_poses[:1], poses], 0)

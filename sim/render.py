@@ -1,0 +1,476 @@
+"""A batched camera renderer in pure JAX: the robot's camera looking at a terrain world.
+
+Each raw (distorted) pixel is undistorted with the calibration's lens model (the inverse of what
+`vrlpap_jax.camera.project_ground` applies), giving a ray from the camera centre. The ray meets
+the ground plane z = 0 and the obstacles (vertical cylinders, oriented boxes, tree canopies as
+spheroids); the nearest hit wins. Ground colour: the hit cell's class texture (and the second
+class of a hybrid cell, blended), sampled trilinearly from its mip pyramid at the level that
+matches the pixel's footprint on the ground, optionally with several taps along the footprint's
+long axis (anisotropic filtering), times the baked light map (shadows, albedo variation).
+Obstacles are Lambert-shaded from the world's sun. Rays above the horizon see a sky gradient;
+far hits fade into haze. Per-frame exposure gain, shadow strength and sensor noise vary with an
+optional key, so `warp_to_bev` / `project_patch` of a rendered frame undo exactly this camera.
+
+Two entry points:
+    rays = camera_rays(camera, base_from_camera)        # per camera, once (pose-independent)
+    image = render_rays(rays, world, pose, key, spec)    # per frame: jit, vmap over poses/worlds
+    image = render_camera(camera, base_from_camera, world, pose, key, spec)   # both in one
+"""
+
+from __future__ import annotations
+
+import dataclasses
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from flax import struct
+
+from sim import textures as tex
+from sim.worlds import BOX, CYLINDER, World, blend_at
+from vrlpap_jax.camera import Camera, normalized_from_pixels, undistort_normalized
+
+# Ground hits farther than this (metres) are clamped: they only see the coarsest mip and haze,
+# and the clamp keeps texel indices far inside int32.
+MAX_GROUND_RANGE_M = 2000.0
+# Rays whose direction's z is above this (pointing up or almost level) miss the ground.
+HORIZON_DZ = -1e-6
+# Hits closer than this along the ray are ignored (the ray starts at the camera centre).
+MIN_HIT_M = 1e-3
+
+
+@dataclasses.dataclass(frozen=True)
+class RenderSpec:
+    """Static renderer settings (hashable: a jit static argument or closed over)."""
+
+    max_visible_cylinders: int = 10  # cylinders (trees, bollards) in view nearest the camera, tested per pixel
+    max_visible_boxes: int = 4  # boxes (benches, tables) in view nearest the camera, tested per pixel
+    aniso_taps: int = 2  # texture taps along the footprint's long axis (1: plain trilinear mip)
+    max_anisotropy: float = 4.0  # the mip level follows at least long_axis / this (limits aliasing)
+    lod_bias: float = 0.0  # added to the mip level (positive: blurrier)
+    canopies: bool = True  # render tree canopies (they cast the baked shadows either way)
+    shadow_strength: float = 0.55  # share of the light a full shadow removes (ambient light stays)
+    ambient: float = 0.45  # obstacle shading: light reaching faces turned away from the sun
+    haze_m: float = 150.0  # distance over which far ground fades towards the horizon colour (1/e)
+    sky_horizon_rgb: tuple[float, float, float] = (200.0, 215.0, 230.0)
+    sky_zenith_rgb: tuple[float, float, float] = (95.0, 140.0, 205.0)
+    canopy_rgb: tuple[float, float, float] = (55.0, 95.0, 40.0)
+    # Per-frame variation, used only when a key is given:
+    exposure_std: float = 0.12  # relative std of the exposure gain (log-normal)
+    shadow_strength_std: float = 0.1  # std of the shadow strength (clouds, time of day)
+    noise_std: float = 2.0  # per-pixel sensor noise, 8-bit levels
+
+
+@struct.dataclass
+class CameraRays:
+    """Per-pixel rays of a camera in the robot base frame (pose-independent).
+
+    origin: (3,) camera centre. dirs: (H, W, 3) unit ray directions. ground_xy: (H, W, 2) where
+    the ray meets the ground (clamped far away), ground_t: (H, W) distance along the ray to it
+    (inf: no ground hit). footprint_major: (H, W, 2) ground-plane vector of the pixel's long
+    footprint axis (metres per pixel), footprint_minor: (H, W) length of its short axis.
+    view_azimuth: () bearing of the view's centre from the base x axis; half_fov: () largest
+    horizontal bearing of any pixel from it (radians; obstacles outside are skipped).
+    """
+
+    origin: jax.Array
+    dirs: jax.Array
+    ground_xy: jax.Array
+    ground_t: jax.Array
+    footprint_major: jax.Array
+    footprint_minor: jax.Array
+    view_azimuth: jax.Array
+    half_fov: jax.Array
+
+
+def camera_rays(camera: Camera, base_from_camera: jax.Array) -> CameraRays:
+    """The rays of every raw pixel (distortion removed the camera's way). base_from_camera: (4, 4)."""
+    T = jnp.asarray(base_from_camera, jnp.float32)
+    v, u = jnp.meshgrid(jnp.arange(camera.height, dtype=jnp.float32),
+                        jnp.arange(camera.width, dtype=jnp.float32), indexing="ij")
+    xy = undistort_normalized(normalized_from_pixels(camera.K, jnp.stack([u, v], -1)), camera.dist)
+    d_cam = jnp.concatenate([xy, jnp.ones_like(xy[..., :1])], -1)
+    d = d_cam @ T[:3, :3].T
+    d = d / jnp.linalg.norm(d, axis=-1, keepdims=True)
+    o = T[:3, 3]
+    hits = d[..., 2] < HORIZON_DZ
+    t = jnp.where(hits, -o[2] / jnp.where(hits, d[..., 2], -1.0), jnp.inf)
+    t_clamped = jnp.minimum(t, MAX_GROUND_RANGE_M)
+    g = o[:2] + t_clamped[..., None] * d[..., :2]
+
+    # Footprint from finite differences of neighbouring pixels' ground points (includes the lens).
+    du = _central_diff(g, axis=1)
+    dv = _central_diff(g, axis=0)
+    fx, fy = camera.K[0, 0], camera.K[1, 1]
+    # Where a neighbour misses the ground, fall back to the pinhole estimate t / f / |cos|.
+    approx_minor = t_clamped / jnp.sqrt(fx * fy)
+    approx_major = approx_minor / jnp.maximum(jnp.abs(d[..., 2]), 1e-3)
+    nu, nv = jnp.linalg.norm(du, axis=-1), jnp.linalg.norm(dv, axis=-1)
+    ok = hits & _neighbours_hit(hits) & jnp.isfinite(nu) & jnp.isfinite(nv) & (t < MAX_GROUND_RANGE_M)
+    major_vec = jnp.where((nv >= nu)[..., None], dv, du)
+    major_vec = jnp.where(ok[..., None], major_vec, jnp.stack([approx_major * d[..., 0], approx_major * d[..., 1]], -1)
+                          / jnp.maximum(jnp.linalg.norm(d[..., :2], axis=-1, keepdims=True), 1e-6))
+    minor = jnp.where(ok, jnp.minimum(nu, nv), approx_minor)
+    centre = jnp.mean(d[..., :2].reshape(-1, 2), axis=0)
+    view_az = jnp.arctan2(centre[1], centre[0])
+    az = jnp.arctan2(d[..., 1], d[..., 0]) - view_az
+    half = jnp.max(jnp.abs(jnp.mod(az + jnp.pi, 2 * jnp.pi) - jnp.pi))
+    # A ray close to vertical has an ill-defined bearing: then every bearing can be in view.
+    half = jnp.where(jnp.min(jnp.linalg.norm(d[..., :2], axis=-1)) < 0.05, jnp.pi, half)
+    return CameraRays(origin=o, dirs=d, ground_xy=g, ground_t=t, footprint_major=major_vec, footprint_minor=minor,
+                      view_azimuth=view_az, half_fov=half)
+
+
+def _central_diff(a: jax.Array, axis: int) -> jax.Array:
+    """Derivative per pixel along `axis`: central differences inside, one-sided at the borders."""
+    n = a.shape[axis]
+    nxt = jnp.take(a, jnp.minimum(jnp.arange(n) + 1, n - 1), axis=axis)
+    prv = jnp.take(a, jnp.maximum(jnp.arange(n) - 1, 0), axis=axis)
+    span = jnp.where((jnp.arange(n) == 0) | (jnp.arange(n) == n - 1), 1.0, 2.0)
+    shape = [1] * a.ndim
+    shape[axis] = n
+    return (nxt - prv) / span.reshape(shape)
+
+
+def _neighbours_hit(hits: jax.Array) -> jax.Array:
+    p = jnp.pad(hits, 1, mode="edge")
+    return p[:-2, 1:-1] & p[2:, 1:-1] & p[1:-1, :-2] & p[1:-1, 2:]
+
+
+# --------------------------------------------------------------------------- public renderers
+
+
+def render_camera(camera: Camera, base_from_camera: jax.Array, world: World, pose: jax.Array,
+                  key: jax.Array | None = None, spec: RenderSpec = RenderSpec()) -> jax.Array:
+    """(H, W, 3) uint8 image seen by the camera on the robot at pose (x, y, theta) in `world`.
+
+    key: a typed PRNG key for per-frame exposure, shadow strength and sensor noise (None: the
+    nominal frame, deterministic). Vmappable over pose, world and key.
+    """
+    return render_rays(camera_rays(camera, base_from_camera), world, pose, key, spec)
+
+
+def render_rays(rays: CameraRays, world: World, pose: jax.Array, key: jax.Array | None = None,
+                spec: RenderSpec = RenderSpec()) -> jax.Array:
+    """`render_camera` with precomputed `camera_rays` (the fast path for many frames)."""
+    linear = render_linear(rays, world, pose, spec, _frame_params(key, spec))
+    if key is not None and spec.noise_std > 0:
+        linear = linear + spec.noise_std * hash_noise(jax.random.fold_in(key, 3), linear.shape)
+    return jnp.clip(jnp.round(linear), 0, 255).astype(jnp.uint8)
+
+
+def hash_noise(key: jax.Array, shape: tuple[int, int, int]) -> jax.Array:
+    """(H, W, 3) zero-mean, unit-std uniform noise from an integer hash of the pixel index.
+
+    Much cheaper on the CPU than jax.random.normal over every pixel (one key draw per frame,
+    then a PCG-style hash fused with the rest of the image math); the distribution's shape does
+    not matter for sensor noise, only its scale.
+    """
+    seed = jax.random.bits(key, (), jnp.uint32)
+    h, w, _ = shape
+    idx = jax.lax.broadcasted_iota(jnp.uint32, (h, w), 0) * jnp.uint32(w) + jax.lax.broadcasted_iota(
+        jnp.uint32, (h, w), 1)
+    x = idx * jnp.uint32(747796405) + seed
+    x = ((x >> ((x >> 28) + jnp.uint32(4))) ^ x) * jnp.uint32(277803737)
+    x = (x >> 22) ^ x
+    channels = jnp.stack([x & 1023, (x >> 10) & 1023, (x >> 20) & 1023], -1).astype(jnp.float32)
+    return (channels + 0.5 - 512.0) * (np.sqrt(12.0) / 1024.0)
+
+
+@struct.dataclass
+class FrameParams:
+    """Per-frame appearance: exposure gain and shadow strength."""
+
+    gain: jax.Array
+    shadow_strength: jax.Array
+
+
+def _frame_params(key, spec: RenderSpec) -> FrameParams:
+    if key is None:
+        return FrameParams(jnp.float32(1.0), jnp.float32(spec.shadow_strength))
+    gain_key, shadow_key = jax.random.split(key)
+    gain = jnp.exp(spec.exposure_std * jax.random.normal(gain_key))
+    strength = jnp.clip(spec.shadow_strength + spec.shadow_strength_std * jax.random.normal(shadow_key), 0.0, 0.9)
+    return FrameParams(gain.astype(jnp.float32), strength.astype(jnp.float32))
+
+
+def render_linear(rays: CameraRays, world: World, pose: jax.Array, spec: RenderSpec,
+                  params: FrameParams) -> jax.Array:
+    """(H, W, 3) float32 colours before noise and quantisation."""
+    c, s = jnp.cos(pose[2]), jnp.sin(pose[2])
+    R = jnp.array([[c, -s], [s, c]])
+    origin_xy = R @ rays.origin[:2] + pose[:2]
+    origin = jnp.concatenate([origin_xy, rays.origin[2:]])
+    dirs_xy = rays.dirs[..., :2] @ R.T
+    dirs = jnp.concatenate([dirs_xy, rays.dirs[..., 2:]], -1)
+    ground_xy = rays.ground_xy @ R.T + pose[:2]
+    major = rays.footprint_major @ R.T
+
+    ground = _ground_colour(world, ground_xy, major, rays.footprint_minor, spec, params)
+    hit_t, hit_rgb = _obstacle_hits(world, origin, dirs, pose[2] + rays.view_azimuth, rays.half_fov, spec)
+    sky = _sky_colour(dirs, spec)
+    horizon = jnp.asarray(spec.sky_horizon_rgb, jnp.float32)
+
+    obstacle_first = hit_t < rays.ground_t
+    t = jnp.minimum(hit_t, rays.ground_t)
+    colour = jnp.where(obstacle_first[..., None], hit_rgb, ground)
+    haze = 1.0 - jnp.exp(-jnp.where(jnp.isfinite(t), t, 0.0) / spec.haze_m)
+    colour = colour + haze[..., None] * (horizon - colour)
+    colour = jnp.where(jnp.isfinite(t)[..., None], colour, sky)
+    return colour * params.gain
+
+
+# --------------------------------------------------------------------------- ground
+
+
+def _ground_colour(world: World, xy: jax.Array, major: jax.Array, minor: jax.Array, spec: RenderSpec,
+                   params: FrameParams) -> jax.Array:
+    a, b, w = blend_at(world, xy)
+    taps = spec.aniso_taps
+    major_len = jnp.linalg.norm(major, axis=-1)
+    footprint = jnp.maximum(jnp.maximum(major_len / taps, minor), major_len / spec.max_anisotropy)
+    lod = jnp.log2(jnp.maximum(footprint, 1e-9) / world.texture_m) + spec.lod_bias
+    offsets = (jnp.arange(taps, dtype=jnp.float32) + 0.5) / taps - 0.5
+    mips = world.texture_mips
+
+    def sample(cls):
+        total = 0.0
+        for k in range(taps):
+            p = xy + offsets[k] * major
+            total = total + _sample_mips(mips, world.texture_size, cls, (p - world.origin_m) / world.texture_m, lod)
+        return total / taps
+
+    colour = sample(a)
+    colour = colour + w[..., None] * (sample(b) - colour)
+    light = _sample_clamped(world.light_map, (xy - world.origin_m) / world.cell_m - 0.5)
+    shade = 1.0 - params.shadow_strength * light[..., 0]
+    return colour * (shade * light[..., 1])[..., None]
+
+
+def _sample_mips(mips: jax.Array, size: int, cls: jax.Array, uv0: jax.Array, lod: jax.Array) -> jax.Array:
+    """Trilinear sample of packed mip pyramids (C, M, 3) at level-0 texel coords uv0 (..., 2).
+
+    Textures wrap around (they tile the world); texel centres sit at integer + 0.5.
+    """
+    levels = tex.mip_levels(size)
+    lod = jnp.clip(lod, 0.0, levels - 1.0)
+    l0 = jnp.floor(lod).astype(jnp.int32)
+    l1 = jnp.minimum(l0 + 1, levels - 1)
+    frac = (lod - l0)[..., None]
+    offsets = jnp.asarray(tex.mip_offsets(size))
+    C, M = mips.shape[0], mips.shape[1]
+    flat = mips.reshape(C * M, 3)
+    base = cls * M
+
+    def level(lv):
+        n = jnp.right_shift(jnp.int32(size), lv)
+        mask = n - 1  # sizes are powers of two: wrapping is a bitwise and
+        scale = jnp.ldexp(jnp.float32(1.0), -lv)
+        u = uv0[..., 0] * scale - 0.5
+        v = uv0[..., 1] * scale - 0.5
+        u0f, v0f = jnp.floor(u), jnp.floor(v)
+        fu, fv = (u - u0f)[..., None], (v - v0f)[..., None]
+        u0, v0 = u0f.astype(jnp.int32), v0f.astype(jnp.int32)
+        u1, v1 = (u0 + 1) & mask, (v0 + 1) & mask
+        u0, v0 = u0 & mask, v0 & mask
+        start = base + offsets[lv]
+        row0, row1 = start + v0 * n, start + v1 * n
+
+        def tap(row, uu):
+            return flat[row + uu].astype(jnp.float32)
+
+        t00, t01 = tap(row0, u0), tap(row0, u1)
+        t10, t11 = tap(row1, u0), tap(row1, u1)
+        top = t00 + fu * (t01 - t00)
+        bottom = t10 + fu * (t11 - t10)
+        return top + fv * (bottom - top)
+
+    c0 = level(l0)
+    c1 = level(l1)
+    return c0 + frac * (c1 - c0)
+
+
+def _sample_clamped(grid: jax.Array, uv: jax.Array) -> jax.Array:
+    """Bilinear sample of a (rows, cols, D) grid at (col, row) coords, clamped at the edges."""
+    rows, cols = grid.shape[:2]
+    u = jnp.clip(uv[..., 0], 0.0, cols - 1.0)
+    v = jnp.clip(uv[..., 1], 0.0, rows - 1.0)
+    u0 = jnp.minimum(jnp.floor(u).astype(jnp.int32), cols - 2)
+    v0 = jnp.minimum(jnp.floor(v).astype(jnp.int32), rows - 2)
+    fu, fv = (u - u0)[..., None], (v - v0)[..., None]
+    g00, g01 = grid[v0, u0], grid[v0, u0 + 1]
+    g10, g11 = grid[v0 + 1, u0], grid[v0 + 1, u0 + 1]
+    top = g00 + fu * (g01 - g00)
+    bottom = g10 + fu * (g11 - g10)
+    return top + fv * (bottom - top)
+
+
+# --------------------------------------------------------------------------- obstacles
+
+
+def visible_obstacles(world: World, origin_xy: jax.Array, heading: jax.Array, half_fov: jax.Array, kind: int,
+                      count: int) -> tuple[jax.Array, jax.Array]:
+    """The `count` obstacle slots of `kind` nearest to the camera that can be in its view.
+
+    A slot can be seen when its bounding circle (canopy included) overlaps the wedge of
+    horizontal bearings heading +- half_fov. Returns slots (count,) int32 and valid (count,)
+    bool (False pads when fewer are in view).
+    """
+    v = world.obstacle_xy - origin_xy
+    dist = jnp.linalg.norm(v, axis=-1)
+    bound = jnp.where(world.obstacle_kind == BOX, jnp.linalg.norm(world.obstacle_size, axis=-1),
+                      jnp.maximum(world.obstacle_size[:, 0], world.canopy_radius))
+    bearing = jnp.arctan2(v[:, 1], v[:, 0]) - heading
+    bearing = jnp.abs(jnp.mod(bearing + jnp.pi, 2 * jnp.pi) - jnp.pi)
+    spread = jnp.arcsin(jnp.clip(bound / jnp.maximum(dist, 1e-6), 0.0, 1.0))
+    seen = (world.obstacle_kind == kind) & ((bearing <= half_fov + spread) | (dist <= bound))
+    score = jnp.where(seen, -dist, -jnp.inf)
+    values, slots = jax.lax.top_k(score, count)
+    return slots, jnp.isfinite(values)
+
+
+def _obstacle_hits(world: World, origin: jax.Array, dirs: jax.Array, heading: jax.Array, half_fov: jax.Array,
+                   spec: RenderSpec):
+    """Nearest obstacle hit per ray: distance (H, W) (inf: none) and shaded colour (H, W, 3)."""
+    sun = world.sun_dir
+    canopy_rgb = jnp.asarray(spec.canopy_rgb, jnp.float32)
+
+    def shade(rgb, n, z):
+        # Lambert from the sun plus ambient; darker near the ground (ambient occlusion).
+        lit = spec.ambient + (1 - spec.ambient) * jnp.maximum(jnp.sum(n * sun, -1), 0.0)
+        occlusion = 0.7 + 0.3 * jnp.clip(z / 0.4, 0.0, 1.0)
+        return rgb * (lit * occlusion)[..., None]
+
+    def keep_nearest(carry, t, rgb):
+        best_t, best_rgb = carry
+        closer = t < best_t
+        return jnp.where(closer, t, best_t), jnp.where(closer[..., None], rgb, best_rgb)
+
+    def cylinder(carry, p):
+        ok, xy, size, height, rgb, c_radius, c_z = p
+        t, n = _ray_cylinder(origin, dirs, xy, size[0], height)
+        t = jnp.where(ok, t, jnp.inf)
+        colour = shade(rgb, n, origin[2] + jnp.where(jnp.isfinite(t), t, 0.0) * dirs[..., 2])
+        if spec.canopies:
+            t_can, n_can = _ray_spheroid(origin, dirs, xy, c_radius, c_z)
+            t_can = jnp.where(ok & (c_radius > 0), t_can, jnp.inf)
+            lit = spec.ambient + (1 - spec.ambient) * jnp.maximum(jnp.sum(n_can * sun, -1), 0.0)
+            colour = jnp.where((t_can < t)[..., None], canopy_rgb * lit[..., None], colour)
+            t = jnp.minimum(t, t_can)
+        return keep_nearest(carry, t, colour), None
+
+    def box(carry, p):
+        ok, xy, size, yaw, height, rgb = p
+        t, n = _ray_box(origin, dirs, xy, size, yaw, height)
+        t = jnp.where(ok, t, jnp.inf)
+        colour = shade(rgb, n, origin[2] + jnp.where(jnp.isfinite(t), t, 0.0) * dirs[..., 2])
+        return keep_nearest(carry, t, colour), None
+
+    carry = (jnp.full(dirs.shape[:-1], jnp.inf, jnp.float32), jnp.zeros(dirs.shape, jnp.float32))
+    K = world.max_obstacles
+    if spec.max_visible_cylinders > 0:
+        slots, ok = visible_obstacles(world, origin[:2], heading, half_fov, CYLINDER,
+                                      min(spec.max_visible_cylinders, K))
+        carry, _ = jax.lax.scan(cylinder, carry, (ok, world.obstacle_xy[slots], world.obstacle_size[slots],
+                                                  world.obstacle_height[slots], world.obstacle_rgb[slots],
+                                                  world.canopy_radius[slots], world.canopy_z[slots]))
+    if spec.max_visible_boxes > 0:
+        slots, ok = visible_obstacles(world, origin[:2], heading, half_fov, BOX, min(spec.max_visible_boxes, K))
+        carry, _ = jax.lax.scan(box, carry, (ok, world.obstacle_xy[slots], world.obstacle_size[slots],
+                                             world.obstacle_yaw[slots], world.obstacle_height[slots],
+                                             world.obstacle_rgb[slots]))
+    return carry
+
+
+def _ray_cylinder(o, d, centre, radius, height):
+    """First hit of rays o + t d with a vertical cylinder (side or top cap) standing on z = 0.
+
+    Returns t (...,) (inf: miss) and the unit normal (..., 3) there.
+    """
+    ox, oy = o[0] - centre[0], o[1] - centre[1]
+    dx, dy, dz = d[..., 0], d[..., 1], d[..., 2]
+    a = jnp.maximum(dx * dx + dy * dy, 1e-12)
+    b = ox * dx + oy * dy
+    c = ox * ox + oy * oy - radius * radius
+    disc = b * b - a * c
+    t_side = (-b - jnp.sqrt(jnp.maximum(disc, 0.0))) / a
+    z_side = o[2] + t_side * dz
+    side_ok = (disc >= 0) & (t_side > MIN_HIT_M) & (z_side >= 0) & (z_side <= height)
+    # The top cap, seen from above.
+    safe_dz = jnp.where(jnp.abs(dz) > 1e-9, dz, -1e-9)
+    t_cap = (height - o[2]) / safe_dz
+    cx, cy = ox + t_cap * dx, oy + t_cap * dy
+    cap_ok = (o[2] > height) & (t_cap > MIN_HIT_M) & (cx * cx + cy * cy <= radius * radius)
+    t_side = jnp.where(side_ok, t_side, jnp.inf)
+    t_cap = jnp.where(cap_ok, t_cap, jnp.inf)
+    use_cap = t_cap < t_side
+    n_side = jnp.stack([(ox + t_side * dx) / radius, (oy + t_side * dy) / radius, jnp.zeros_like(dx)], -1)
+    n_cap = jnp.stack([jnp.zeros_like(dx), jnp.zeros_like(dx), jnp.ones_like(dx)], -1)
+    n = jnp.where(use_cap[..., None], n_cap, n_side)
+    n = jnp.where(jnp.isfinite(n), n, 0.0)
+    return jnp.minimum(t_side, t_cap), n
+
+
+def _ray_box(o, d, centre, half, yaw, height):
+    """First hit of rays with an oriented box (half extents `half`, yaw) on z = 0, `height` tall.
+
+    Slab test in the box frame. Returns t (...,) (inf: miss) and the unit normal (..., 3).
+    """
+    c, s = jnp.cos(yaw), jnp.sin(yaw)
+    px, py = o[0] - centre[0], o[1] - centre[1]
+    lo = jnp.stack([c * px + s * py, -s * px + c * py, o[2]])
+    ld = jnp.stack([c * d[..., 0] + s * d[..., 1], -s * d[..., 0] + c * d[..., 1], d[..., 2]], -1)
+    inv = 1.0 / jnp.where(jnp.abs(ld) > 1e-9, ld, jnp.where(ld >= 0, 1e-9, -1e-9))
+    box_lo = jnp.stack([-half[0], -half[1], 0.0])
+    box_hi = jnp.stack([half[0], half[1], height])
+    t0 = (box_lo - lo) * inv
+    t1 = (box_hi - lo) * inv
+    t_near_axes = jnp.minimum(t0, t1)
+    t_far = jnp.min(jnp.maximum(t0, t1), -1)
+    t_near = jnp.max(t_near_axes, -1)
+    hit = (t_near <= t_far) & (t_near > MIN_HIT_M)
+    axis = jnp.argmax(t_near_axes, -1)
+    sign = -jnp.sign(jnp.take_along_axis(ld, axis[..., None], -1)[..., 0])
+    n_local = jax.nn.one_hot(axis, 3, dtype=jnp.float32) * sign[..., None]
+    n = jnp.stack([c * n_local[..., 0] - s * n_local[..., 1], s * n_local[..., 0] + c * n_local[..., 1],
+                   n_local[..., 2]], -1)
+    return jnp.where(hit, t_near, jnp.inf), n
+
+
+def _ray_spheroid(o, d, centre, radius, z_range):
+    """First hit of rays with the spheroid of horizontal radius `radius` spanning z_range."""
+    zc = 0.5 * (z_range[0] + z_range[1])
+    rz = jnp.maximum(0.5 * (z_range[1] - z_range[0]), 1e-3)
+    r = jnp.maximum(radius, 1e-3)
+    scale = jnp.stack([1.0 / r, 1.0 / r, 1.0 / rz])
+    oc = (o - jnp.stack([centre[0], centre[1], zc])) * scale
+    ds = d * scale
+    a = jnp.sum(ds * ds, -1)
+    b = jnp.sum(ds * oc, -1)
+    c = jnp.sum(oc * oc) - 1.0
+    disc = b * b - a * c
+    t = (-b - jnp.sqrt(jnp.maximum(disc, 0.0))) / a
+    ok = (disc >= 0) & (t > MIN_HIT_M)
+    p = (oc + t[..., None] * ds) * scale  # gradient of the implicit surface ~ normal
+    n = p / jnp.maximum(jnp.linalg.norm(p, axis=-1, keepdims=True), 1e-9)
+    return jnp.where(ok, t, jnp.inf), n
+
+
+def _sky_colour(dirs: jax.Array, spec: RenderSpec) -> jax.Array:
+    up = jnp.clip(dirs[..., 2] / 0.5, 0.0, 1.0)[..., None]
+    h = jnp.asarray(spec.sky_horizon_rgb, jnp.float32)
+    z = jnp.asarray(spec.sky_zenith_rgb, jnp.float32)
+    return h + up * (z - h)
+
+
+# --------------------------------------------------------------------------- host helpers
+
+
+def base_from_camera_of(calibration) -> np.ndarray:
+    """(4, 4) base_from_camera of a Calibration (raises if it has only point correspondences)."""
+    from vrlpap_jax.errors import CalibrationError
+
+    if calibration.base_from_camera is None:
+        raise CalibrationError("rendering needs the camera's pose on the robot (calibration base_from_camera); "
+                               "this calibration has only ground/image point correspondences")
+    return np.asarray(calibration.base_from_camera, np.float32)
