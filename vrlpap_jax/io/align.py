@@ -75,7 +75,8 @@ def interpolate_poses(times_s: np.ndarray, poses: np.ndarray, query_s: np.ndarra
 
     times_s: (N,) strictly increasing seconds; poses: (N, 3) (x, y, theta); query_s: (Q,) seconds.
     Returns (Q, 3) poses (theta wrapped to [-pi, pi)) and a (Q,) bool validity: False where the
-    query lies outside [times_s[0], times_s[-1]] or between samples more than `max_gap_s` apart.
+    query lies outside [times_s[0], times_s[-1]] or strictly between samples more than `max_gap_s`
+    apart.
     Invalid rows hold NaN. The turn between two samples must be below pi (any real odometry rate).
     """
     times_s, poses = np.asarray(times_s, dtype=float), np.asarray(poses, dtype=float)
@@ -93,7 +94,8 @@ def interpolate_poses(times_s: np.ndarray, poses: np.ndarray, query_s: np.ndarra
         out = np.where(inside[:, None], poses[0], np.nan)
         return out, inside
     span = times_s[hi] - times_s[lo]
-    valid = inside & (span <= max_gap_s)
+    # A query exactly at a sample is answered even next to a gap.
+    valid = inside & ((span <= max_gap_s) | (query_s == times_s[lo]) | (query_s == times_s[hi]))
     alpha = np.clip((query_s - times_s[lo]) / span, 0.0, 1.0)
     delta = se2_log(se2_between(poses[lo], poses[hi]))
     out = se2_compose(poses[lo], se2_exp(alpha[:, None] * delta))

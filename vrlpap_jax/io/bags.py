@@ -433,6 +433,17 @@ def _read_poses(reader, conns, time_source: str, topic: str) -> tuple[np.ndarray
     return a[keep, 0], a[keep, 1:]
 
 
+def read_poses(paths: Sequence[str | os.PathLike], topic: str, time_source: str = "header"
+               ) -> tuple[np.ndarray, np.ndarray]:
+    """All poses of `topic` in one bag: stamps (N,) seconds, strictly increasing, and (N, 3)
+    (x, y, yaw) in the topic's frame (the odometry frame for nav_msgs/Odometry)."""
+    groups = bag_groups(paths)
+    if len(groups) != 1:
+        raise BagError("read_poses: pass one ROS 2 bag, or the .bag files of one ROS 1 recording")
+    with open_bag(groups[0]) as reader:
+        return _read_poses(reader, find_connections(reader, topic, POSE_TYPES, "pose topic"), time_source, topic)
+
+
 def _read_image_stamps(reader, conns, time_source: str, topic: str) -> tuple[np.ndarray, np.ndarray]:
     """(bag times (M,), stamps (M,)) of the image messages, in bag order."""
     bag_t, stamps = [], []
