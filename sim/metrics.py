@@ -1,0 +1,104 @@
+"""Trajectory metrics of the closed-loop evaluation (NumPy; evaluation only, never in training).
+
+Trajectories are (N, 2) world xy in metres, sampled at times (N,) seconds where time matters.
+
+Hausdorff distance, two forms (both reported):
+- the standard form, `hausdorff_max_m = max(h(A, B), h(B, A))`;
+- the paper's form, `hausdorff_m = h(A, B) + h(B, A)`, the sum of the two directed distances,
+  where `h(A, B) = max over a in A of min over b in B of |a - b|`.
+Directed distances are taken to the reference *polyline* (segments, not only its vertices),
+so they do not depend on how densely the reference was sampled; for densely sampled curves
+both agree with scipy.spatial.distance.directed_hausdorff (tested).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+
+def point_to_polyline_distance(points: np.ndarray, polyline: np.ndarray) -> np.ndarray:
+    """Distance (N,) from each point (N, 2) to the nearest point of a polyline (M, 2)."""
+    points = np.asarray(points, dtype=float)
+    polyline = np.asarray(polyline, dtype=float)
+    if len(polyline) == 1:
+        return np.linalg.norm(points - polyline[0], axis=1)
+    a, b = polyline[:-1], polyline[1:]
+    ab = b - a
+    length2 = np.maximum(np.sum(ab * ab, axis=1), 1e-18)
+    best = np.full(len(points), np.inf)
+    # Chunked over points so memory stays O(chunk x segments).
+    for start in range(0, len(points), 2048):
+        p = points[start:start + 2048, None, :]
+        t = np.clip(np.sum((p - a) * ab, axis=-1) / length2, 0.0, 1.0)
+        d = np.linalg.norm(p - (a + t[..., None] * ab), axis=-1)
+        best[start:start + 2048] = d.min(axis=1)
+    return best
+
+
+def directed_hausdorff_m(a: np.ndarray, b: np.ndarray) -> float:
+    """h(A, B): the farthest any point of A is from the polyline B."""
+    return float(point_to_polyline_distance(a, b).max())
+
+
+def hausdorff(trajectory: np.ndarray, reference: np.ndarray) -> dict[str, float]:
+    """{"hausdorff_m": paper's sum form, "hausdorff_max_m": standard max form}."""
+    forward = directed_hausdorff_m(trajectory, reference)
+    backward = directed_hausdorff_m(reference, trajectory)
+    return {"hausdorff_m": forward + backward, "hausdorff_max_m": max(forward, backward)}
+
+
+def distance_cdf(trajectory: np.ndarray, reference: np.ndarray, grid_m: np.ndarray | None = None) -> dict:
+    """Empirical CDF of the distance from the trajectory's points to the reference.
+
+    Returns {"distance_m": grid, "fraction": share of points within each grid distance}.
+    Points should be evenly spaced in time or arc length for the fraction to mean "of the run".
+    """
+    d = point_to_polyline_distance(trajectory, reference)
+    grid = np.linspace(0.0, 5.0, 101) if grid_m is None else np.asarray(grid_m, dtype=float)
+    fraction = np.searchsorted(np.sort(d), grid, side="right") / max(len(d), 1)
+    return {"distance_m": grid.tolist(), "fraction": fraction.tolist()}
+
+
+def within_fraction(trajectory: np.ndarray, reference: np.ndarray, radius_m: float = 1.0) -> float:
+    """Share of the trajectory's points within `radius_m` of the reference."""
+    return float(np.mean(point_to_polyline_distance(trajectory, reference) <= radius_m))
+
+
+def path_length_m(trajectory: np.ndarray) -> float:
+    return float(np.sum(np.linalg.norm(np.diff(np.asarray(trajectory, dtype=float), axis=0), axis=1)))
+
+
+def avoided_classes(reference_classes: np.ndarray, class_costs: np.ndarray, min_share: float = 0.05) -> np.ndarray:
+    """Classes the demonstrator avoids: (C,) bool.
+
+    The classes the reference drives on for at least `min_share` of its samples are "on path";
+    every class whose hidden cost exceeds the costliest on-path class is avoided. (Brief
+    crossings of a costly class, e.g. a strip of grass between two sidewalks, don't make it
+    "on path".)
+    """
+    reference_classes = np.asarray(reference_classes, dtype=int)
+    class_costs = np.asarray(class_costs, dtype=float)
+    share = np.bincount(reference_classes, minlength=len(class_costs)) / max(len(reference_classes), 1)
+    on_path = share >= min_share
+    if not np.any(on_path):
+        return np.zeros(len(class_costs), bool)
+    return class_costs > class_costs[on_path].max()
+
+
+def off_path_seconds(times_s: np.ndarray, classes: np.ndarray, avoided: np.ndarray) -> float:
+    """Seconds spent on avoided classes: each sample counts for the time until the next one."""
+    times_s = np.asarray(times_s, dtype=float)
+    if len(times_s) < 2:
+        return 0.0
+    dt = np.diff(times_s)
+    return float(np.sum(dt[np.asarray(avoided)[np.asarray(classes[:-1], dtype=int)]]))
+
+
+def summarize_metrics(rows: list[dict], keys: tuple[str, ...]) -> dict[str, dict[str, float]]:
+    """Mean and standard deviation over trials of each metric in `keys`."""
+    out = {}
+    for k in keys:
+        v = np.array([r[k] for r in rows], dtype=float)
+        out[k] = {"mean": float(v.mean()) if v.size else float("nan"),
+                  "std": float(v.std()) if v.size else float("nan")}
+    return out
