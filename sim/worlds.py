@@ -484,10 +484,13 @@ def _campus_layout(rng, grid, class_names, novel) -> _Terrain:
     paths = []  # (p0, p1, width, material)
     xs = [rng.uniform(0.15, 0.38) * L, rng.uniform(0.62, 0.85) * L]
     ys = [rng.uniform(0.15, 0.38) * L, rng.uniform(0.62, 0.85) * L]
-    for y in ys:
-        paths.append(((0.0, y), (L, y), rng.uniform(1.8, 3.0), materials[rng.integers(3)]))
-    for x in xs:
-        paths.append(((x, 0.0), (x, L), rng.uniform(1.8, 3.0), materials[rng.integers(3)]))
+    # Every sidewalk material appears: the four long paths take a permutation of the three plus one.
+    kinds = [materials[i] for i in rng.permutation(3)] + [materials[rng.integers(3)]]
+    kinds = [kinds[i] for i in rng.permutation(4)]
+    for i, y in enumerate(ys):
+        paths.append(((0.0, y), (L, y), rng.uniform(1.8, 3.0), kinds[i]))
+    for i, x in enumerate(xs):
+        paths.append(((x, 0.0), (x, L), rng.uniform(1.8, 3.0), kinds[2 + i]))
     # A short spur from the middle of one block to a boundary: a dead end the planner must not take.
     sx = rng.uniform(xs[0] + 3, xs[1] - 3)
     paths.append(((sx, ys[1]), (sx, L), rng.uniform(1.5, 2.2), materials[rng.integers(3)]))

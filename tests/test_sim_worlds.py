@@ -1,0 +1,368 @@
+"""Terrain worlds and textures: class names, determinism, lookups against NumPy, batching,
+start/goal pairs, pictures, texture folders (with the real photos in ../shared) and errors."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import cv2
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from sim import textures as tex
+from sim import worlds as W
+from vrlpap_jax.errors import VrlpapError
+
+SHARED = Path(__file__).resolve().parents[1].parent / "shared"
+PATCHES = SHARED / "data" / "terrain_patches"
+
+COST_TOL = 1e-6  # float32 blend of two costs
+SDF_TOL = 1e-4  # metres: float32 signed distances vs the float64 reference
+
+
+@pytest.fixture(scope="module")
+def worlds():
+    return {name: W.make_world(name, seed=3) for name in W.WORLD_NAMES}
+
+
+@pytest.fixture(scope="module")
+def campus(worlds):
+    return worlds["campus"]
+
+
+@pytest.fixture(scope="module")
+def park(worlds):
+    return worlds["park"]
+
+
+# --------------------------------------------------------------------------- names and layout
+
+
+def present(world, name):
+    return np.any(np.asarray(world.class_map) == world.class_id(name))
+
+
+def test_class_names_are_the_interface(worlds):
+    campus_required = {"pavers", "concrete", "brick", "grass", "mulch", "flowers", "shrubs", "dirt"}
+    assert campus_required <= set(worlds["campus"].class_names)
+    assert {"dirt", "grass", "mulch"} <= set(worlds["park"].class_names)
+    for name in ("campus", "park"):
+        assert "novel" not in worlds[name].class_names
+        novel = worlds[f"{name}-novel"]
+        assert novel.class_names == (*worlds[name].class_names, "novel")
+        assert present(novel, "novel"), f"{name}-novel has no novel cells"
+    for c in campus_required:
+        assert present(worlds["campus"], c), f"campus has no {c} cells"
+    for c in ("dirt", "grass", "mulch"):
+        assert present(worlds["park"], c)
+
+
+@pytest.mark.parametrize("seed", [0, 1, 5])
+def test_every_campus_seed_has_all_sidewalk_materials_and_novel(seed):
+    w = W.make_world("campus-novel", seed=seed, texture_px=16)
+    for c in ("pavers", "concrete", "brick", "dirt", "shrubs", "flowers", "novel"):
+        assert present(w, c), f"seed {seed}: no {c}"
+
+
+def test_sizes_and_static_fields(worlds):
+    assert W.world_bounds(worlds["campus"])[2] >= 30.0
+    x0, y0, x1, y1 = W.world_bounds(worlds["park"])
+    assert (x1 - x0) >= 60.0 and (y1 - y0) >= 60.0
+    for w in worlds.values():
+        assert w.class_map.dtype == jnp.int32 and w.blend_weight.dtype == jnp.float32
+        assert w.class_costs.shape == w.unsafe.shape == w.friction.shape == (w.num_classes,)
+        assert w.obstacle_xy.shape == (w.max_obstacles, 2)
+        assert float(jnp.min(w.blend_weight)) >= 0 and float(jnp.max(w.blend_weight)) <= 0.5
+        assert w.texture_mips.shape[0] == w.num_classes
+
+
+def test_same_seed_same_world_other_seed_other_layout():
+    a, b = W.make_world("park", seed=11, texture_px=16), W.make_world("park", seed=11, texture_px=16)
+    for x, y in zip(jax.tree.leaves(a), jax.tree.leaves(b), strict=True):
+        np.testing.assert_array_equal(np.asarray(x), np.asarray(y))
+    c = W.make_world("park", seed=12, texture_px=16)
+    assert np.mean(np.asarray(a.class_map) != np.asarray(c.class_map)) > 0.05
+    assert not np.allclose(np.asarray(a.obstacle_xy), np.asarray(c.obstacle_xy))
+
+
+def test_park_has_hybrid_grass_dirt_edges(park):
+    a, b, w = (np.asarray(x) for x in (park.class_map, park.blend_class, park.blend_weight))
+    g, d = park.class_id("grass"), park.class_id("dirt")
+    hybrid = (w > 0.05) & (((a == g) & (b == d)) | ((a == d) & (b == g)))
+    assert hybrid.sum() > 500, "too few grass/dirt hybrid cells"
+    assert np.all(b[w == 0] == a[w == 0]), "pure cells must have blend_class == class_map"
+
+
+def test_unsafe_and_costs_defaults(campus):
+    cost = dict(zip(campus.class_names, np.asarray(campus.class_costs), strict=True))
+    assert cost["pavers"] < cost["concrete"] < cost["brick"] < cost["dirt"] < cost["grass"] < cost["mulch"]
+    assert cost["flowers"] > 5 * cost["grass"] and cost["shrubs"] > 5 * cost["grass"]
+    unsafe = {c for c, u in zip(campus.class_names, np.asarray(campus.unsafe), strict=True) if u}
+    assert unsafe == {"flowers", "shrubs"}
+    friction = dict(zip(campus.class_names, np.asarray(campus.friction), strict=True))
+    assert friction["grass"] < friction["concrete"]
+
+
+def test_cost_overrides_apply():
+    w = W.make_world("park-novel", seed=0, costs={"novel": 0.05, "grass": 4.0}, texture_px=16)
+    cost = dict(zip(w.class_names, np.asarray(w.class_costs), strict=True))
+    assert cost["novel"] == pytest.approx(0.05) and cost["grass"] == pytest.approx(4.0)
+    assert cost["dirt"] == pytest.approx(W.DEFAULT_COSTS["dirt"])
+
+
+def test_obstacles_stay_off_sidewalks_and_trails(worlds):
+    for name, w in worlds.items():
+        kind = np.asarray(w.obstacle_kind)
+        assert np.all(np.isin(kind, [W.EMPTY, W.CYLINDER, W.BOX]))
+        live = kind != W.EMPTY
+        assert live.sum() >= 10, f"{name}: only {live.sum()} obstacles"
+        assert np.all(np.asarray(w.obstacle_xy)[~live] == 0)
+        cls = np.asarray(W.terrain_at(w, w.obstacle_xy))[live]
+        banned = [w.class_id(c) for c in ("pavers", "concrete", "brick", "dirt", "novel") if c in w.class_names]
+        if name.startswith("park"):
+            banned = [w.class_id("dirt")]
+        assert not np.any(np.isin(cls, banned)), f"{name}: obstacle centred on a path"
+
+
+def test_trees_shade_the_ground(campus):
+    shade = np.asarray(campus.light_map[..., 0])
+    assert 0.01 < np.mean(shade > 0.5) < 0.5
+    sidewalk = np.isin(np.asarray(campus.class_map), [campus.class_id(c) for c in ("pavers", "concrete", "brick")])
+    assert np.mean(shade[sidewalk] > 0.5) > 0.01, "no shadow falls across the sidewalks"
+
+
+# --------------------------------------------------------------------------- lookups vs NumPy
+
+
+@settings(max_examples=30, deadline=None)
+@given(st.lists(st.tuples(st.floats(-5, 45), st.floats(-5, 45)), min_size=1, max_size=20))
+def test_terrain_and_cost_lookup_match_numpy(campus, points):
+    xy = np.asarray(points, np.float32)
+    rows, cols = campus.shape
+    col = np.clip(np.floor((xy[:, 0] - np.asarray(campus.origin_m)[0]) / campus.cell_m), 0, cols - 1).astype(int)
+    row = np.clip(np.floor((xy[:, 1] - np.asarray(campus.origin_m)[1]) / campus.cell_m), 0, rows - 1).astype(int)
+    cm, bc, bw = (np.asarray(x) for x in (campus.class_map, campus.blend_class, campus.blend_weight))
+    costs = np.asarray(campus.class_costs, np.float64)
+    np.testing.assert_array_equal(np.asarray(W.terrain_at(campus, jnp.asarray(xy))), cm[row, col])
+    expected = (1 - bw[row, col]) * costs[cm[row, col]] + bw[row, col] * costs[bc[row, col]]
+    np.testing.assert_allclose(np.asarray(W.cost_at(campus, jnp.asarray(xy))), expected, atol=COST_TOL)
+
+
+def test_cell_centres_read_their_cell(park):
+    rows, cols = park.shape
+    r, c = np.mgrid[0:rows:37, 0:cols:41]
+    xy = np.asarray(park.origin_m) + (np.stack([c, r], -1) + 0.5) * park.cell_m
+    np.testing.assert_array_equal(np.asarray(W.terrain_at(park, jnp.asarray(xy, jnp.float32))),
+                                  np.asarray(park.class_map)[r, c])
+
+
+def test_unsafe_lookup(campus):
+    cm = np.asarray(campus.class_map)
+    for name, expected in (("shrubs", True), ("flowers", True), ("concrete", False), ("grass", False)):
+        r, c = np.argwhere(cm == campus.class_id(name))[0]
+        xy = (np.array([c, r]) + 0.5) * campus.cell_m
+        assert bool(W.is_unsafe_at(campus, jnp.asarray(xy, jnp.float32))) is expected, name
+    assert bool(W.is_unsafe_at(campus, jnp.array([-1.0, 5.0])))  # off the map
+
+
+def numpy_obstacle_distance(world, p):
+    """Independent reference: circles exactly, boxes as the distance to their 4 edges (sign by
+    a point-in-polygon test)."""
+    best = np.inf
+    for k in np.nonzero(np.asarray(world.obstacle_kind) != W.EMPTY)[0]:
+        c = np.asarray(world.obstacle_xy[k], float)
+        size = np.asarray(world.obstacle_size[k], float)
+        if int(world.obstacle_kind[k]) == W.CYLINDER:
+            d = np.hypot(*(p - c)) - size[0]
+        else:
+            yaw = float(world.obstacle_yaw[k])
+            R = np.array([[np.cos(yaw), -np.sin(yaw)], [np.sin(yaw), np.cos(yaw)]])
+            corners = (np.array([[1, 1], [-1, 1], [-1, -1], [1, -1]]) * size) @ R.T + c
+            edge = min(_segment_dist(p, corners[i], corners[(i + 1) % 4]) for i in range(4))
+            cross = [_cross(corners[(i + 1) % 4] - corners[i], p - corners[i]) for i in range(4)]
+            d = -edge if all(x >= 0 for x in cross) else edge
+        best = min(best, d)
+    return best
+
+
+def _cross(a, b):
+    return a[0] * b[1] - a[1] * b[0]
+
+
+def _segment_dist(p, a, b):
+    t = np.clip(np.dot(p - a, b - a) / np.dot(b - a, b - a), 0, 1)
+    return np.hypot(*(p - a - t * (b - a)))
+
+
+@settings(max_examples=25, deadline=None)
+@given(st.data())
+def test_obstacle_distance_matches_numpy(campus, data):
+    kind = np.asarray(campus.obstacle_kind)
+    k = data.draw(st.sampled_from(list(np.nonzero(kind != W.EMPTY)[0])))
+    offset = np.array([data.draw(st.floats(-1.5, 1.5)), data.draw(st.floats(-1.5, 1.5))])
+    p = np.asarray(campus.obstacle_xy[k], float) + offset
+    got = float(W.obstacle_distance(campus, jnp.asarray(p, jnp.float32)))
+    assert got == pytest.approx(numpy_obstacle_distance(campus, p), abs=SDF_TOL)
+
+
+# --------------------------------------------------------------------------- batching
+
+
+def test_stack_vmap_and_unstack():
+    a = W.make_world("campus", seed=1, texture_px=16)
+    b = W.make_world("campus", seed=2, texture_px=16)
+    xy = jnp.asarray(np.random.default_rng(0).uniform(0, 40, (50, 2)), jnp.float32)
+    for share in (False, True):
+        batch = W.stack_worlds([a, b], share_textures=share)
+        assert batch.class_map.shape == (2, *a.shape)
+        assert batch.texture_mips.ndim == (3 if share else 4)
+        axes = W.world_in_axes(batch)
+        got = jax.vmap(W.cost_at, in_axes=(axes, None))(batch, xy)
+        np.testing.assert_array_equal(np.asarray(got[0]), np.asarray(W.cost_at(a, xy)))
+        np.testing.assert_array_equal(np.asarray(got[1]), np.asarray(W.cost_at(b, xy)))
+        back = W.unstack_world(batch, 1)
+        for x, y in zip(jax.tree.leaves(back), jax.tree.leaves(b), strict=True):
+            np.testing.assert_array_equal(np.asarray(x), np.asarray(y))
+
+
+def test_stack_rejects_mixed_worlds():
+    a = W.make_world("campus", seed=1, texture_px=16)
+    with pytest.raises(VrlpapError, match="only worlds of one kind"):
+        W.stack_worlds([a, W.make_world("campus-novel", seed=1, texture_px=16)])
+    with pytest.raises(VrlpapError, match="obstacle slots"):
+        W.stack_worlds([a, W.make_world("campus", seed=1, texture_px=16, max_obstacles=32)])
+    with pytest.raises(VrlpapError, match="other textures"):
+        W.stack_worlds([a, W.make_world("campus", seed=2, texture_px=16, texture_seed=5)], share_textures=True)
+
+
+# --------------------------------------------------------------------------- start / goal pairs
+
+
+def test_start_goal_pairs_cross_costly_terrain(campus):
+    pairs = W.sample_start_goal(campus, seed=0, num=6, min_length_m=8.0)
+    assert pairs.shape == (6, 2, 2)
+    t = np.linspace(0, 1, 200)[:, None]
+    cheap = float(np.min(np.asarray(campus.class_costs)))
+    for a, b in pairs:
+        assert np.hypot(*(b - a)) >= 8.0 - 1e-4
+        line = jnp.asarray(a + t * (b - a), jnp.float32)
+        cost = np.asarray(W.cost_at(campus, line))
+        assert cost[0] <= 1.6 * cheap + 1e-6 and cost[-1] <= 1.6 * cheap + 1e-6
+        assert cost.mean() > cost[0] + 0.3, "the straight line should cross costlier terrain"
+        assert float(jnp.min(W.obstacle_distance(campus, line))) > 0.5
+    again = W.sample_start_goal(campus, seed=0, num=6, min_length_m=8.0)
+    np.testing.assert_array_equal(pairs, again)
+
+
+def test_start_goal_impossible_request_is_a_clear_error(campus):
+    with pytest.raises(VrlpapError, match="start/goal"):
+        W.sample_start_goal(campus, seed=0, num=3, min_length_m=8.0, min_detour_cost=100.0, tries=1024)
+
+
+# --------------------------------------------------------------------------- pictures
+
+
+def test_world_image_shows_terrain_and_obstacles(campus):
+    img = W.world_image(campus, px_per_m=10, shadows=False)
+    assert img.shape == (400, 400, 3) and img.dtype == np.uint8
+    colours = W.class_colours(campus).astype(int)
+    # A pure, obstacle-free cell shows its class colour; north is up.
+    cm, bw = np.asarray(campus.class_map), np.asarray(campus.blend_weight)
+    r, c = np.argwhere((cm == campus.class_id("concrete")) & (bw == 0))[len(np.argwhere(cm == 1)) // 2]
+    assert np.abs(img[campus.shape[0] - 1 - r, c].astype(int) - colours[campus.class_id("concrete")]).max() <= 1
+    k = int(np.argmax(np.asarray(campus.obstacle_kind) == W.CYLINDER))
+    px = np.round(W.world_to_image_px(campus, np.asarray(campus.obstacle_xy[k]), 10)).astype(int)
+    np.testing.assert_allclose(img[px[1], px[0]], np.asarray(campus.obstacle_rgb[k]), atol=2)
+    legend = W.legend_image(campus)
+    assert legend.shape[0] >= 22 * campus.num_classes
+
+
+# --------------------------------------------------------------------------- textures
+
+
+def test_default_textures_tile_and_differ(campus):
+    textures = [tex.default_texture(c, 128) for c in W.CAMPUS_CLASSES + ("mud", "novel")]
+    descriptors = []
+    for t in textures:
+        f = t.astype(float)
+        # Seams: the wrap-around step between the last and first column (row) is no larger than
+        # the steps between neighbouring columns (rows) inside the texture.
+        for axis in (0, 1):
+            steps = np.abs(np.diff(f, axis=axis)).mean(axis=(1 - axis, 2))
+            seam = np.abs(np.take(f, 0, axis) - np.take(f, -1, axis)).mean()
+            assert seam <= steps.max() + 1e-9
+        edges = cv2.Laplacian(cv2.cvtColor(t, cv2.COLOR_RGB2GRAY), cv2.CV_64F)
+        descriptors.append(np.r_[f.reshape(-1, 3).mean(0), 2 * f.std(), np.abs(edges).mean()])
+    d = np.asarray(descriptors)
+    dist = np.linalg.norm(d[:, None] - d[None], axis=-1) + np.eye(len(d)) * 1e9
+    assert dist.min() > 8.0, "two classes look alike"
+
+
+def test_mip_pyramid_matches_opencv_area_resize():
+    rng = np.random.default_rng(0)
+    textures = rng.integers(0, 256, (2, 16, 16, 3)).astype(np.uint8)
+    packed = tex.build_mips(textures)
+    offsets = tex.mip_offsets(16)
+    level1 = packed[:, offsets[1]:offsets[2]].reshape(2, 8, 8, 3)
+    ref = np.stack([cv2.resize(t.astype(np.float32), (8, 8), interpolation=cv2.INTER_AREA) for t in textures])
+    np.testing.assert_allclose(level1, ref, atol=0.5 + 1e-6)
+    np.testing.assert_allclose(packed[:, -1], textures.reshape(2, -1, 3).mean(1), atol=1.0)
+    assert packed.shape[1] == sum(s * s for s in (16, 8, 4, 2, 1))
+
+
+@pytest.mark.skipif(not PATCHES.is_dir(), reason="real terrain photos not in ../shared")
+def test_texture_from_real_photo_folder():
+    folder = PATCHES / "grass"
+    photos = [cv2.cvtColor(cv2.imread(str(p)), cv2.COLOR_BGR2RGB) for p in sorted(folder.glob("*.png"))]
+    t = tex.texture_from_folder(folder, size=256, seed=4, patch_px=64)
+    assert t.shape == (256, 256, 3) and t.dtype == np.uint8
+    variants = [np.rot90(p, k) for p in photos for k in range(4)]
+    variants += [v[:, ::-1] for v in variants]
+    for i in range(4):
+        for j in range(4):
+            block = t[64 * i:64 * i + 64, 64 * j:64 * j + 64]
+            assert any(np.array_equal(block, v) for v in variants), f"block {i},{j} is not a turned/flipped photo"
+    assert not np.array_equal(t, tex.texture_from_folder(folder, size=256, seed=5, patch_px=64))
+    w = W.make_world("campus", seed=0, terrain_folders={"grass": str(folder), "pavers": str(PATCHES / "pavers")})
+    level0 = np.asarray(w.texture_mips)[w.class_id("grass"), :256 * 256].reshape(256, 256, 3)
+    np.testing.assert_array_equal(level0, tex.texture_from_folder(folder, 256, seed=0, patch_px=64))
+
+
+def test_texture_folder_errors(tmp_path):
+    with pytest.raises(VrlpapError, match="not found"):
+        tex.texture_from_folder(tmp_path / "nope")
+    with pytest.raises(VrlpapError, match="no images"):
+        tex.texture_from_folder(tmp_path)
+    (tmp_path / "bad.png").write_bytes(b"this is not a png")
+    with pytest.raises(VrlpapError, match="bad.png"):
+        tex.texture_from_folder(tmp_path)
+    with pytest.raises(VrlpapError, match="texture folder not found"):
+        W.make_world("campus", terrain_folders={"grass": str(tmp_path / "missing")}, texture_px=16)
+
+
+def test_world_spec_errors():
+    with pytest.raises(VrlpapError, match="unknown world 'moon'"):
+        W.make_world("moon")
+    with pytest.raises(VrlpapError, match="no terrain class 'lava'"):
+        W.make_world("campus", costs={"lava": 1.0})
+    with pytest.raises(VrlpapError, match="no terrain class 'novel'"):
+        W.make_world("campus", terrain_folders={"novel": "/tmp"})
+    with pytest.raises(VrlpapError, match="finite and >= 0"):
+        W.make_world("park", costs={"grass": -1.0})
+    with pytest.raises(VrlpapError, match="power of two"):
+        W.make_world("park", texture_px=100)
+
+
+def test_parse_assignments():
+    assert tex.parse_assignments(["grass=a/b", "dirt = c"]) == {"grass": "a/b", "dirt": "c"}
+    assert tex.parse_assignments(["grass=2.5"], "--cost", float) == {"grass": 2.5}
+    for bad, match in ((["grass"], "NAME=VALUE"), (["=x"], "NAME=VALUE"), (["grass=1", "grass=2"], "twice"),
+                       (["grass=abc"], "not a valid float"), (["lava=1"], "unknown terrain class")):
+        with pytest.raises(VrlpapError, match=match):
+            tex.parse_assignments(bad, "--cost", float, known_names=W.CAMPUS_CLASSES)
+    with pytest.raises(VrlpapError, match="finite"):
+        tex.parse_assignments(["grass=nan"], "--cost", float)
