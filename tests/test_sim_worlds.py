@@ -14,7 +14,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from sim import textures as tex
-from sim import worlds as W
+from sim import worlds as wl
 from vrlpap_jax.errors import VrlpapError
 
 SHARED = Path(__file__).resolve().parents[1].parent / "shared"
@@ -26,7 +26,7 @@ SDF_TOL = 1e-4  # metres: float32 signed distances vs the float64 reference
 
 @pytest.fixture(scope="module")
 def worlds():
-    return {name: W.make_world(name, seed=3) for name in W.WORLD_NAMES}
+    return {name: wl.make_world(name, seed=3) for name in wl.WORLD_NAMES}
 
 
 @pytest.fixture(scope="module")
@@ -63,14 +63,14 @@ def test_class_names_are_the_interface(worlds):
 
 @pytest.mark.parametrize("seed", [0, 1, 5])
 def test_every_campus_seed_has_all_sidewalk_materials_and_novel(seed):
-    w = W.make_world("campus-novel", seed=seed, texture_px=16)
+    w = wl.make_world("campus-novel", seed=seed, texture_px=16)
     for c in ("pavers", "concrete", "brick", "dirt", "shrubs", "flowers", "novel"):
         assert present(w, c), f"seed {seed}: no {c}"
 
 
 def test_sizes_and_static_fields(worlds):
-    assert W.world_bounds(worlds["campus"])[2] >= 30.0
-    x0, y0, x1, y1 = W.world_bounds(worlds["park"])
+    assert wl.world_bounds(worlds["campus"])[2] >= 30.0
+    x0, y0, x1, y1 = wl.world_bounds(worlds["park"])
     assert (x1 - x0) >= 60.0 and (y1 - y0) >= 60.0
     for w in worlds.values():
         assert w.class_map.dtype == jnp.int32 and w.blend_weight.dtype == jnp.float32
@@ -81,10 +81,10 @@ def test_sizes_and_static_fields(worlds):
 
 
 def test_same_seed_same_world_other_seed_other_layout():
-    a, b = W.make_world("park", seed=11, texture_px=16), W.make_world("park", seed=11, texture_px=16)
+    a, b = wl.make_world("park", seed=11, texture_px=16), wl.make_world("park", seed=11, texture_px=16)
     for x, y in zip(jax.tree.leaves(a), jax.tree.leaves(b), strict=True):
         np.testing.assert_array_equal(np.asarray(x), np.asarray(y))
-    c = W.make_world("park", seed=12, texture_px=16)
+    c = wl.make_world("park", seed=12, texture_px=16)
     assert np.mean(np.asarray(a.class_map) != np.asarray(c.class_map)) > 0.05
     assert not np.allclose(np.asarray(a.obstacle_xy), np.asarray(c.obstacle_xy))
 
@@ -108,20 +108,20 @@ def test_unsafe_and_costs_defaults(campus):
 
 
 def test_cost_overrides_apply():
-    w = W.make_world("park-novel", seed=0, costs={"novel": 0.05, "grass": 4.0}, texture_px=16)
+    w = wl.make_world("park-novel", seed=0, costs={"novel": 0.05, "grass": 4.0}, texture_px=16)
     cost = dict(zip(w.class_names, np.asarray(w.class_costs), strict=True))
     assert cost["novel"] == pytest.approx(0.05) and cost["grass"] == pytest.approx(4.0)
-    assert cost["dirt"] == pytest.approx(W.DEFAULT_COSTS["dirt"])
+    assert cost["dirt"] == pytest.approx(wl.DEFAULT_COSTS["dirt"])
 
 
 def test_obstacles_stay_off_sidewalks_and_trails(worlds):
     for name, w in worlds.items():
         kind = np.asarray(w.obstacle_kind)
-        assert np.all(np.isin(kind, [W.EMPTY, W.CYLINDER, W.BOX]))
-        live = kind != W.EMPTY
+        assert np.all(np.isin(kind, [wl.EMPTY, wl.CYLINDER, wl.BOX]))
+        live = kind != wl.EMPTY
         assert live.sum() >= 10, f"{name}: only {live.sum()} obstacles"
         assert np.all(np.asarray(w.obstacle_xy)[~live] == 0)
-        cls = np.asarray(W.terrain_at(w, w.obstacle_xy))[live]
+        cls = np.asarray(wl.terrain_at(w, w.obstacle_xy))[live]
         banned = [w.class_id(c) for c in ("pavers", "concrete", "brick", "dirt", "novel") if c in w.class_names]
         if name.startswith("park"):
             banned = [w.class_id("dirt")]
@@ -147,16 +147,16 @@ def test_terrain_and_cost_lookup_match_numpy(campus, points):
     row = np.clip(np.floor((xy[:, 1] - np.asarray(campus.origin_m)[1]) / campus.cell_m), 0, rows - 1).astype(int)
     cm, bc, bw = (np.asarray(x) for x in (campus.class_map, campus.blend_class, campus.blend_weight))
     costs = np.asarray(campus.class_costs, np.float64)
-    np.testing.assert_array_equal(np.asarray(W.terrain_at(campus, jnp.asarray(xy))), cm[row, col])
+    np.testing.assert_array_equal(np.asarray(wl.terrain_at(campus, jnp.asarray(xy))), cm[row, col])
     expected = (1 - bw[row, col]) * costs[cm[row, col]] + bw[row, col] * costs[bc[row, col]]
-    np.testing.assert_allclose(np.asarray(W.cost_at(campus, jnp.asarray(xy))), expected, atol=COST_TOL)
+    np.testing.assert_allclose(np.asarray(wl.cost_at(campus, jnp.asarray(xy))), expected, atol=COST_TOL)
 
 
 def test_cell_centres_read_their_cell(park):
     rows, cols = park.shape
     r, c = np.mgrid[0:rows:37, 0:cols:41]
     xy = np.asarray(park.origin_m) + (np.stack([c, r], -1) + 0.5) * park.cell_m
-    np.testing.assert_array_equal(np.asarray(W.terrain_at(park, jnp.asarray(xy, jnp.float32))),
+    np.testing.assert_array_equal(np.asarray(wl.terrain_at(park, jnp.asarray(xy, jnp.float32))),
                                   np.asarray(park.class_map)[r, c])
 
 
@@ -165,18 +165,18 @@ def test_unsafe_lookup(campus):
     for name, expected in (("shrubs", True), ("flowers", True), ("concrete", False), ("grass", False)):
         r, c = np.argwhere(cm == campus.class_id(name))[0]
         xy = (np.array([c, r]) + 0.5) * campus.cell_m
-        assert bool(W.is_unsafe_at(campus, jnp.asarray(xy, jnp.float32))) is expected, name
-    assert bool(W.is_unsafe_at(campus, jnp.array([-1.0, 5.0])))  # off the map
+        assert bool(wl.is_unsafe_at(campus, jnp.asarray(xy, jnp.float32))) is expected, name
+    assert bool(wl.is_unsafe_at(campus, jnp.array([-1.0, 5.0])))  # off the map
 
 
 def numpy_obstacle_distance(world, p):
     """Independent reference: circles exactly, boxes as the distance to their 4 edges (sign by
     a point-in-polygon test)."""
     best = np.inf
-    for k in np.nonzero(np.asarray(world.obstacle_kind) != W.EMPTY)[0]:
+    for k in np.nonzero(np.asarray(world.obstacle_kind) != wl.EMPTY)[0]:
         c = np.asarray(world.obstacle_xy[k], float)
         size = np.asarray(world.obstacle_size[k], float)
-        if int(world.obstacle_kind[k]) == W.CYLINDER:
+        if int(world.obstacle_kind[k]) == wl.CYLINDER:
             d = np.hypot(*(p - c)) - size[0]
         else:
             yaw = float(world.obstacle_yaw[k])
@@ -202,10 +202,10 @@ def _segment_dist(p, a, b):
 @given(st.data())
 def test_obstacle_distance_matches_numpy(campus, data):
     kind = np.asarray(campus.obstacle_kind)
-    k = data.draw(st.sampled_from(list(np.nonzero(kind != W.EMPTY)[0])))
+    k = data.draw(st.sampled_from(list(np.nonzero(kind != wl.EMPTY)[0])))
     offset = np.array([data.draw(st.floats(-1.5, 1.5)), data.draw(st.floats(-1.5, 1.5))])
     p = np.asarray(campus.obstacle_xy[k], float) + offset
-    got = float(W.obstacle_distance(campus, jnp.asarray(p, jnp.float32)))
+    got = float(wl.obstacle_distance(campus, jnp.asarray(p, jnp.float32)))
     assert got == pytest.approx(numpy_obstacle_distance(campus, p), abs=SDF_TOL)
 
 
@@ -213,71 +213,71 @@ def test_obstacle_distance_matches_numpy(campus, data):
 
 
 def test_stack_vmap_and_unstack():
-    a = W.make_world("campus", seed=1, texture_px=16)
-    b = W.make_world("campus", seed=2, texture_px=16)
+    a = wl.make_world("campus", seed=1, texture_px=16)
+    b = wl.make_world("campus", seed=2, texture_px=16)
     xy = jnp.asarray(np.random.default_rng(0).uniform(0, 40, (50, 2)), jnp.float32)
     for share in (False, True):
-        batch = W.stack_worlds([a, b], share_textures=share)
+        batch = wl.stack_worlds([a, b], share_textures=share)
         assert batch.class_map.shape == (2, *a.shape)
         assert batch.texture_mips.ndim == (3 if share else 4)
-        axes = W.world_in_axes(batch)
-        got = jax.vmap(W.cost_at, in_axes=(axes, None))(batch, xy)
-        np.testing.assert_array_equal(np.asarray(got[0]), np.asarray(W.cost_at(a, xy)))
-        np.testing.assert_array_equal(np.asarray(got[1]), np.asarray(W.cost_at(b, xy)))
-        back = W.unstack_world(batch, 1)
+        axes = wl.world_in_axes(batch)
+        got = jax.vmap(wl.cost_at, in_axes=(axes, None))(batch, xy)
+        np.testing.assert_array_equal(np.asarray(got[0]), np.asarray(wl.cost_at(a, xy)))
+        np.testing.assert_array_equal(np.asarray(got[1]), np.asarray(wl.cost_at(b, xy)))
+        back = wl.unstack_world(batch, 1)
         for x, y in zip(jax.tree.leaves(back), jax.tree.leaves(b), strict=True):
             np.testing.assert_array_equal(np.asarray(x), np.asarray(y))
 
 
 def test_stack_rejects_mixed_worlds():
-    a = W.make_world("campus", seed=1, texture_px=16)
+    a = wl.make_world("campus", seed=1, texture_px=16)
     with pytest.raises(VrlpapError, match="only worlds of one kind"):
-        W.stack_worlds([a, W.make_world("campus-novel", seed=1, texture_px=16)])
+        wl.stack_worlds([a, wl.make_world("campus-novel", seed=1, texture_px=16)])
     with pytest.raises(VrlpapError, match="obstacle slots"):
-        W.stack_worlds([a, W.make_world("campus", seed=1, texture_px=16, max_obstacles=32)])
+        wl.stack_worlds([a, wl.make_world("campus", seed=1, texture_px=16, max_obstacles=32)])
     with pytest.raises(VrlpapError, match="other textures"):
-        W.stack_worlds([a, W.make_world("campus", seed=2, texture_px=16, texture_seed=5)], share_textures=True)
+        wl.stack_worlds([a, wl.make_world("campus", seed=2, texture_px=16, texture_seed=5)], share_textures=True)
 
 
 # --------------------------------------------------------------------------- start / goal pairs
 
 
 def test_start_goal_pairs_cross_costly_terrain(campus):
-    pairs = W.sample_start_goal(campus, seed=0, num=6, min_length_m=8.0)
+    pairs = wl.sample_start_goal(campus, seed=0, num=6, min_length_m=8.0)
     assert pairs.shape == (6, 2, 2)
     t = np.linspace(0, 1, 200)[:, None]
     cheap = float(np.min(np.asarray(campus.class_costs)))
     for a, b in pairs:
         assert np.hypot(*(b - a)) >= 8.0 - 1e-4
         line = jnp.asarray(a + t * (b - a), jnp.float32)
-        cost = np.asarray(W.cost_at(campus, line))
+        cost = np.asarray(wl.cost_at(campus, line))
         assert cost[0] <= 1.6 * cheap + 1e-6 and cost[-1] <= 1.6 * cheap + 1e-6
         assert cost.mean() > cost[0] + 0.3, "the straight line should cross costlier terrain"
-        assert float(jnp.min(W.obstacle_distance(campus, line))) > 0.5
-    again = W.sample_start_goal(campus, seed=0, num=6, min_length_m=8.0)
+        assert float(jnp.min(wl.obstacle_distance(campus, line))) > 0.5
+    again = wl.sample_start_goal(campus, seed=0, num=6, min_length_m=8.0)
     np.testing.assert_array_equal(pairs, again)
 
 
 def test_start_goal_impossible_request_is_a_clear_error(campus):
     with pytest.raises(VrlpapError, match="start/goal"):
-        W.sample_start_goal(campus, seed=0, num=3, min_length_m=8.0, min_detour_cost=100.0, tries=1024)
+        wl.sample_start_goal(campus, seed=0, num=3, min_length_m=8.0, min_detour_cost=100.0, tries=1024)
 
 
 # --------------------------------------------------------------------------- pictures
 
 
 def test_world_image_shows_terrain_and_obstacles(campus):
-    img = W.world_image(campus, px_per_m=10, shadows=False)
+    img = wl.world_image(campus, px_per_m=10, shadows=False)
     assert img.shape == (400, 400, 3) and img.dtype == np.uint8
-    colours = W.class_colours(campus).astype(int)
+    colours = wl.class_colours(campus).astype(int)
     # A pure, obstacle-free cell shows its class colour; north is up.
     cm, bw = np.asarray(campus.class_map), np.asarray(campus.blend_weight)
     r, c = np.argwhere((cm == campus.class_id("concrete")) & (bw == 0))[len(np.argwhere(cm == 1)) // 2]
     assert np.abs(img[campus.shape[0] - 1 - r, c].astype(int) - colours[campus.class_id("concrete")]).max() <= 1
-    k = int(np.argmax(np.asarray(campus.obstacle_kind) == W.CYLINDER))
-    px = np.round(W.world_to_image_px(campus, np.asarray(campus.obstacle_xy[k]), 10)).astype(int)
+    k = int(np.argmax(np.asarray(campus.obstacle_kind) == wl.CYLINDER))
+    px = np.round(wl.world_to_image_px(campus, np.asarray(campus.obstacle_xy[k]), 10)).astype(int)
     np.testing.assert_allclose(img[px[1], px[0]], np.asarray(campus.obstacle_rgb[k]), atol=2)
-    legend = W.legend_image(campus)
+    legend = wl.legend_image(campus)
     assert legend.shape[0] >= 22 * campus.num_classes
 
 
@@ -285,7 +285,7 @@ def test_world_image_shows_terrain_and_obstacles(campus):
 
 
 def test_default_textures_tile_and_differ(campus):
-    textures = [tex.default_texture(c, 128) for c in W.CAMPUS_CLASSES + ("mud", "novel")]
+    textures = [tex.default_texture(c, 128) for c in wl.CAMPUS_CLASSES + ("mud", "novel")]
     descriptors = []
     for t in textures:
         f = t.astype(float)
@@ -327,7 +327,7 @@ def test_texture_from_real_photo_folder():
             block = t[64 * i:64 * i + 64, 64 * j:64 * j + 64]
             assert any(np.array_equal(block, v) for v in variants), f"block {i},{j} is not a turned/flipped photo"
     assert not np.array_equal(t, tex.texture_from_folder(folder, size=256, seed=5, patch_px=64))
-    w = W.make_world("campus", seed=0, terrain_folders={"grass": str(folder), "pavers": str(PATCHES / "pavers")})
+    w = wl.make_world("campus", seed=0, terrain_folders={"grass": str(folder), "pavers": str(PATCHES / "pavers")})
     level0 = np.asarray(w.texture_mips)[w.class_id("grass"), :256 * 256].reshape(256, 256, 3)
     np.testing.assert_array_equal(level0, tex.texture_from_folder(folder, 256, seed=0, patch_px=64))
 
@@ -341,20 +341,20 @@ def test_texture_folder_errors(tmp_path):
     with pytest.raises(VrlpapError, match="bad.png"):
         tex.texture_from_folder(tmp_path)
     with pytest.raises(VrlpapError, match="texture folder not found"):
-        W.make_world("campus", terrain_folders={"grass": str(tmp_path / "missing")}, texture_px=16)
+        wl.make_world("campus", terrain_folders={"grass": str(tmp_path / "missing")}, texture_px=16)
 
 
 def test_world_spec_errors():
     with pytest.raises(VrlpapError, match="unknown world 'moon'"):
-        W.make_world("moon")
+        wl.make_world("moon")
     with pytest.raises(VrlpapError, match="no terrain class 'lava'"):
-        W.make_world("campus", costs={"lava": 1.0})
+        wl.make_world("campus", costs={"lava": 1.0})
     with pytest.raises(VrlpapError, match="no terrain class 'novel'"):
-        W.make_world("campus", terrain_folders={"novel": "/tmp"})
+        wl.make_world("campus", terrain_folders={"novel": "/tmp"})
     with pytest.raises(VrlpapError, match="finite and >= 0"):
-        W.make_world("park", costs={"grass": -1.0})
+        wl.make_world("park", costs={"grass": -1.0})
     with pytest.raises(VrlpapError, match="power of two"):
-        W.make_world("park", texture_px=100)
+        wl.make_world("park", texture_px=100)
 
 
 def test_parse_assignments():
@@ -363,6 +363,6 @@ def test_parse_assignments():
     for bad, match in ((["grass"], "NAME=VALUE"), (["=x"], "NAME=VALUE"), (["grass=1", "grass=2"], "twice"),
                        (["grass=abc"], "not a valid float"), (["lava=1"], "unknown terrain class")):
         with pytest.raises(VrlpapError, match=match):
-            tex.parse_assignments(bad, "--cost", float, known_names=W.CAMPUS_CLASSES)
+            tex.parse_assignments(bad, "--cost", float, known_names=wl.CAMPUS_CLASSES)
     with pytest.raises(VrlpapError, match="finite"):
         tex.parse_assignments(["grass=nan"], "--cost", float)
