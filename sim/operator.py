@@ -1,0 +1,90 @@
+"""The safety operator of the closed-loop evaluation: intervenes like the person in the paper's
+experiments, and counts it.
+
+An intervention happens on a collision, on entering unsafe terrain (shrubs, flower beds), or
+after `stuck_s` seconds without `progress_m` of progress along the reference path. The operator
+then puts the robot back on the reference, `recovery_ahead_m` past the farthest point it had
+reached, facing along the path. Pure JAX, so it runs inside a jitted closed loop.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+
+NO_INTERVENTION, COLLISION, UNSAFE_TERRAIN, NO_PROGRESS = 0, 1, 2, 3
+REASONS = ("none", "collision", "unsafe terrain", "no progress")
+
+
+@dataclasses.dataclass(frozen=True)
+class OperatorConfig:
+    stuck_s: float = 10.0  # seconds without progress before the operator steps in
+    progress_m: float = 0.5  # progress along the reference that resets the stuck timer
+    recovery_ahead_m: float = 1.0  # the robot is put back this far past its farthest progress
+
+
+class OperatorState(NamedTuple):
+    best_progress_m: jax.Array  # () farthest arc length reached along the reference
+    anchor_m: jax.Array  # () progress when the stuck timer last restarted
+    last_progress_t: jax.Array  # () time the stuck timer last restarted
+    interventions: jax.Array  # () int32 count so far
+
+
+def operator_init(t0: jax.Array | float = 0.0) -> OperatorState:
+    return OperatorState(jnp.zeros(()), jnp.zeros(()), jnp.asarray(t0, jnp.float32), jnp.zeros((), jnp.int32))
+
+
+def reference_arclength(reference: jax.Array) -> jax.Array:
+    """(M,) arc length at each vertex of the reference polyline (M, 2)."""
+    seg = jnp.linalg.norm(jnp.diff(reference, axis=0), axis=1)
+    return jnp.concatenate([jnp.zeros(1), jnp.cumsum(seg)])
+
+
+def project_to_reference(reference: jax.Array, xy: jax.Array) -> tuple[jax.Array, jax.Array]:
+    """Arc length of the nearest point of the polyline to xy (2,), and the distance to it."""
+    a, b = reference[:-1], reference[1:]
+    ab = b - a
+    t = jnp.clip(jnp.sum((xy - a) * ab, axis=1) / jnp.maximum(jnp.sum(ab * ab, axis=1), 1e-12), 0.0, 1.0)
+    d = jnp.linalg.norm(a + t[:, None] * ab - xy, axis=1)
+    i = jnp.argmin(d)
+    s = reference_arclength(reference)
+    return s[i] + t[i] * (s[i + 1] - s[i]), d[i]
+
+
+def pose_on_reference(reference: jax.Array, s: jax.Array) -> jax.Array:
+    """(x, y, theta) at arc length s (clipped to the path), facing along the path."""
+    arc = reference_arclength(reference)
+    s = jnp.clip(s, 0.0, arc[-1])
+    i = jnp.clip(jnp.searchsorted(arc, s, side="right") - 1, 0, len(reference) - 2)
+    seg = reference[i + 1] - reference[i]
+    t = (s - arc[i]) / jnp.maximum(arc[i + 1] - arc[i], 1e-12)
+    xy = reference[i] + t * seg
+    return jnp.concatenate([xy, jnp.arctan2(seg[1], seg[0])[None]])
+
+
+def operator_step(config: OperatorConfig, state: OperatorState, reference: jax.Array, pose: jax.Array, t: jax.Array,
+                  collided: jax.Array, on_unsafe: jax.Array) -> tuple[OperatorState, jax.Array, jax.Array]:
+    """One check of the operator.
+
+    Returns the new state, the reason (int32: NO_INTERVENTION, COLLISION, UNSAFE_TERRAIN or
+    NO_PROGRESS) and the pose (3,) the robot continues from: `pose` itself when there is no
+    intervention, else the recovery pose on the reference.
+    """
+    s, _ = project_to_reference(reference, pose[:2])
+    gained = s >= state.anchor_m + config.progress_m
+    best = jnp.maximum(state.best_progress_m, s)
+    anchor = jnp.where(gained, best, state.anchor_m)
+    last_t = jnp.where(gained, t, state.last_progress_t)
+    stuck = t - last_t >= config.stuck_s
+    reason = jnp.where(collided, COLLISION, jnp.where(on_unsafe, UNSAFE_TERRAIN,
+                                                     jnp.where(stuck, NO_PROGRESS, NO_INTERVENTION)))
+    reason = reason.astype(jnp.int32)
+    intervene = reason != NO_INTERVENTION
+    recovery = pose_on_reference(reference, best + config.recovery_ahead_m)
+    new_best = jnp.where(intervene, best + config.recovery_ahead_m, best)
+    new_state = OperatorState(new_best, jnp.where(intervene, new_best, anchor), jnp.where(intervene, t, last_t),
+                              state.interventions + intervene)
+    return new_state, reason, jnp.where(intervene, recovery, pose)

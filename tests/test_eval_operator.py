@@ -1,0 +1,71 @@
+"""The safety operator on constructed runs."""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from sim.metrics import point_to_polyline_distance
+from sim.operator import (
+    COLLISION,
+    NO_INTERVENTION,
+    NO_PROGRESS,
+    UNSAFE_TERRAIN,
+    OperatorConfig,
+    operator_init,
+    operator_step,
+    pose_on_reference,
+    project_to_reference,
+)
+
+REFERENCE = jnp.array([[0.0, 0.0], [10.0, 0.0], [10.0, 10.0]])  # 20 m, an L
+CONFIG = OperatorConfig(stuck_s=5.0, progress_m=0.5, recovery_ahead_m=1.0)
+step = jax.jit(lambda *a: operator_step(CONFIG, *a))
+
+
+def run(poses, times, collided=None, unsafe=None):
+    n = len(poses)
+    collided = np.zeros(n, bool) if collided is None else collided
+    unsafe = np.zeros(n, bool) if unsafe is None else unsafe
+    state, reasons, continued = operator_init(), [], []
+    for p, t, c, u in zip(poses, times, collided, unsafe, strict=True):
+        state, reason, pose = step(state, REFERENCE, jnp.asarray(p, jnp.float32), jnp.float32(t), c, u)
+        reasons.append(int(reason))
+        continued.append(np.asarray(pose))
+    return state, reasons, continued
+
+
+def test_projection_matches_polyline_distance():
+    pts = np.random.default_rng(0).uniform(-2, 12, (50, 2))
+    d = [float(project_to_reference(REFERENCE, jnp.asarray(p, jnp.float32))[1]) for p in pts]
+    np.testing.assert_allclose(d, point_to_polyline_distance(pts, np.asarray(REFERENCE)), atol=1e-5)
+    s, _ = project_to_reference(REFERENCE, jnp.array([10.5, 4.0]))
+    assert abs(float(s) - 14.0) < 1e-5  # 10 m along the first leg, 4 m up the second
+    np.testing.assert_allclose(np.asarray(pose_on_reference(REFERENCE, jnp.float32(14.0))), [10, 4, np.pi / 2],
+                               atol=1e-6)
+
+
+def test_a_run_that_follows_the_reference_needs_no_intervention():
+    s = np.linspace(0, 20, 81)
+    poses = [np.asarray(pose_on_reference(REFERENCE, jnp.float32(v))) + [0, 0.3, 0] for v in s]
+    state, reasons, _ = run(poses, s / 1.0)
+    assert set(reasons) == {NO_INTERVENTION} and int(state.interventions) == 0
+
+
+def test_collision_and_unsafe_terrain_put_the_robot_back_ahead_on_the_reference():
+    poses = [[1.0, 0.0, 0.0], [3.0, 0.2, 0.0], [4.0, 1.0, 0.0], [6.0, 0.0, 0.0], [7.0, -2.0, 0.0]]
+    collided = np.array([False, False, True, False, False])
+    unsafe = np.array([False, False, False, False, True])
+    state, reasons, continued = run(poses, np.arange(5.0), collided, unsafe)
+    assert reasons == [NO_INTERVENTION, NO_INTERVENTION, COLLISION, NO_INTERVENTION, UNSAFE_TERRAIN]
+    np.testing.assert_allclose(continued[2], [5.0, 0.0, 0.0], atol=1e-5)  # best 4.0 + 1.0 ahead
+    np.testing.assert_allclose(continued[4], [8.0, 0.0, 0.0], atol=1e-5)  # best 7.0 + 1.0 ahead
+    np.testing.assert_allclose(continued[3], poses[3])
+    assert int(state.interventions) == 2
+
+
+def test_no_progress_for_too_long_is_an_intervention():
+    poses = [[2.0, 0.0, 0.0]] * 8
+    state, reasons, continued = run(poses, np.arange(8.0))
+    assert reasons[:5] == [NO_INTERVENTION] * 5 and reasons[5] == NO_PROGRESS
+    np.testing.assert_allclose(continued[5], [3.0, 0.0, 0.0], atol=1e-5)
+    assert int(state.interventions) == 1  # the timer restarts after the intervention
