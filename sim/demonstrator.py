@@ -1,0 +1,433 @@
+"""The hidden-preference demonstrator: a "person" who plans by the world's hidden terrain costs and
+drives the route imperfectly.
+
+Planning (host, once per episode, NumPy + SciPy):
+    grid = cost_grid(world, config)               # cost per metre per cell, inf where forbidden
+    route = plan_route(grid, start_xy, goal_xy)   # cheapest 8-connected path (Dijkstra), smoothed
+    episode = choose_episode(world, seed, config, episode_s)   # a non-trivial start/goal + route
+
+Forbidden cells: unsafe terrain (flowers, shrubs) grown by the robot's half width plus the
+driver's wobble, obstacles grown by the robot's footprint radius plus a margin, and the map edge.
+A start/goal pair is kept only when the demo is informative for learning preferences: the
+straight line between them is obstacle-free (a valid hypothesised path, DESIGN.md section 1),
+costs at least `min_cost_ratio` times the route under the hidden costs, and the route leaves it
+by at least `min_detour_m` (the triplet threshold T).
+
+Driving (JAX, inside the simulation scan): `driver_command` is pure pursuit on the resampled
+route (fixed number of points, padded with the goal) with human-like imperfection from a key:
+an Ornstein-Uhlenbeck speed factor, a sinusoidal weave of random period and phase plus an OU
+lateral offset of the look-ahead point, and slowing down in bends and near the goal.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import scipy.sparse
+import scipy.sparse.csgraph
+from flax import struct
+from scipy import ndimage
+
+from sim.config import DemonstratorConfig
+from sim.jackal import constants
+from sim.worlds import World, obstacle_distance, world_bounds
+from vrlpap_jax.errors import VrlpapError
+
+# Cells of zero hidden cost still cost this much per metre, so that among equally cheap routes the
+# shortest wins (and Dijkstra never wanders).
+LENGTH_COST_PER_M = 1e-3
+
+
+# --------------------------------------------------------------------------- cost grid (host)
+
+
+@dataclasses.dataclass(frozen=True)
+class CostGrid:
+    """Hidden cost per metre on the world's terrain grid, for planning (host NumPy).
+
+    cost: (rows, cols) float64 cost per metre of each cell (blended over hybrid cells).
+    forbidden: (rows, cols) bool, cells the robot's centre must not enter (unsafe terrain and
+    obstacles, grown as the module docstring says, and a band along the map edge).
+    Cell [r, c] covers origin_m + (c, r) * cell_m (sim.worlds convention).
+    """
+
+    cost: np.ndarray
+    forbidden: np.ndarray
+    origin_m: np.ndarray
+    cell_m: float
+    unsafe: np.ndarray  # (rows, cols) bool, unsafe terrain itself (not grown)
+    obstacle_distance_m: np.ndarray  # (rows, cols) distance from cell centres to the nearest obstacle
+
+    @property
+    def shape(self) -> tuple[int, int]:
+        return self.cost.shape
+
+    def cell_of(self, xy: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """(row, col) int arrays of world points (..., 2), clamped to the grid."""
+        rc = np.floor((np.asarray(xy, float) - self.origin_m) / self.cell_m).astype(int)
+        rows, cols = self.shape
+        return np.clip(rc[..., 1], 0, rows - 1), np.clip(rc[..., 0], 0, cols - 1)
+
+    def centres(self) -> np.ndarray:
+        """(rows, cols, 2) world coordinates of the cell centres."""
+        rows, cols = self.shape
+        c, r = np.meshgrid(np.arange(cols), np.arange(rows))
+        return self.origin_m + (np.stack([c, r], -1) + 0.5) * self.cell_m
+
+    def cost_at(self, xy: np.ndarray) -> np.ndarray:
+        r, c = self.cell_of(xy)
+        return self.cost[r, c]
+
+    def forbidden_at(self, xy: np.ndarray) -> np.ndarray:
+        r, c = self.cell_of(xy)
+        return self.forbidden[r, c]
+
+
+def cost_grid(world: World, config: DemonstratorConfig = DemonstratorConfig()) -> CostGrid:
+    """The planning grid of an unbatched world (see CostGrid)."""
+    a, b = np.asarray(world.class_map), np.asarray(world.blend_class)
+    w = np.asarray(world.blend_weight, np.float64)
+    costs = np.asarray(world.class_costs, np.float64)
+    unsafe_class = np.asarray(world.unsafe)
+    cost = (1 - w) * costs[a] + w * costs[b] + LENGTH_COST_PER_M
+    # A hybrid cell with any unsafe share counts as unsafe for planning (stricter than the
+    # world's is_unsafe_at, so routes keep clear of it).
+    unsafe = unsafe_class[a] | (unsafe_class[b] & (w > 0))
+    cell = float(world.cell_m)
+    rows, cols = a.shape
+    grow_unsafe_m = 0.5 * constants.CHASSIS_WIDTH_M + config.wobble_amplitude_m + config.lateral_noise_m
+    near_unsafe = ndimage.distance_transform_edt(~unsafe) * cell < grow_unsafe_m + 0.5 * cell
+    grid = CostGrid(cost, np.zeros_like(unsafe), np.asarray(world.origin_m, np.float64), cell, unsafe,
+                    np.zeros(a.shape))
+    centres = grid.centres().astype(np.float32)
+    dist = np.asarray(jax.jit(obstacle_distance)(world, jnp.asarray(centres)))
+    near_obstacle = dist < constants.FOOTPRINT_RADIUS_M + config.obstacle_margin_m
+    edge_cells = max(1, int(np.ceil(constants.FOOTPRINT_RADIUS_M / cell)))
+    edge = np.zeros_like(unsafe)
+    edge[:edge_cells], edge[-edge_cells:], edge[:, :edge_cells], edge[:, -edge_cells:] = True, True, True, True
+    del rows, cols
+    return dataclasses.replace(grid, forbidden=near_unsafe | near_obstacle | edge, obstacle_distance_m=dist)
+
+
+# --------------------------------------------------------------------------- routes (host)
+
+
+@dataclasses.dataclass(frozen=True)
+class PlannedRoute:
+    """A route from start to goal: points (P, 2) world metres, spaced `spacing_m` apart, and its
+    hidden cost (integral of cost per metre along it) and length."""
+
+    points: np.ndarray
+    cost: float
+    length_m: float
+
+
+def _grid_graph(grid: CostGrid) -> scipy.sparse.csr_matrix:
+    """8-connected graph over allowed cells; edge weight = length * mean cost of its two cells."""
+    rows, cols = grid.shape
+    allowed = ~grid.forbidden
+    index = np.arange(rows * cols).reshape(rows, cols)
+    src, dst, weight = [], [], []
+    for dr, dc in ((0, 1), (1, 0), (1, 1), (1, -1)):
+        r0, r1 = max(0, -dr), rows - max(0, dr)
+        c0, c1 = max(0, -dc), cols - max(0, dc)
+        a = (slice(r0, r1), slice(c0, c1))
+        b = (slice(r0 + dr, r1 + dr), slice(c0 + dc, c1 + dc))
+        ok = allowed[a] & allowed[b]
+        length = grid.cell_m * np.hypot(dr, dc)
+        w = length * 0.5 * (grid.cost[a] + grid.cost[b])
+        src.append(index[a][ok])
+        dst.append(index[b][ok])
+        weight.append(w[ok])
+    src, dst, weight = np.concatenate(src), np.concatenate(dst), np.concatenate(weight)
+    n = rows * cols
+    return scipy.sparse.csr_matrix((np.concatenate([weight, weight]), (np.concatenate([src, dst]),
+                                                                      np.concatenate([dst, src]))), shape=(n, n))
+
+
+def polyline_length(points: np.ndarray) -> float:
+    return float(np.sum(np.linalg.norm(np.diff(points, axis=0), axis=1))) if len(points) > 1 else 0.0
+
+
+def resample_polyline(points: np.ndarray, spacing_m: float) -> np.ndarray:
+    """Points (P, 2) -> points evenly spaced by ~spacing_m along the polyline (ends kept)."""
+    seg = np.linalg.norm(np.diff(points, axis=0), axis=1)
+    s = np.concatenate([[0.0], np.cumsum(seg)])
+    if s[-1] <= 0:
+        return points[:1].copy()
+    n = max(2, int(np.ceil(s[-1] / spacing_m)) + 1)
+    t = np.linspace(0.0, s[-1], n)
+    return np.stack([np.interp(t, s, points[:, 0]), np.interp(t, s, points[:, 1])], -1)
+
+
+def path_cost(grid: CostGrid, points: np.ndarray, step_m: float = 0.02) -> float:
+    """Hidden cost of driving along a polyline: sum of cost-per-metre x length, sampled every step_m."""
+    dense = resample_polyline(np.asarray(points, float), step_m)
+    seg = np.linalg.norm(np.diff(dense, axis=0), axis=1)
+    mid = 0.5 * (dense[1:] + dense[:-1])
+    return float(np.sum(grid.cost_at(mid) * seg))
+
+
+def _smooth(points: np.ndarray, grid: CostGrid, window_m: float = 0.6) -> np.ndarray:
+    """Moving average of the grid path (removes the 45-degree staircase), ends pinned; falls back to
+    the raw path wherever the average would enter a forbidden cell."""
+    dense = resample_polyline(points, 0.5 * grid.cell_m)
+    k = max(1, int(round(window_m / (0.5 * grid.cell_m))))
+    if len(dense) <= 2 * k + 1:
+        return dense
+    pad = np.concatenate([np.repeat(dense[:1], k, 0), dense, np.repeat(dense[-1:], k, 0)])
+    kernel = np.ones(2 * k + 1) / (2 * k + 1)
+    smooth = np.stack([np.convolve(pad[:, i], kernel, mode="valid") for i in range(2)], -1)
+    bad = grid.forbidden_at(smooth)
+    smooth[bad] = dense[bad]
+    smooth[0], smooth[-1] = dense[0], dense[-1]
+    return smooth
+
+
+def plan_route(grid: CostGrid, start_xy, goal_xy, spacing_m: float = 0.1,
+               graph: scipy.sparse.csr_matrix | None = None) -> PlannedRoute | None:
+    """Cheapest route from start to goal under the hidden costs, or None if the goal is unreachable
+    (or either end is forbidden). Dijkstra on the 8-connected grid, then smoothed and resampled."""
+    start_xy, goal_xy = np.asarray(start_xy, float), np.asarray(goal_xy, float)
+    if grid.forbidden_at(start_xy) or grid.forbidden_at(goal_xy):
+        return None
+    graph = _grid_graph(grid) if graph is None else graph
+    rows, cols = grid.shape
+    s = int(np.ravel_multi_index(grid.cell_of(start_xy), (rows, cols)))
+    g = int(np.ravel_multi_index(grid.cell_of(goal_xy), (rows, cols)))
+    dist, pred = scipy.sparse.csgraph.dijkstra(graph, indices=s, return_predecessors=True)
+    if not np.isfinite(dist[g]):
+        return None
+    chain = [g]
+    while chain[-1] != s:
+        chain.append(int(pred[chain[-1]]))
+    r, c = np.unravel_index(np.asarray(chain[::-1]), (rows, cols))
+    cells = grid.origin_m + (np.stack([c, r], -1) + 0.5) * grid.cell_m
+    raw = np.concatenate([start_xy[None], cells[1:-1], goal_xy[None]]) if len(cells) > 2 else np.stack(
+        [start_xy, goal_xy])
+    points = resample_polyline(_smooth(raw, grid), spacing_m)
+    return PlannedRoute(points=points, cost=path_cost(grid, points), length_m=polyline_length(points))
+
+
+def max_deviation(route: np.ndarray, start_xy, goal_xy) -> float:
+    """Largest distance (m) of route points from the straight segment start-goal."""
+    a, b = np.asarray(start_xy, float), np.asarray(goal_xy, float)
+    d = b - a
+    t = np.clip(((route - a) @ d) / max(float(d @ d), 1e-12), 0.0, 1.0)
+    return float(np.max(np.linalg.norm(route - (a + t[:, None] * d), axis=1)))
+
+
+# --------------------------------------------------------------------------- episodes (host)
+
+
+@dataclasses.dataclass(frozen=True)
+class Episode:
+    """A chosen demo task: start and goal (2,), the planned route, and what makes it informative."""
+
+    start_xy: np.ndarray
+    goal_xy: np.ndarray
+    route: PlannedRoute
+    straight_cost: float  # hidden cost of the straight line start-goal
+    straight_length_m: float
+    deviation_m: float  # how far the route leaves the straight line
+
+    @property
+    def start_heading(self) -> float:
+        """Heading (rad) of the route's first ~0.5 m, so the robot starts facing along it."""
+        p = self.route.points
+        d = p[min(len(p) - 1, 5)] - p[0]
+        return float(np.arctan2(d[1], d[0]))
+
+
+def choose_episodes(world: World, seed: int, num: int, config: DemonstratorConfig, episode_s: float,
+                    grid: CostGrid | None = None) -> list[Episode]:
+    """`num` informative start/goal pairs with their routes in one world (deterministic under seed).
+
+    Candidates (`candidate_pairs`): both ends on the world's cheap terrain, the straight line
+    between them clear of obstacles and costlier per metre than the ends. Each is planned and kept
+    if the straight line costs >= min_cost_ratio x the route, the route leaves it by
+    >= min_detour_m and fits in max_route_fraction of the episode at cruise speed. Raises
+    VrlpapError when too few pass.
+    """
+    grid = cost_grid(world, config) if grid is None else grid
+    graph = _grid_graph(grid)
+    max_route_m = config.max_route_fraction * episode_s * config.cruise_speed_mps
+    x0, y0, x1, y1 = world_bounds(world)
+    max_straight = min(max_route_m / 1.15, 0.9 * np.hypot(x1 - x0, y1 - y0))
+    min_straight = min(config.min_straight_m, 0.6 * max_straight)
+    rng = np.random.default_rng([seed, 5393])
+    found: list[Episode] = []
+    planned = 0
+    for start, goal in candidate_pairs(grid, rng, config.pair_attempts * 20, min_straight, max_straight,
+                                       constants.FOOTPRINT_RADIUS_M + config.obstacle_margin_m):
+        if any(np.linalg.norm(e.start_xy - start) < 1.0 and np.linalg.norm(e.goal_xy - goal) < 1.0 for e in found):
+            continue
+        planned += 1
+        episode = _evaluate_pair(grid, graph, start, goal, config, max_route_m)
+        if episode is not None:
+            found.append(episode)
+        if len(found) == num or planned >= config.pair_attempts:
+            break
+    if len(found) < num:
+        raise VrlpapError(
+            f"world {world.name!r} (seed {int(world.seed)}): found {len(found)} of {num} informative start/goal "
+            f"pairs in {planned} planned candidates (straight line >= {config.min_cost_ratio}x the route's hidden "
+            f"cost, detour >= {config.min_detour_m} m, route <= {max_route_m:.1f} m for a {episode_s:g} s "
+            "episode); try a longer episode, a larger world or another seed")
+    return found
+
+
+def candidate_pairs(grid: CostGrid, rng: np.random.Generator, count: int, min_length_m: float,
+                    max_length_m: float, clearance_m: float) -> np.ndarray:
+    """Up to `count` (start, goal) pairs (N, 2, 2), most promising first, from `count` random draws.
+
+    Ends: allowed cells in the cheapest quarter of the allowed terrain. Straight line: within the
+    length limits, clear of obstacles by clearance_m, never leaving the map, and its mean cost per
+    metre at least 1.5x the ends' (it crosses undesirable terrain). Sorted by that cost contrast.
+    """
+    allowed = ~grid.forbidden
+    if not allowed.any():
+        return np.zeros((0, 2, 2))
+    cheap_cost = np.quantile(grid.cost[allowed], 0.25)
+    r, c = np.nonzero(allowed & (grid.cost <= cheap_cost + 1e-9))
+    cells = grid.origin_m + (np.stack([c, r], -1) + 0.5) * grid.cell_m
+    a = cells[rng.integers(len(cells), size=count)] + rng.uniform(-0.5, 0.5, (count, 2)) * grid.cell_m
+    angle = rng.uniform(-np.pi, np.pi, count)
+    length = rng.uniform(min_length_m, max(max_length_m, min_length_m), count)
+    b = a + np.stack([np.cos(angle), np.sin(angle)], -1) * length[:, None]
+    t = np.linspace(0.0, 1.0, 64)[None, :, None]
+    line = a[:, None] + t * (b - a)[:, None]
+    rows, cols = grid.shape
+    rc = np.floor((line - grid.origin_m) / grid.cell_m).astype(int)
+    inside = np.all((rc[..., 0] >= 0) & (rc[..., 0] < cols) & (rc[..., 1] >= 0) & (rc[..., 1] < rows), axis=1)
+    line_cost = grid.cost_at(line)
+    clear = np.min(grid.obstacle_distance_m[grid.cell_of(line)], axis=1) >= clearance_m
+    ends_ok = ~grid.forbidden_at(b) & (grid.cost_at(b) <= cheap_cost + 1e-9)
+    contrast = line_cost.mean(1) / np.maximum(0.5 * (line_cost[:, 0] + line_cost[:, -1]), 1e-6)
+    ok = inside & clear & ends_ok & (contrast >= 1.5)
+    order = np.argsort(-contrast[ok], kind="stable")
+    return np.stack([a[ok], b[ok]], 1)[order]
+
+
+def _evaluate_pair(grid, graph, start, goal, config: DemonstratorConfig, max_route_m: float) -> Episode | None:
+    route = plan_route(grid, start, goal, config.route_spacing_m, graph)
+    if route is None or route.length_m > max_route_m:
+        return None
+    straight = np.stack([start, goal])
+    straight_cost = path_cost(grid, straight)
+    deviation = max_deviation(route.points, start, goal)
+    if straight_cost < config.min_cost_ratio * route.cost or deviation < config.min_detour_m:
+        return None
+    return Episode(start_xy=start, goal_xy=goal, route=route, straight_cost=straight_cost,
+                   straight_length_m=float(np.linalg.norm(goal - start)), deviation_m=deviation)
+
+
+# --------------------------------------------------------------------------- driver (JAX)
+
+
+@struct.dataclass
+class Route:
+    """A route as jitted code sees it: points (M, 2) world metres, spaced `spacing_m`, padded
+    with the goal beyond num_points (so every episode of a batch has the same M)."""
+
+    points: jax.Array
+    num_points: jax.Array  # () int32
+
+    @property
+    def goal(self) -> jax.Array:
+        return self.points[self.num_points - 1]
+
+
+def pad_route(points: np.ndarray, max_points: int) -> Route:
+    """Host: a PlannedRoute's points -> a fixed-size Route (raises if the route is longer)."""
+    if len(points) > max_points:
+        raise VrlpapError(f"route of {len(points)} points exceeds the {max_points} a batch holds")
+    padded = np.concatenate([points, np.repeat(points[-1:], max_points - len(points), 0)])
+    return Route(points=jnp.asarray(padded, jnp.float32), num_points=jnp.asarray(len(points), jnp.int32))
+
+
+@struct.dataclass
+class DriverState:
+    """The person's state while driving: progress along the route and slowly varying moods."""
+
+    index: jax.Array  # () int32, nearest route point reached so far
+    speed_factor: jax.Array  # () OU deviation of the speed factor from 1
+    lateral_offset: jax.Array  # () m, OU lateral offset of the aim point
+    wobble_phase: jax.Array  # () rad
+    wobble_rate: jax.Array  # () rad per second of the weave
+    done: jax.Array  # () bool, the goal was reached
+
+
+def driver_init(key: jax.Array, config: DemonstratorConfig) -> DriverState:
+    """Fresh driver with a random weave period (+-30 %) and phase, and random initial moods."""
+    period_key, phase_key, speed_key, lateral_key = jax.random.split(key, 4)
+    period = config.wobble_period_s * jax.random.uniform(period_key, (), minval=0.7, maxval=1.3)
+    return DriverState(
+        index=jnp.zeros((), jnp.int32),
+        speed_factor=config.speed_variation * jax.random.normal(speed_key, ()),
+        lateral_offset=config.lateral_noise_m * jax.random.normal(lateral_key, ()),
+        wobble_phase=jax.random.uniform(phase_key, (), minval=0.0, maxval=2 * jnp.pi),
+        wobble_rate=2 * jnp.pi / period,
+        done=jnp.zeros((), bool),
+    )
+
+
+def _ou_step(x, key, std, correlation_s, dt):
+    """Ornstein-Uhlenbeck step with stationary std `std` and correlation time `correlation_s`."""
+    a = jnp.exp(-dt / correlation_s)
+    return a * x + std * jnp.sqrt(1 - a * a) * jax.random.normal(key, ())
+
+
+# Route points searched ahead of the current index for the nearest one (limits the search, and
+# keeps the driver from jumping across a route that doubles back).
+SEARCH_WINDOW = 40
+
+
+def driver_command(config: DemonstratorConfig, route: Route, driver: DriverState, pose: jax.Array,
+                   key: jax.Array, dt_s: float) -> tuple[jax.Array, DriverState]:
+    """One control period of the person: (v m/s, omega rad/s) (2,) and the next driver state.
+
+    Pure pursuit: aim at the route point lookahead_m ahead of the nearest one, shifted sideways by
+    the weave; curvature k = 2 y / L^2 of the aim point in the robot frame; speed = cruise x the
+    OU speed factor, capped by sqrt(a_lat / |k|) in bends and by the distance to the goal.
+    """
+    speed_key, lateral_key = jax.random.split(key)
+    M = route.points.shape[0]
+    ahead = driver.index + jnp.arange(SEARCH_WINDOW)
+    ahead = jnp.minimum(ahead, route.num_points - 1)
+    d2 = jnp.sum((route.points[ahead] - pose[:2]) ** 2, axis=-1)
+    index = jnp.maximum(driver.index, ahead[jnp.argmin(d2)])
+    look = max(1, round(config.lookahead_m / config.route_spacing_m))
+    aim_i = jnp.minimum(index + look, route.num_points - 1)
+    aim = route.points[aim_i]
+    tangent = route.points[jnp.minimum(aim_i + 1, M - 1)] - route.points[jnp.maximum(aim_i - 1, 0)]
+    tangent = tangent / jnp.maximum(jnp.linalg.norm(tangent), 1e-6)
+    normal = jnp.stack([-tangent[1], tangent[0]])
+    phase = driver.wobble_phase + driver.wobble_rate * dt_s
+    lateral = _ou_step(driver.lateral_offset, lateral_key, config.lateral_noise_m, config.speed_correlation_s, dt_s)
+    goal = route.goal
+    to_goal = jnp.linalg.norm(goal - pose[:2])
+    # The weave fades out near the goal so that the person stops on it.
+    fade = jnp.clip(to_goal / (2.0 * config.lookahead_m), 0.0, 1.0)
+    aim = aim + normal * fade * (config.wobble_amplitude_m * jnp.sin(phase) + lateral)
+
+    c, s = jnp.cos(pose[2]), jnp.sin(pose[2])
+    d = aim - pose[:2]
+    x_r, y_r = c * d[0] + s * d[1], -s * d[0] + c * d[1]
+    L2 = jnp.maximum(x_r * x_r + y_r * y_r, 1e-4)
+    curvature = 2.0 * y_r / L2
+    speed_factor = _ou_step(driver.speed_factor, speed_key, config.speed_variation, config.speed_correlation_s, dt_s)
+    v = config.cruise_speed_mps * jnp.clip(1.0 + speed_factor, 0.5, 1.5)
+    v = jnp.minimum(v, jnp.sqrt(config.max_lateral_accel_mps2 / jnp.maximum(jnp.abs(curvature), 1e-6)))
+    v = jnp.minimum(v, 0.3 + 0.8 * to_goal)  # ease in to the goal
+    # Aim behind the robot (start or a sharp bend): turn on the spot first.
+    v = jnp.where(x_r < 0.1 * jnp.sqrt(L2), 0.0, v)
+    omega = jnp.where(v > 0, v * curvature, 1.5 * jnp.sign(y_r + 1e-9))
+    done = driver.done | (to_goal < config.goal_tolerance_m)
+    command = jnp.where(done, jnp.zeros(2), jnp.stack([v, omega]))
+    new = DriverState(index=index, speed_factor=speed_factor, lateral_offset=lateral, wobble_phase=phase,
+                      wobble_rate=driver.wobble_rate, done=done)
+    return command, new
