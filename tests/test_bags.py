@@ -500,3 +500,41 @@ def test_split_segments_cuts_at_gaps_stops_and_missing_poses():
     assert bounds == [(0.0, 1.9, "start"), (2.8, 4.0, "gap"), (6.0, 8.4, "stop"), (8.8, 9.9, "no pose")]
     assert dropped["no pose"] == 3 and dropped["stopped"] == 19
     assert np.array_equal(align.rate_limit(np.arange(0, 1, 1 / 30), 10.0), np.arange(0, 30, 3))
+
+
+# --------------------------------------------------------------------------- imported demos train
+
+
+@pytest.fixture(scope="module")
+def imported_for_training(recording, tmp_path_factory):
+    root = tmp_path_factory.mktemp("train_demos")
+    import_bag([recording.bags["ros1"]], root, IMAGE, ODOM, calibration=recording.calibration,
+               config=BagImportConfig(max_rate_hz=5.0))
+    return root, [load_demo(p) for p in find_demos([root])]
+
+
+def test_imported_demos_yield_triplets(imported_for_training):
+    from vrlpap_jax.config import load_config
+    from vrlpap_jax.triplets import build_dataset
+
+    _, demos = imported_for_training
+    config = load_config("tiny")
+    dataset = build_dataset(demos, config.tiles.patch, config.triplets)
+    assert all(r.kept for r in dataset.reports), [r.reason for r in dataset.reports]
+    assert len(dataset.triplets.frame_a) > 1000
+    assert dataset.frames.shape[1:] == (90, 160, 3)
+
+
+@pytest.mark.slow  # ~30 s on 2 cores: compiles the tiny f_vis / J_c train steps
+def test_a_short_training_run_on_imported_demos(imported_for_training, tmp_path):
+    from vrlpap_jax.config import load_config
+    from vrlpap_jax.training import train
+
+    _, demos = imported_for_training
+    config = load_config("tiny", ["train.vis_steps=4", "train.cost_steps=2", "train.steps_per_call=2",
+                                  "train.batch_size=16", "train.warmup_steps=1"])
+    result = train(config, demos, tmp_path / "run")
+    assert result.step == 6
+    losses = [m["loss"] for m in result.metrics if "loss" in m]
+    assert losses and np.all(np.isfinite(losses))
+    assert {m["phase"] for m in result.metrics if "phase" in m} == {"vis", "cost"}
