@@ -1,0 +1,197 @@
+"""Baselines of the closed-loop evaluation (world side: they read ground truth, VRL-PAP does not).
+
+- Segmentation: a supervised per-patch terrain classifier with f_vis's backbone, trained on the
+  simulator's ground-truth labels of the known classes, with hand-assigned class costs. It can
+  only answer with a class it was trained on, so novel terrain gets some known class's cost.
+- Annotated geometric: the pure geometric planner steered along a navigation graph drawn on the
+  world's paths (the centre lines of the sidewalk or trail classes a person would annotate).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from collections.abc import Sequence
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import optax
+from flax import nnx
+from scipy.sparse import coo_matrix
+from scipy.sparse.csgraph import dijkstra
+from skimage.morphology import skeletonize
+
+from sim.worlds import World, obstacle_distance, terrain_at, world_bounds
+from vrlpap_jax.camera import Camera
+from vrlpap_jax.models import ModelConfig, VisualEmbedding
+from vrlpap_jax.projection import PatchSpec, base_to_world, extract_patches
+
+# What a person annotating the map would draw as "the paths" of each kind of world.
+ANNOTATED_PATH_CLASSES = {"campus": ("pavers", "concrete", "brick"), "park": ("dirt",)}
+
+
+# --------------------------------------------------------------------------- segmentation
+
+
+@dataclasses.dataclass(frozen=True)
+class SegmentationConfig:
+    steps: int = 600  # optimiser steps
+    batch_size: int = 256  # labelled patches per step
+    learning_rate: float = 1e-3  # Adam
+    purity_points: int = 3  # samples per side checked for a single class under a training patch
+
+
+def classifier_functions(patch_px: int, model: ModelConfig, num_classes: int):
+    """(init(key) -> params, logits(params, patches) -> (N, num_classes)) with f_vis's backbone."""
+    config = dataclasses.replace(model, embedding_dim=num_classes)
+    graphdef = nnx.split(nnx.eval_shape(lambda: VisualEmbedding(patch_px, config, rngs=nnx.Rngs(0))))[0]
+
+    def init(key):
+        return nnx.to_pure_dict(nnx.split(VisualEmbedding(patch_px, config, rngs=nnx.Rngs(params=key)))[1])
+
+    def logits(params, patches):
+        return nnx.merge(graphdef, params)(patches)
+
+    return init, logits
+
+
+def train_classifier(patches: np.ndarray, labels: np.ndarray, num_classes: int, model: ModelConfig,
+                     config: SegmentationConfig, key: jax.Array):
+    """Cross-entropy training on labelled patches (N, S, S, 3) uint8 / (N,) int. Returns params."""
+    init, logits = classifier_functions(patches.shape[1], model, num_classes)
+    init_key, data_key = jax.random.split(key)
+    params = init(init_key)
+    optimiser = optax.adam(config.learning_rate)
+    x, y = jnp.asarray(patches), jnp.asarray(labels, jnp.int32)
+
+    def loss_fn(p, idx):
+        return optax.softmax_cross_entropy_with_integer_labels(logits(p, x[idx]), y[idx]).mean()
+
+    @jax.jit
+    def train(params, key):
+        def step(carry, k):
+            p, s = carry
+            idx = jax.random.randint(k, (config.batch_size,), 0, len(y))
+            loss, g = jax.value_and_grad(loss_fn)(p, idx)
+            updates, s = optimiser.update(g, s, p)
+            return (optax.apply_updates(p, updates), s), loss
+
+        (params, _), losses = jax.lax.scan(step, (params, optimiser.init(params)),
+                                           jax.random.split(key, config.steps))
+        return params, losses
+
+    params, losses = train(params, data_key)
+    return params, np.asarray(losses)
+
+
+def segmentation_cost_fn(patch_px: int, model: ModelConfig, class_costs: Sequence[float]):
+    """cost(params, patches) -> (N,): the hand-assigned cost of the predicted class."""
+    _, logits = classifier_functions(patch_px, model, len(class_costs))
+    costs = jnp.asarray(class_costs, jnp.float32)
+
+    def cost(params, patches):
+        return costs[jnp.argmax(logits(params, patches), axis=-1)]
+
+    return cost
+
+
+def labelled_tiles(camera: Camera, frames: np.ndarray, true_poses: np.ndarray, world: World, centres: np.ndarray,
+                   spec: PatchSpec, purity_points: int = 3) -> tuple[np.ndarray, np.ndarray]:
+    """Patches on a robot-frame grid of `centres` (T, 2) with their ground-truth class.
+
+    Keeps patches fully in view (validity == 1) lying on a single class (checked on a
+    purity_points x purity_points grid over the patch). Returns (N, S, S, 3) uint8, (N,) int32.
+    """
+    ticks = np.linspace(-0.45, 0.45, purity_points) * spec.size_m
+    offsets = np.stack(np.meshgrid(ticks, ticks), -1).reshape(-1, 2)
+
+    @jax.jit
+    def one(frame, pose):
+        poses = jnp.concatenate([jnp.asarray(centres), jnp.zeros((len(centres), 1))], -1)
+        patches, validity = extract_patches(camera, frame, jnp.zeros(3), poses, spec)
+        points = base_to_world(pose, jnp.asarray(centres)[:, None, :] + jnp.asarray(offsets)[None])
+        classes = terrain_at(world, points)
+        pure = jnp.all(classes == classes[:, :1], axis=1)
+        return patches, classes[:, 0], (validity >= 1.0) & pure
+
+    out_p, out_c = [], []
+    for frame, pose in zip(frames, true_poses, strict=True):
+        p, c, keep = (np.asarray(a) for a in one(jnp.asarray(frame), jnp.asarray(pose, jnp.float32)))
+        out_p.append(p[keep])
+        out_c.append(c[keep])
+    return np.concatenate(out_p), np.concatenate(out_c).astype(np.int32)
+
+
+# --------------------------------------------------------------------------- navigation graph
+
+
+def path_mask(world: World, classes: Sequence[str], clearance_m: float) -> np.ndarray:
+    """(rows, cols) bool: cells of the path classes, clear of obstacles by clearance_m."""
+    ids = [world.class_names.index(c) for c in classes if c in world.class_names]
+    rows, cols = world.shape
+    x0, y0, _, _ = world_bounds(world)
+    xs = x0 + (np.arange(cols) + 0.5) * world.cell_m
+    ys = y0 + (np.arange(rows) + 0.5) * world.cell_m
+    X, Y = np.meshgrid(xs, ys)
+    clear = np.asarray(obstacle_distance(world, jnp.asarray(np.stack([X, Y], -1), jnp.float32))) >= clearance_m
+    return np.isin(np.asarray(world.class_map), ids) & clear
+
+
+def navigation_graph(world: World, classes: Sequence[str] | None = None, clearance_m: float = 0.5):
+    """The annotated graph: skeleton (centre lines) of the path classes as (nodes_xy (V, 2), adjacency).
+
+    Nodes are skeleton cells, edges join 8-neighbours with their length in metres.
+    """
+    base = world.name.replace("-novel", "")
+    classes = ANNOTATED_PATH_CLASSES[base] if classes is None else classes
+    skeleton = skeletonize(path_mask(world, classes, clearance_m))
+    r, c = np.nonzero(skeleton)
+    index = -np.ones(skeleton.shape, int)
+    index[r, c] = np.arange(len(r))
+    x0, y0, _, _ = world_bounds(world)
+    nodes = np.stack([x0 + (c + 0.5) * world.cell_m, y0 + (r + 0.5) * world.cell_m], -1)
+    src, dst, w = [], [], []
+    for dr, dc in ((0, 1), (1, 0), (1, 1), (1, -1)):
+        rr, cc = r + dr, c + dc
+        ok = (rr >= 0) & (rr < skeleton.shape[0]) & (cc >= 0) & (cc < skeleton.shape[1])
+        j = np.full(len(r), -1)
+        j[ok] = index[rr[ok], cc[ok]]
+        keep = j >= 0
+        src.append(np.arange(len(r))[keep])
+        dst.append(j[keep])
+        w.append(np.full(keep.sum(), np.hypot(dr, dc) * world.cell_m))
+    src, dst, w = np.concatenate(src), np.concatenate(dst), np.concatenate(w)
+    adjacency = coo_matrix((np.concatenate([w, w]), (np.concatenate([src, dst]), np.concatenate([dst, src]))),
+                           shape=(len(nodes), len(nodes))).tocsr()
+    return nodes, adjacency
+
+
+def graph_route(nodes: np.ndarray, adjacency, start_xy: np.ndarray, goal_xy: np.ndarray,
+                spacing_m: float = 1.0) -> np.ndarray:
+    """(W, 2) waypoints: start, along the graph's shortest path between the nodes nearest start
+    and goal, then goal; resampled every spacing_m."""
+    a = int(np.argmin(np.linalg.norm(nodes - start_xy, axis=1)))
+    b = int(np.argmin(np.linalg.norm(nodes - goal_xy, axis=1)))
+    _, predecessors = dijkstra(adjacency, indices=a, return_predecessors=True)
+    if b != a and predecessors[b] < 0:
+        raise ValueError("start and goal are on disconnected parts of the navigation graph")
+    chain = [b]
+    while chain[-1] != a:
+        chain.append(int(predecessors[chain[-1]]))
+    route = np.vstack([start_xy, nodes[chain[::-1]], goal_xy])
+    return resample_polyline(route, spacing_m)
+
+
+def resample_polyline(points: np.ndarray, spacing_m: float) -> np.ndarray:
+    seg = np.linalg.norm(np.diff(points, axis=0), axis=1)
+    s = np.concatenate([[0.0], np.cumsum(seg)])
+    t = np.append(np.arange(0.0, s[-1], spacing_m), s[-1])
+    return np.column_stack([np.interp(t, s, points[:, 0]), np.interp(t, s, points[:, 1])])
+
+
+def lookahead_goal(route: np.ndarray, xy: np.ndarray, lookahead_m: float) -> np.ndarray:
+    """The route point `lookahead_m` past the route's point nearest to xy (the carrot)."""
+    i = int(np.argmin(np.linalg.norm(route - xy, axis=1)))
+    seg = np.linalg.norm(np.diff(route[i:], axis=0), axis=1)
+    ahead = np.searchsorted(np.cumsum(seg), lookahead_m)
+    return route[min(i + ahead + 1, len(route) - 1)]
