@@ -11,12 +11,12 @@ import numpy as np
 import pytest
 from hypothesis import assume, given, settings
 from hypothesis import strategies as st
+from planner_reference import STEP_M, ref_contact, ref_pose
 
 from vrlpap_jax.planner import PlannerConfig, along_arc, arc_length, arc_pose, arc_samples, candidates
 from vrlpap_jax.planner.costs import clearance, contact_distance, free_path_length
 
 POSE_TOL_M = 2e-5  # float32 arc points vs float64 circle formulas, arcs up to 6 m
-STEP_M = 1e-3  # reference stepping of the footprint
 FPL_TOL_M = STEP_M + 2e-4  # one reference step plus float32 error
 SHELL_M = 2e-3  # the reference box is grown / shrunk by this to bracket grazing contacts
 CLEAR_TOL_M = 2e-4  # clearance vs a finely sampled centre line
@@ -24,26 +24,6 @@ BOX = PlannerConfig().footprint_box  # (front, rear, half width) of the Jackal p
 
 curvatures = st.floats(-2.5, 2.5, width=32, allow_subnormal=False) | st.sampled_from(
     [0.0, 1e-7, -1e-7, 2.5, -2.5, 1e-3])
-
-
-def ref_pose(c: float, s: np.ndarray) -> np.ndarray:
-    if c == 0.0:
-        return np.stack([s, np.zeros_like(s), np.zeros_like(s)], -1)
-    r = 1.0 / c
-    return np.stack([r * np.sin(s / r), r - r * np.cos(s / r), s / r], -1)
-
-
-def ref_contact(c: float, pts: np.ndarray, box, max_s: float) -> np.ndarray:
-    """First s in [0, max_s] (1 mm steps) at which each point lies in the box; inf if never."""
-    front, rear, hw = box
-    s = np.arange(0.0, max_s + STEP_M, STEP_M)
-    pose = ref_pose(c, s)
-    d = pts[None, :, :] - pose[:, None, :2]
-    ct, st_ = np.cos(pose[:, 2])[:, None], np.sin(pose[:, 2])[:, None]
-    bx, by = ct * d[..., 0] + st_ * d[..., 1], -st_ * d[..., 0] + ct * d[..., 1]
-    inside = (bx >= -rear) & (bx <= front) & (np.abs(by) <= hw)
-    first = np.where(inside.any(0), s[np.argmax(inside, 0)], np.inf)
-    return first
 
 
 MAX_POINTS = 30
