@@ -1,0 +1,80 @@
+"""`vrlpap train` and `vrlpap cost`: learn f_vis and J_c from demos; score a folder of patch photos.
+
+register_* only declare arguments (no JAX import); run_* do the work.
+"""
+
+from __future__ import annotations
+
+import argparse
+from pathlib import Path
+
+from vrlpap_jax.commands import add_config_arguments, config_from_args
+
+IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg", ".bmp")
+
+
+def register_train(sub) -> None:
+    p = sub.add_parser("train", help="learn the visual embedding and the preference cost from demonstrations",
+                       description="Mines triplets from the demos, trains f_vis (L_vis) then J_c (L_c), writing "
+                                   "checkpoints, the resolved config and metrics.jsonl into --out.")
+    p.add_argument("--demos", type=Path, nargs="+", required=True, metavar="DIR",
+                   help="demo directories, or directories holding demos (vrlpap_jax.io.demo format)")
+    p.add_argument("--out", type=Path, required=True, metavar="RUN", help="run directory to write")
+    p.add_argument("--resume", action="store_true", help="continue RUN from its latest checkpoint")
+    p.add_argument("--init", type=Path, metavar="RUN", help="start from another run's params (fine-tuning)")
+    add_config_arguments(p)
+    p.set_defaults(run=run_train)
+
+
+def run_train(args: argparse.Namespace) -> int:
+    from vrlpap_jax.training import load_demos, train
+
+    config = config_from_args(args)
+    demos = load_demos(args.demos)
+    result = train(config, demos, args.out, resume=args.resume, init_run=args.init)
+    last = result.metrics[-1] if result.metrics else {}
+    summary = ", ".join(f"{k} {last[k]:.4f}" for k in ("loss_vis", "loss_cost", "cost_order") if k in last)
+    print(f"trained {result.step} steps into {result.run_dir}" + (f" ({summary})" if summary else ""))
+    return 0
+
+
+def register_cost(sub) -> None:
+    p = sub.add_parser("cost", help="score a folder of top-down ground patch photos with a trained model",
+                       description="Resizes every image in --images to the model's patch size and writes "
+                                   '{"file name": cost} as JSON.')
+    p.add_argument("--run", type=Path, required=True, help="training run directory (from vrlpap train)")
+    p.add_argument("--images", type=Path, required=True, help="folder of top-down patch photos (PNG/JPEG)")
+    p.add_argument("--out", type=Path, required=True, help="output JSON file")
+    p.add_argument("--batch-size", type=int, default=256, help="patches per forward pass (default 256)")
+    p.set_defaults(run=run_cost)
+
+
+def run_cost(args: argparse.Namespace) -> int:
+    import json
+
+    import jax
+    import numpy as np
+
+    from vrlpap_jax.errors import VrlpapError
+    from vrlpap_jax.inference import load_run, resize_patches
+    from vrlpap_jax.io.atomic import atomic_write_text
+    from vrlpap_jax.io.images import read_image
+
+    if not args.images.is_dir():
+        raise VrlpapError(f"{args.images}: no such directory (expected a folder of patch photos)")
+    files = sorted(p for p in args.images.iterdir() if p.suffix.lower() in IMAGE_SUFFIXES)
+    if not files:
+        raise VrlpapError(f"{args.images}: no images ({', '.join(IMAGE_SUFFIXES)}) in this folder")
+    run = load_run(args.run)
+    cost = jax.jit(run.cost)
+    scores: dict[str, float] = {}
+    for start in range(0, len(files), args.batch_size):
+        chunk = files[start:start + args.batch_size]
+        patches = resize_patches([read_image(p) for p in chunk], run.patch.size_px)
+        padded = np.zeros((args.batch_size, *patches.shape[1:]), np.uint8)  # one shape: one compile
+        padded[:len(chunk)] = patches
+        values = np.asarray(cost(run.params, padded))[:len(chunk)]
+        scores.update({p.name: float(v) for p, v in zip(chunk, values, strict=True)})
+    atomic_write_text(args.out, json.dumps(scores, indent=2))
+    print(f"scored {len(scores)} images with {args.run} (step {run.step}): {args.out}")
+    return 0
