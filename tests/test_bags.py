@@ -361,6 +361,56 @@ def test_truncated_bags_fail_with_a_clear_error(recording, tmp_path):
         bag_info([lone])
 
 
+@needs_bag
+def test_reindex_salvages_the_readable_part_of_a_truncated_bag(tmp_path, capsys):
+    half = tmp_path / "half.bag"
+    half.write_bytes(REAL_BAG.read_bytes()[: REAL_BAG.stat().st_size // 2])
+    assert cli_main(["bag-info", str(half)]) == 2
+    assert "vrlpap bag-reindex" in capsys.readouterr().err
+    assert cli_main(["bag-reindex", str(half), "--out", str(tmp_path / "fixed.bag")]) == 0
+    t_full, poses_full = read_poses([REAL_BAG], ODOM)
+    t, poses = read_poses([tmp_path / "fixed.bag"], ODOM)
+    # bz2 chunks decode only whole: the complete chunks (about 28 of 61 s) come back exactly.
+    assert 0.4 * len(t_full) < len(t) < 0.5 * len(t_full)
+    np.testing.assert_array_equal(t, t_full[: len(t)])
+    np.testing.assert_array_equal(poses, poses_full[: len(t)])
+
+
+def test_reindex_keeps_the_messages_of_a_partly_written_lz4_chunk(recording, tmp_path):
+    from rosbags.highlevel import AnyReader
+    from rosbags.rosbag1 import Writer
+
+    from vrlpap_jax.io.bags import reindex_ros1_bag
+
+    # The recording again as an LZ4 bag of ONE chunk, cut in its middle: only a reader of partly
+    # written chunks gets anything back.
+    with AnyReader([recording.bags["ros1"]]) as reader:
+        messages = [(c.topic, c.msgtype, c.msgdef.data, c.digest, t, bytes(raw))
+                    for c, t, raw in reader.messages()]
+    src = tmp_path / "lz4.bag"
+    writer = Writer(src)
+    writer.set_compression(Writer.CompressionFormat.LZ4)
+    writer.chunk_threshold = 1 << 40  # never start a second chunk (rosbags has no setter)
+    conns = {}
+    with writer:
+        for topic, msgtype, msgdef, digest, t, raw in messages:
+            if topic not in conns:
+                conns[topic] = writer.add_connection(topic, msgtype, msgdef=msgdef, md5sum=digest)
+            writer.write(conns[topic], t, raw)
+    data = src.read_bytes()
+    cut = tmp_path / "cut.bag"
+    cut.write_bytes(data[: int(len(data) * 0.55)])
+    stats = reindex_ros1_bag(cut, tmp_path / "fixed.bag")
+    with AnyReader([tmp_path / "fixed.bag"]) as reader:
+        salvaged = [(c.topic, t, bytes(raw)) for c, t, raw in reader.messages()]
+    original = {(topic, t, raw) for topic, _, _, _, t, raw in messages}
+    assert set(salvaged) <= original  # byte-exact, nothing invented
+    assert stats["chunks"] == 1
+    assert len(salvaged) == stats["messages"] > 0.45 * len(messages)
+    report = import_bag([tmp_path / "fixed.bag"], tmp_path / "demos", IMAGE, ODOM, calibration=recording.calibration)
+    assert report.demos
+
+
 # --------------------------------------------------------------------------- frames and alignment
 
 

@@ -107,7 +107,8 @@ def open_bag(paths: Sequence[Path]) -> Iterator:
     except (AnyReaderError, OSError, ValueError, KeyError, struct.error) as e:
         detail = " ".join(str(a) for a in e.args) or type(e).__name__
         hint = (" The bag looks truncated or damaged: a recording cut off before it was closed has no "
-                "index (ROS 1: `rosbag reindex`; ROS 2: `ros2 bag reindex`).") if _looks_truncated(detail) else ""
+                "index (ROS 1: `vrlpap bag-reindex BAG --out FIXED.bag` keeps what is there; ROS 2: "
+                "`ros2 bag reindex`).") if _looks_truncated(detail) else ""
         raise BagError(f"{names}: cannot read the bag ({detail}).{hint}") from None
     try:
         yield reader
@@ -130,6 +131,130 @@ def _read_all(reader, connections, what: str) -> Iterator[tuple]:
             raise
         raise BagError(f"{', '.join(map(str, reader.paths))}: reading {what} failed ({type(e).__name__}: {e}). "
                        "The bag looks truncated or damaged.") from None
+
+
+# --------------------------------------------------------------------------- reindexing ROS 1 bags
+
+ROS1_MAGIC = b"#ROSBAG V2.0\n"
+OP_MESSAGE, OP_BAG_HEADER, OP_CHUNK, OP_CONNECTION = 0x02, 0x03, 0x05, 0x07
+
+
+def _ros1_records(buf: bytes, pos: int = 0, partial: bool = False) -> Iterator[tuple[dict[bytes, bytes], bytes]]:
+    """(header fields, data) of each complete ROS 1 record in buf[pos:]; stops at the first
+    incomplete one (a truncated file), which is yielded with the data there is when `partial`."""
+    n = len(buf)
+    while pos + 4 <= n:
+        (hlen,) = struct.unpack_from("<I", buf, pos)
+        if pos + 8 + hlen > n:
+            return
+        header = buf[pos + 4: pos + 4 + hlen]
+        (dlen,) = struct.unpack_from("<I", buf, pos + 4 + hlen)
+        start = pos + 8 + hlen
+        cut = start + dlen > n
+        if cut and not partial:
+            return
+        fields, p = {}, 0
+        while p + 4 <= hlen:
+            (flen,) = struct.unpack_from("<I", header, p)
+            key, sep, value = header[p + 4: p + 4 + flen].partition(b"=")
+            if not sep or p + 4 + flen > hlen:
+                return  # garbage: the rest of the file cannot be trusted
+            fields[key] = value
+            p += 4 + flen
+        yield fields, buf[start: start + dlen]
+        if cut:
+            return
+        pos = start + dlen
+
+
+def _decompress_partial(data: bytes, compression: bytes) -> bytes:
+    """A chunk's records; a chunk cut off by truncation yields what decompresses."""
+    if compression == b"none":
+        return data
+    if compression == b"bz2":
+        import bz2
+
+        return bz2.BZ2Decompressor().decompress(data)
+    if compression == b"lz4":
+        import lz4.frame
+
+        return lz4.frame.LZ4FrameDecompressor().decompress(data)
+    raise BagError(f"chunk compression {compression.decode(errors='replace')!r} is not supported")
+
+
+def reindex_ros1_bag(src: str | os.PathLike, dst: str | os.PathLike) -> dict:
+    """Rewrites the readable part of a ROS 1 bag (e.g. one cut off while recording, which has no
+    index) as a new, indexed bag at `dst` that any reader opens. Returns counts of what was kept.
+
+    Reads the chunks in file order and keeps every complete connection and message record,
+    including those of a last, partly written chunk. Like `rosbag reindex`, without ROS.
+    """
+    from rosbags.rosbag1 import Writer
+
+    src, dst = Path(src), Path(dst)
+    buf = src.read_bytes()
+    if not buf.startswith(ROS1_MAGIC):
+        raise BagError(f"{src}: not a ROS 1 bag (no '#ROSBAG V2.0' magic)")
+    if dst.exists():
+        raise BagError(f"{dst}: already exists")
+    connections: dict[int, dict[bytes, bytes]] = {}
+    kept: dict[int, object] = {}
+    stats = {"chunks": 0, "messages": 0, "connections": 0, "bytes_read": len(buf)}
+    tmp = dst.with_name(f".{dst.name}.tmp")
+    tmp.unlink(missing_ok=True)
+    records = list(_ros1_records(buf, len(ROS1_MAGIC), partial=True))
+    chunks = [(f, d) for f, d in records if f.get(b"op") == bytes([OP_CHUNK])]
+    writer = Writer(tmp)
+    compression = chunks[0][0].get(b"compression", b"none") if chunks else b"none"
+    if compression in (b"bz2", b"lz4"):  # keep the source's chunk compression
+        writer.set_compression(Writer.CompressionFormat[compression.decode().upper()])
+    try:
+        with writer:
+            for fields, data in chunks:
+                stats["chunks"] += 1
+                try:
+                    inner = _decompress_partial(data, fields.get(b"compression", b"none"))
+                except (OSError, EOFError, RuntimeError, ValueError):
+                    continue  # an undecodable (truncated) last chunk
+                for rec, payload in _ros1_records(inner):
+                    op = rec.get(b"op")
+                    if op == bytes([OP_CONNECTION]):
+                        cid = struct.unpack("<I", rec[b"conn"])[0]
+                        connections[cid] = dict(_connection_fields(payload))
+                        connections[cid][b"topic"] = rec.get(b"topic", connections[cid].get(b"topic", b""))
+                    elif op == bytes([OP_MESSAGE]):
+                        cid = struct.unpack("<I", rec[b"conn"])[0]
+                        if cid not in connections:
+                            continue  # its connection record was lost
+                        if cid not in kept:
+                            c = connections[cid]
+                            pkg, _, name = c.get(b"type", b"").decode().partition("/")
+                            kept[cid] = writer.add_connection(
+                                c[b"topic"].decode(), f"{pkg}/msg/{name}",
+                                msgdef=c.get(b"message_definition", b"").decode(),
+                                md5sum=c.get(b"md5sum", b"").decode(),
+                                callerid=c[b"callerid"].decode() if b"callerid" in c else None,
+                                latching=int(c[b"latching"]) if c.get(b"latching", b"").isdigit() else None)
+                        sec, nsec = struct.unpack("<II", rec[b"time"])
+                        writer.write(kept[cid], sec * 1_000_000_000 + nsec, payload)
+                        stats["messages"] += 1
+        stats["connections"] = len(kept)
+        if not stats["messages"]:
+            raise BagError(f"{src}: no complete message records found; nothing to reindex")
+        os.replace(tmp, dst)
+    finally:
+        tmp.unlink(missing_ok=True)
+    return stats
+
+
+def _connection_fields(payload: bytes) -> Iterator[tuple[bytes, bytes]]:
+    """The name=value fields of a connection record's data (topic, type, md5sum, message_definition...)."""
+    p = 0
+    while p + 4 <= len(payload):
+        (flen,) = struct.unpack_from("<I", payload, p)
+        key, _, value = payload[p + 4: p + 4 + flen].partition(b"=")
+        yield key, value
+        p += 4 + flen
 
 
 # --------------------------------------------------------------------------- bag-info
