@@ -225,6 +225,9 @@ def test_bag_info_of_the_test_bags(recording):
         counts = {t.name: t.count for t in summary.topics}
         assert counts[IMAGE] == len(recording.stamps) + 1 and counts[ODOM] == 3060, kind
         assert summary.ros_version == (1 if kind == "ros1" else 2)
+        details = {t.name: t.detail for t in summary.topics}
+        assert details[IMAGE].startswith("160x90 ") and details[INFO].startswith("160x90 plumb_bob, fx 77.9")
+        assert details[ODOM] == "frame odom -> base_link"
 
 
 # --------------------------------------------------------------------------- import

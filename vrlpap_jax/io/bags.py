@@ -265,6 +265,7 @@ class TopicSummary:
     name: str
     msgtype: str
     count: int
+    detail: str = ""  # from its first message: image size and encoding, camera_info model, pose frames
 
 
 @dataclasses.dataclass(frozen=True)
@@ -315,11 +316,38 @@ def bag_info(paths: Sequence[str | os.PathLike]) -> BagSummary:
         for c in reader.connections:
             key = (c.topic, c.msgtype)
             counts[key] = counts.get(key, 0) + int(c.msgcount)
-        topics = tuple(TopicSummary(n, t, k) for (n, t), k in sorted(counts.items()))
+        topics = tuple(TopicSummary(n, t, k, _first_message_detail(reader, n, t) if k else "")
+                       for (n, t), k in sorted(counts.items()))
         count = int(reader.message_count)
         start, end = (reader.start_time * 1e-9, reader.end_time * 1e-9) if count else (0.0, 0.0)
         return BagSummary(paths=tuple(map(str, groups[0])), ros_version=2 if reader.is2 else 1,
                           start_s=float(start), end_s=float(end), message_count=count, topics=topics)
+
+
+def _first_message_detail(reader, topic: str, msgtype: str) -> str:
+    """One line about the first message of an image, camera_info or pose topic ("" for others)."""
+    if msgtype not in IMAGE_TYPES + CAMERA_INFO_TYPES + POSE_TYPES:
+        return ""
+    conns = [c for c in reader.connections if c.topic == topic and c.msgtype == msgtype]
+    try:
+        conn, _, raw = next(iter(reader.messages(connections=conns)))
+        msg = reader.deserialize(raw, conn.msgtype)
+        if msgtype == "sensor_msgs/msg/CompressedImage":
+            try:
+                rgb, _ = decode_frame(msg, msgtype)
+                return f"{rgb.shape[1]}x{rgb.shape[0]} {msg.format}"
+            except FrameError as e:
+                return f"first frame unusable: {e}"
+        if msgtype == "sensor_msgs/msg/Image":
+            return f"{msg.width}x{msg.height} {msg.encoding}"
+        if msgtype in CAMERA_INFO_TYPES:
+            K = np.asarray(getattr(msg, "K", getattr(msg, "k", np.zeros(9))))
+            state = "uncalibrated (K = 0)" if not np.any(K) else f"fx {K[0]:.1f}"
+            return f"{msg.width}x{msg.height} {msg.distortion_model or 'no model'}, {state}"
+        child = getattr(msg, "child_frame_id", "")
+        return f"frame {msg.header.frame_id or '?'}" + (f" -> {child}" if child else "")
+    except Exception as e:  # a summary must not fail on one odd message
+        return f"first message unreadable ({type(e).__name__})"
 
 
 def format_bag_info(summary: BagSummary) -> str:
@@ -330,10 +358,10 @@ def format_bag_info(summary: BagSummary) -> str:
              f"duration {summary.duration_s:.1f} s, {summary.message_count} messages"]
     width = max([len(t.name) for t in summary.topics] + [5])
     twidth = max([len(t.msgtype) for t in summary.topics] + [4])
-    lines.append(f"{'topic':<{width}}  {'type':<{twidth}}  {'count':>7}  rate")
+    lines.append(f"{'topic':<{width}}  {'type':<{twidth}}  {'count':>7}  {'rate':>8}  first message")
     for t in summary.topics:
         rate = t.count / summary.duration_s if summary.duration_s > 0 else 0.0
-        lines.append(f"{t.name:<{width}}  {t.msgtype:<{twidth}}  {t.count:>7}  {rate:.1f} Hz")
+        lines.append(f"{t.name:<{width}}  {t.msgtype:<{twidth}}  {t.count:>7}  {rate:>5.1f} Hz  {t.detail}".rstrip())
     lines.append(summary.verdict())
     return "\n".join(lines)
 

@@ -9,6 +9,7 @@ import argparse
 import dataclasses
 import json
 import sys
+import time
 from pathlib import Path
 
 from vrlpap_jax.commands import add_config_arguments, config_from_args
@@ -138,8 +139,12 @@ def run_import_bag(args: argparse.Namespace) -> int:
     if args.start is not None and args.end is not None and args.end <= args.start:
         raise VrlpapError(f"--end ({args.end}) must be after --start ({args.start})")
 
+    started = time.monotonic()
+
     def progress(done: int, total: int) -> None:
-        print(f"  frames {done}/{total}", file=sys.stderr, flush=True)
+        rate = done / max(time.monotonic() - started, 1e-9)
+        eta = (total - done) / rate if rate > 0 else float("inf")
+        print(f"  frames {done}/{total} ({rate:.0f}/s, ETA {eta:.0f} s)", file=sys.stderr, flush=True)
 
     report = import_bag(args.bags, args.out, args.image_topic, args.pose_topic,
                         camera_info_topic=args.camera_info_topic, calibration=calibration,
