@@ -19,6 +19,7 @@ from vrlpap_jax.io.costmap_export import (
     bev_to_grid,
     learned_cost_to_nav2,
     nav2_to_learned_cost,
+    odometry_window_to_grid,
     write_nav2_costmap,
 )
 from vrlpap_jax.projection import BevSpec
@@ -196,6 +197,31 @@ def test_bev_to_grid_puts_cells_at_their_ground_points():
     assert grid.shape == spec.shape[::-1]
     i, j = cell_of((x, y), spec.resolution_m, (ox, oy))
     assert grid[i, j] == 1.0 and grid.sum() == 1.0
+
+
+def test_planner_window_exports_with_its_cells_in_place(tmp_path):
+    import jax.numpy as jnp
+
+    from vrlpap_jax.planner.config import PlannerConfig
+    from vrlpap_jax.planner.costmap import CostMap, cell_centres
+
+    config = PlannerConfig(costmap_size_m=2.0, costmap_resolution_m=0.2)
+    n = config.costmap_cells
+    rng = np.random.default_rng(2)
+    cm = CostMap(costs=jnp.asarray(rng.uniform(0, 1, (n, n)), jnp.float32),
+                 seen=jnp.asarray(rng.uniform(size=(n, n)) > 0.3), origin=jnp.array([-7, 12], jnp.int32))
+    grid, origin = odometry_window_to_grid(cm.costs, cm.seen, cm.origin, config.costmap_resolution_m)
+    centres = np.asarray(cell_centres(cm, config))
+    for i, j in [(0, 0), (3, 7), (n - 1, 2)]:
+        r, c = cell_of(centres[i, j], config.costmap_resolution_m, origin)
+        if cm.seen[i, j]:
+            assert grid[r, c] == pytest.approx(float(cm.costs[i, j]))
+        else:
+            assert np.isnan(grid[r, c])
+    paths = write_nav2_costmap(tmp_path / "window", grid, config.costmap_resolution_m, origin, frame_id="odom")
+    occupancy, res, origin_read = map_server_load(paths["yaml"])
+    assert origin_read[:2] == pytest.approx([-1.4, 2.4]) and res == config.costmap_resolution_m
+    np.testing.assert_array_equal(occupancy == -1, np.isnan(grid))
 
 
 # --------------------------------------------------------------------------- accumulation

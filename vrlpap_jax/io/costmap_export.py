@@ -5,7 +5,8 @@ Grid convention (nav_msgs/OccupancyGrid's): `cost[i, j]` is the cell whose lower
 at origin + (j, i) * resolution in the grid frame, i.e. rows run along the grid's +y axis and
 columns along +x; `origin` = (x, y, yaw) is the pose of that corner of cell [0, 0] in the map
 frame. Images are written with the top row = the largest y (map_server flips them back).
-`bev_to_grid` converts the project's BEV layout (top row far, columns left to right).
+`bev_to_grid` converts the project's BEV layout (top row far, columns left to right), e.g. the
+planner's `local_costmap` read-out; `odometry_window_to_grid` the planner's rolling window.
 
 Nav2 cost bytes (nav2_costmap_2d/cost_values.hpp): 0 free, 1..252 graded, 253 inscribed, 254
 lethal, 255 unknown. Learned costs map to bytes by `learned_cost_to_nav2`:
@@ -194,6 +195,22 @@ def bev_to_grid(bev: np.ndarray, x_range_m: tuple[float, float], y_range_m: tupl
     """
     bev = np.asarray(bev)
     return np.swapaxes(bev[::-1, ::-1], 0, 1), (float(x_range_m[0]), float(y_range_m[0]))
+
+
+def odometry_window_to_grid(costs: np.ndarray, seen: np.ndarray, origin_cells, resolution_m: float
+                            ) -> tuple[np.ndarray, tuple[float, float, float]]:
+    """The planner's rolling window (vrlpap_jax/planner/costmap.py: cell [i, j] covers odometry x
+    cell origin_i + i and y cell origin_j + j) as a grid-convention map in the odometry frame.
+
+    costs, seen: (N, N); origin_cells: (2,) integer cell index of cell [0, 0]. Returns the (N, N)
+    float grid (NaN where never seen, rows along +y) and its origin (x, y, 0), ready for
+    `write_nav2_costmap(..., frame_id="odom")` or, with pose (x, y, 0) and local_origin_xy
+    (0, 0), for `accumulate_global_costmap`.
+    """
+    costs, seen = np.asarray(costs, dtype=np.float64), np.asarray(seen, dtype=bool)
+    grid = np.where(seen, costs, np.nan).T
+    ox, oy = (float(v) * resolution_m for v in np.asarray(origin_cells).ravel()[:2])
+    return grid, (ox, oy, 0.0)
 
 
 # --------------------------------------------------------------------------- accumulation
