@@ -553,6 +553,13 @@ def test_split_segments_cuts_at_gaps_stops_and_missing_poses():
     assert bounds == [(0.0, 1.9, "start"), (2.8, 4.0, "gap"), (6.0, 8.4, "stop"), (8.8, 9.9, "no pose")]
     assert dropped["no pose"] == 3 and dropped["stopped"] == 19
     assert np.array_equal(align.rate_limit(np.arange(0, 1, 1 / 30), 10.0), np.arange(0, 30, 3))
+    # Long pieces are cut into equal parts.
+    segs, _ = align.split_segments(t, np.stack([t, 0 * t, 0 * t], -1), np.ones(len(t), bool),
+                                   dataclasses.replace(cfg, max_duration_s=4.0))
+    assert [s.reason for s in segs] == ["start", "length", "length"]
+    sizes = [len(s.indices) for s in segs]
+    assert max(sizes) - min(sizes) <= 1 and all(t[s.indices[-1]] - t[s.indices[0]] <= 4.0 for s in segs)
+    assert np.array_equal(np.concatenate([s.indices for s in segs]), np.arange(len(t)))
 
 
 # --------------------------------------------------------------------------- imported demos train

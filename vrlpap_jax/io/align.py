@@ -132,6 +132,7 @@ class SplitConfig:
     min_stop_s: float = 2.0  # a stop at least this long ends a demo; its frames are dropped
     min_frames: int = 10  # shorter pieces are dropped
     min_length_m: float = 0.5  # pieces whose path is shorter than this are dropped
+    max_duration_s: float = 300.0  # longer pieces are cut into equal parts (frames of one demo are held in memory)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -140,7 +141,7 @@ class Segment:
 
     indices: np.ndarray  # (T,) int indices into the aligned frames
     length_m: float  # path length
-    reason: str  # what ended the piece before it: "start", "gap", "no pose", "stop"
+    reason: str  # what ended the piece before it: "start", "gap", "no pose", "stop", "length"
 
 
 def moving_mask(times_s: np.ndarray, poses: np.ndarray, config: SplitConfig) -> np.ndarray:
@@ -201,13 +202,17 @@ def split_segments(times_s: np.ndarray, poses: np.ndarray, pose_valid: np.ndarra
     def close(reason_for_this: str):
         if not current:
             return
-        idx = np.asarray(current, dtype=int)
-        steps = np.diff(poses[idx, :2], axis=0)
-        length = float(np.sum(np.hypot(steps[:, 0], steps[:, 1]))) if len(idx) > 1 else 0.0
-        if len(idx) >= config.min_frames and length >= config.min_length_m:
-            segments.append(Segment(indices=idx, length_m=length, reason=reason_for_this))
-        else:
-            dropped["short piece"] += len(idx)
+        whole = np.asarray(current, dtype=int)
+        # Pieces longer than max_duration_s are cut into equal parts (bounded memory per demo).
+        parts = max(1, int(np.ceil((times_s[whole[-1]] - times_s[whole[0]]) / config.max_duration_s)))
+        edges = times_s[whole[0]] + (times_s[whole[-1]] - times_s[whole[0]]) * np.arange(1, parts) / parts
+        for k, idx in enumerate(np.split(whole, np.searchsorted(times_s[whole], edges))):
+            steps = np.diff(poses[idx, :2], axis=0)
+            length = float(np.sum(np.hypot(steps[:, 0], steps[:, 1]))) if len(idx) > 1 else 0.0
+            if len(idx) >= config.min_frames and length >= config.min_length_m:
+                segments.append(Segment(indices=idx, length_m=length, reason=reason_for_this if k == 0 else "length"))
+            else:
+                dropped["short piece"] += len(idx)
 
     for t in range(T):
         if not keep[t]:
