@@ -3,11 +3,17 @@
 import dataclasses
 
 from configs.base import Config
+from sim.baselines import SegmentationConfig
+from sim.config import DemonstratorConfig, SimConfig
+from sim.evaluation import EvalConfig
 from vrlpap_jax.calibration import CameraConfig
 from vrlpap_jax.io.align import SplitConfig
 from vrlpap_jax.io.bags import BagImportConfig
+from vrlpap_jax.models import ModelConfig
 from vrlpap_jax.planner.config import PlannerConfig
 from vrlpap_jax.projection import PatchSpec, TileSpec
+from vrlpap_jax.training import TrainConfig
+from vrlpap_jax.triplets import TripletConfig
 
 
 def get_config() -> Config:
@@ -17,5 +23,15 @@ def get_config() -> Config:
         tiles=TileSpec(x_range_m=(0.6, 3.0), y_range_m=(-1.2, 1.2), patch=PatchSpec(size_px=16, resolution_m=0.025)),
         planner=PlannerConfig(num_arcs=11, samples_per_arc=24, horizon_m=3.0, costmap_size_m=7.0,
                               costmap_resolution_m=0.2),
+        model=ModelConfig(conv_features=(8, 16), dense_features=(32, 32), cost_features=(16, 16, 8)),
+        triplets=TripletConfig(max_triples_per_demo=20_000, max_frames_back=60),
+        train=TrainConfig(batch_size=64, vis_steps=300, cost_steps=200, steps_per_call=50, warmup_steps=20,
+                          checkpoint_every_steps=250, progress=False),
         bag_import=BagImportConfig(max_rate_hz=5.0, split=SplitConfig(min_frames=5, min_length_m=0.2)),
+        sim=SimConfig(world_size_m=20.0, max_obstacles=16, texture_px=64, episode_s=15.0, num_worlds=2,
+                      frames_per_chunk=25, demonstrator=DemonstratorConfig(min_straight_m=4.0, pair_attempts=60)),
+        eval=EvalConfig(train_demos=2, trajectories=2, trials=1, trajectory_s=20.0, park_trajectories=1,
+                        adapt_demos=3, adapt_demo_s=10.0, adapt_steps=30, adapt_trajectories=1,
+                        extended_world_size_m=40.0, extended_s=90.0,
+                        segmentation=SegmentationConfig(steps=60, batch_size=64)),
     )

@@ -1,0 +1,271 @@
+"""The evaluation report: report.md with the Table-1-style table and the other experiments, and
+figures (trajectories over the terrain map, learned cost maps, CDF plots, per-class costs)."""
+
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+from pathlib import Path
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from sim.baselines import labelled_tiles
+from sim.render import base_from_camera_of, camera_rays, render_rays
+from sim.worlds import World, cost_at, world_bounds, world_image
+from vrlpap_jax.io.atomic import atomic_write_text
+from vrlpap_jax.projection import base_to_world, tile_frame
+from vrlpap_jax.quality import kendall_tau
+
+COLOURS = {"vrlpap": "#e41a1c", "segmentation": "#377eb8", "annotated_geometric": "#4daf4a",
+           "pure_geometric": "#984ea3", "initial": "#ff7f00", "augmented": "#e41a1c", "reference": "white"}
+
+
+def _pyplot():
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    return plt
+
+
+def _save(fig, path: Path) -> str:
+    tmp = path.with_name(f".{path.name}.tmp.png")
+    fig.savefig(tmp, dpi=110, bbox_inches="tight")
+    os.replace(tmp, path)
+    _pyplot().close(fig)
+    return path.name
+
+
+def _map_axes(ax, world: World):
+    x0, y0, x1, y1 = world_bounds(world)
+    ax.imshow(world_image(world, px_per_m=6.0), extent=(x0, x1, y0, y1))
+    ax.set_xlim(x0, x1)
+    ax.set_ylim(y0, y1)
+    ax.set_xticks([])
+    ax.set_yticks([])
+
+
+def plot_trajectories(path: Path, world: World, tasks, runs: dict, title: str) -> str:
+    """One panel per task: the reference (white, dashed) and every planner's first trial."""
+    plt = _pyplot()
+    n = len(tasks)
+    fig, axes = plt.subplots(1, n, figsize=(4.2 * n, 4.4), squeeze=False)
+    for i, (ax, task) in enumerate(zip(axes[0], tasks, strict=True)):
+        _map_axes(ax, world)
+        ax.plot(*task.reference.T, "--", color="white", lw=2, label="reference (demonstrator)")
+        for name, results in runs.items():
+            traj = results[i][0]["trajectory"]
+            ax.plot(*traj.T, color=COLOURS.get(name, "k"), lw=1.6, label=name)
+        ax.plot(*task.start[:2], "o", color="white", ms=6)
+        ax.plot(*task.goals.T, "*", color="yellow", ms=12, mec="k")
+        ax.set_title(f"{title} {i + 1}")
+    axes[0][0].legend(loc="lower left", fontsize=7, framealpha=0.8)
+    return _save(fig, path)
+
+
+def learned_cost_map(world: World, camera, base_from_camera, tiles, cost_fn, params, poses: np.ndarray,
+                     cell_m: float = 0.4) -> np.ndarray:
+    """(rows, cols) mean learned cost of the patches seen from `poses`, NaN where never seen."""
+    rays = camera_rays(camera, jnp.asarray(base_from_camera))
+    x0, y0, x1, y1 = world_bounds(world)
+    rows, cols = int(np.ceil((y1 - y0) / cell_m)), int(np.ceil((x1 - x0) / cell_m))
+
+    @jax.jit
+    def one(pose):
+        frame = render_rays(rays, world, pose)
+        t = tile_frame(camera, frame, tiles)
+        return cost_fn(params, t.patches), base_to_world(pose, t.centres_m), t.validity >= tiles.patch.min_validity
+
+    total, count = np.zeros((rows, cols)), np.zeros((rows, cols))
+    for pose in poses:
+        c, xy, ok = (np.asarray(a) for a in one(jnp.asarray(pose, jnp.float32)))
+        col = ((xy[ok, 0] - x0) / cell_m).astype(int)
+        row = ((xy[ok, 1] - y0) / cell_m).astype(int)
+        inside = (row >= 0) & (row < rows) & (col >= 0) & (col < cols)
+        np.add.at(total, (row[inside], col[inside]), c[ok][inside])
+        np.add.at(count, (row[inside], col[inside]), 1)
+    with np.errstate(invalid="ignore"):
+        return np.where(count > 0, total / np.maximum(count, 1), np.nan)
+
+
+def survey_poses(world: World, spacing_m: float = 2.0) -> np.ndarray:
+    """Poses on a lattice over the world, four headings each: the robot looking everywhere."""
+    x0, y0, x1, y1 = world_bounds(world)
+    xs = np.arange(x0 + 1.0, x1 - 1.0, spacing_m)
+    ys = np.arange(y0 + 1.0, y1 - 1.0, spacing_m)
+    X, Y, H = np.meshgrid(xs, ys, np.arange(4) * np.pi / 2, indexing="ij")
+    return np.stack([X.ravel(), Y.ravel(), H.ravel()], -1).astype(np.float32)
+
+
+def plot_cost_maps(path: Path, world: World, learned: np.ndarray, title: str) -> str:
+    plt = _pyplot()
+    x0, y0, x1, y1 = world_bounds(world)
+    rows, cols = world.shape
+    xs = x0 + (np.arange(cols) + 0.5) * world.cell_m
+    ys = y0 + (np.arange(rows) + 0.5) * world.cell_m
+    X, Y = np.meshgrid(xs[::4], ys[::4])
+    hidden = np.asarray(cost_at(world, jnp.asarray(np.stack([X, Y], -1), jnp.float32)))
+    fig, axes = plt.subplots(1, 3, figsize=(14, 4.6))
+    _map_axes(axes[0], world)
+    axes[0].set_title("terrain")
+    im = axes[1].imshow(np.log10(hidden + 0.05), origin="lower", extent=(x0, x1, y0, y1), cmap="magma")
+    axes[1].set_title("hidden cost (log10), the demonstrator's")
+    fig.colorbar(im, ax=axes[1], fraction=0.046)
+    im = axes[2].imshow(learned, origin="lower", extent=(x0, x1, y0, y1), cmap="magma")
+    axes[2].set_title(f"learned J_c ({title})")
+    fig.colorbar(im, ax=axes[2], fraction=0.046)
+    for ax in axes[1:]:
+        ax.set_xticks([])
+        ax.set_yticks([])
+    return _save(fig, path)
+
+
+def per_class_costs(world: World, camera, base_from_camera, tiles, cost_fn, params, poses: np.ndarray):
+    """Mean learned cost of pure-class patches per class name, from frames rendered at `poses`."""
+    rays = camera_rays(camera, jnp.asarray(base_from_camera))
+    render = jax.jit(lambda p: render_rays(rays, world, p))
+    frames = np.stack([np.asarray(render(jnp.asarray(p))) for p in poses])
+    patches, labels = labelled_tiles(camera, frames, poses, world, tiles.centres(), tiles.patch)
+    costs = np.asarray(jax.jit(cost_fn)(params, jnp.asarray(patches)))
+    return {world.class_names[c]: float(costs[labels == c].mean()) for c in np.unique(labels)}, \
+        {world.class_names[c]: int(np.sum(labels == c)) for c in np.unique(labels)}
+
+
+def plot_class_costs(path: Path, learned: dict, hidden: dict, tau: float) -> str:
+    plt = _pyplot()
+    names = sorted(learned, key=lambda n: hidden[n])
+    fig, ax = plt.subplots(figsize=(7, 3.6))
+    x = np.arange(len(names))
+    ax.bar(x - 0.2, [learned[n] for n in names], 0.4, label="learned J_c (mean over patches)")
+    ax2 = ax.twinx()
+    ax2.bar(x + 0.2, [hidden[n] for n in names], 0.4, color="grey", label="hidden cost")
+    ax.set_xticks(x, names, rotation=30)
+    ax.set_ylabel("learned cost")
+    ax2.set_ylabel("hidden cost")
+    ax.set_title(f"per-class costs, Kendall tau = {tau:.2f}")
+    fig.legend(loc="upper left", fontsize=8)
+    return _save(fig, path)
+
+
+def plot_cdf(path: Path, park: dict) -> str:
+    plt = _pyplot()
+    fig, ax = plt.subplots(figsize=(5.5, 3.8))
+    for name, r in park.items():
+        ax.plot(r["cdf"]["distance_m"], r["cdf"]["fraction"], color=COLOURS.get(name, "k"), label=name)
+    ax.set_xlabel("distance to the reference (m)")
+    ax.set_ylabel("share of the run")
+    ax.set_title("park: distance to the reference")
+    ax.grid(alpha=0.3)
+    ax.legend()
+    return _save(fig, path)
+
+
+def plot_single(path: Path, world: World, reference: np.ndarray, trajectory: np.ndarray, goals, title: str) -> str:
+    plt = _pyplot()
+    fig, ax = plt.subplots(figsize=(6.5, 6.5))
+    _map_axes(ax, world)
+    ax.plot(*reference.T, "--", color="white", lw=2, label="reference")
+    ax.plot(*trajectory.T, color=COLOURS["vrlpap"], lw=1.6, label="VRL-PAP")
+    ax.plot(*np.asarray(goals).T, "*", color="yellow", ms=14, mec="k")
+    ax.set_title(title)
+    ax.legend(loc="lower left", fontsize=8)
+    return _save(fig, path)
+
+
+def _git_commit() -> str:
+    try:
+        return subprocess.run(["git", "rev-parse", "--short", "HEAD"], capture_output=True, text=True, check=True,
+                              cwd=Path(__file__).parent).stdout.strip()
+    except (OSError, subprocess.CalledProcessError):
+        return "unknown"
+
+
+def _pm(row: dict, key: str, fmt: str = "{:.2f}") -> str:
+    return f"{fmt.format(row[key])} ± {fmt.format(row[key + '_std'])}"
+
+
+def write_report(out: Path, config, results: dict, ctx: dict) -> Path:
+    """Figures and report.md into `out` (results.json is written by the caller)."""
+    camera, tiles = ctx["camera"], ctx["tiles"]
+    from vrlpap_jax.calibration import calibration_from_config
+
+    T = base_from_camera_of(calibration_from_config(config.camera))
+    campus, tasks, runs = ctx["campus"]
+    park, park_tasks, park_results = ctx["park"]
+    adapt_world, adapt_tasks, adapt_runs = ctx["adapt"]
+    ext_world, ext_task, ext = ctx["extended"]
+    run = ctx["vrlpap_run"]
+    figs = {"campus": plot_trajectories(out / "campus_trajectories.png", campus, tasks, runs, "campus trajectory"),
+            "park_cdf": plot_cdf(out / "park_cdf.png", park_results),
+            "park": plot_trajectories(out / "park_trajectories.png", park, park_tasks,
+                                      {k: [[{"trajectory": t}] for t in v["trajectories"]]
+                                       for k, v in park_results.items()}, "park trajectory"),
+            "adapt": plot_trajectories(out / "adaptability.png", adapt_world, adapt_tasks, adapt_runs, "novel terrain"),
+            "extended": plot_single(out / "extended.png", ext_world, ext_task.reference, ext["trajectory"],
+                                    ext_task.goals, "extended deployment (park)")}
+    poses = survey_poses(campus, 3.0)
+    learned = learned_cost_map(campus, camera, T, tiles, run.cost, run.params, poses)
+    figs["costmap"] = plot_cost_maps(out / "campus_costmap.png", campus, learned, "VRL-PAP")
+    class_cost, class_count = per_class_costs(campus, camera, T, tiles, run.cost, run.params, poses[::7])
+    hidden = {n: float(np.asarray(campus.class_costs)[campus.class_names.index(n)]) for n in class_cost}
+    names = list(class_cost)
+    tau = kendall_tau([class_cost[n] for n in names], [hidden[n] for n in names]) if len(names) > 1 else float("nan")
+    figs["class_costs"] = plot_class_costs(out / "class_costs.png", class_cost, hidden, tau)
+    results["class_costs"] = {"learned": class_cost, "hidden": hidden, "patches": class_count, "kendall_tau": tau}
+
+    lines = ["# VRL-PAP in simulation: evaluation report\n",
+             f"Commit `{_git_commit()}`, config `{config.eval}` (resolved config: `config.json`), devices "
+             f"{results['devices']}. Total wall time {results['timings_s']['total_s'] / 60:.1f} min.\n",
+             f"Training: {results['training']['demos']} demos, {results['training']['driving_s']:.0f} s of driving "
+             f"in {', '.join(results['training']['worlds'])} worlds (unlabelled for VRL-PAP; the segmentation "
+             f"baseline also read their ground-truth labels: {results['training']['segmentation_labels']}).\n",
+             "## Table 1: campus, four trajectories (mean ± std over trials)\n",
+             "Hausdorff: the paper's sum form h(A,B) + h(B,A), and the max form max(h(A,B), h(B,A)), metres, "
+             "to the demonstrator's reference route. Off-path: seconds on terrain classes the reference avoids. "
+             "Interventions: the safety operator (collision, unsafe terrain, no progress).\n",
+             "| trajectory | planner | Hausdorff (sum) m | Hausdorff (max) m | off-path s | interventions | reached |",
+             "|---|---|---|---|---|---|---|"]
+    for row in sorted(results["table"], key=lambda r: (r["trajectory"], r["planner"])):
+        lines.append(f"| {row['trajectory']} | {row['planner']} | {_pm(row, 'hausdorff_m')} | "
+                     f"{_pm(row, 'hausdorff_max_m')} | {_pm(row, 'off_path_s', '{:.1f}')} | "
+                     f"{_pm(row, 'interventions', '{:.1f}')} | {row['reached']:.2f} |")
+    lines += ["", f"![campus trajectories]({figs['campus']})", "",
+              f"![learned cost map]({figs['costmap']})", "",
+              f"Per-class learned cost vs hidden cost (Kendall τ = {tau:.2f}):", "",
+              "| class | learned J_c | hidden cost | patches |", "|---|---|---|---|"]
+    for n in sorted(names, key=lambda n: hidden[n]):
+        lines.append(f"| {n} | {class_cost[n]:.3f} | {hidden[n]:.2f} | {class_count[n]} |")
+    lines += ["", f"![class costs]({figs['class_costs']})", "", "## Park: distance to the reference\n",
+              "| planner | within 0.5 m | within 1 m | within 2 m | interventions |", "|---|---|---|---|---|"]
+    for name, r in results["park"].items():
+        d, f = np.asarray(r["cdf"]["distance_m"]), np.asarray(r["cdf"]["fraction"])
+        at = [float(np.interp(x, d, f)) for x in (0.5, 1.0, 2.0)]
+        lines.append(f"| {name} | {at[0]:.2f} | {at[1]:.2f} | {at[2]:.2f} | {r['interventions']} |")
+    lines += ["", f"![park CDF]({figs['park_cdf']}) ![park]({figs['park']})", "",
+              "## Adaptability: novel terrain\n",
+              f"Fine-tuned on {results['adaptability']['fine_tune']['demos']} demos, "
+              f"{results['adaptability']['fine_tune']['driving_s']:.0f} s of driving, "
+              f"{results['adaptability']['fine_tune']['wall_s']:.0f} s wall time.\n",
+              "| planner | Hausdorff (sum) m | Hausdorff (max) m | off-path s | on novel s | interventions |",
+              "|---|---|---|---|---|---|"]
+    for name in ("initial", "augmented", "segmentation"):
+        r = results["adaptability"][name]
+        lines.append(f"| {name} | {_pm(r, 'hausdorff_m')} | {_pm(r, 'hausdorff_max_m')} | "
+                     f"{_pm(r, 'off_path_s', '{:.1f}')} | {_pm(r, 'novel_s', '{:.1f}')} | "
+                     f"{_pm(r, 'interventions', '{:.1f}')} |")
+    e = results["extended"]
+    lines += ["", f"![adaptability]({figs['adapt']})", "", "## Extended deployment (park)\n",
+              f"{e['goals']} sequential goals, reference {e['reference_length_m']:.0f} m; VRL-PAP drove "
+              f"{e['length_m']:.0f} m in {e['duration_s']:.0f} s, reached all goals: {e['reached_all']}, "
+              f"interventions: {e['interventions']}, within 1 m of the reference: {e['within_1m_fraction']:.0%}.\n",
+              f"![extended]({figs['extended']})", "", "## Timings (s)\n",
+              "| step | seconds |", "|---|---|"]
+    lines += [f"| {k} | {v:.0f} |" for k, v in results["timings_s"].items()]
+    path = out / "report.md"
+    atomic_write_text(path, "\n".join(lines) + "\n")
+    atomic_write_text(out / "results.json", json.dumps(results, indent=2, default=str))
+    return path
