@@ -261,7 +261,7 @@ def choose_episodes(world: World, seed: int, num: int, config: DemonstratorConfi
     rng = np.random.default_rng([seed, 5393])
     found: list[Episode] = []
     planned = 0
-    for start, goal in candidate_pairs(grid, rng, config.pair_attempts * 20, min_straight, max_straight,
+    for start, goal in candidate_pairs(grid, rng, max(20_000, 50 * config.pair_attempts), min_straight, max_straight,
                                        constants.FOOTPRINT_RADIUS_M + config.obstacle_margin_m):
         if any(np.linalg.norm(e.start_xy - start) < 1.0 and np.linalg.norm(e.goal_xy - goal) < 1.0 for e in found):
             continue

@@ -316,28 +316,38 @@ def observe(sim: Sim, world: World, state: State, key: jax.Array) -> Observation
         terrain=terrain_at(world, pose[:2]), time_s=state.time_s)
 
 
-def reset(sim: Sim, world: World, pose: jax.Array, key: jax.Array) -> tuple[State, Observation]:
-    """The robot at rest at world pose (x, y, theta); odometry starts at the true pose."""
-    frame_key, state_key = jax.random.split(key)
+def reset_state(sim: Sim, world: World, pose: jax.Array, key: jax.Array) -> State:
+    """The robot at rest at world pose (x, y, theta); odometry starts at the true pose. No sensing."""
     pose = jnp.asarray(pose, jnp.float32)
     model = world_model(sim.robot, sim.robot.model, world, pose[:2])
-    state = State(data=reset_data(sim.robot, model, pose), odom_pose=pose, time_s=jnp.zeros((), jnp.float32),
-                  key=state_key)
-    return state, observe(sim, world, state, frame_key)
+    return State(data=reset_data(sim.robot, model, pose), odom_pose=pose, time_s=jnp.zeros((), jnp.float32), key=key)
 
 
-def step(sim: Sim, world: World, state: State, command: jax.Array,
-         model: mjx.Model | None = None) -> tuple[State, Observation]:
-    """One control period (1 / camera_hz s) holding command (v m/s, omega rad/s), then sense.
-
-    model: this world's MJX model (e.g. one row of `batched_model` under vmap); default: the
-    robot's. The obstacle slots and the ground friction are refreshed from `world` either way.
-    """
-    odom_key, frame_key, next_key = jax.random.split(state.key, 3)
+def advance(sim: Sim, world: World, state: State, command: jax.Array, model: mjx.Model | None = None) -> State:
+    """One control period (1 / camera_hz s) holding command (v m/s, omega rad/s): physics and
+    odometry, no sensing. model: this world's MJX model (e.g. one row of `batched_model` under
+    vmap); default the robot's. Obstacle slots and ground friction are refreshed from `world`."""
+    odom_key, next_key = jax.random.split(state.key)
     before = true_pose(state.data)
     model = sim.robot.model if model is None else model
     data = control_step(sim.robot, model, state.data, wheel_speeds(command), world)
     delta = relative_pose(before, true_pose(data))
     odom = odometry_step(odom_key, state.odom_pose, delta, sim.odometry)
-    state = State(data=data, odom_pose=odom, time_s=state.time_s + sim.control_dt_s, key=next_key)
-    return state, observe(sim, world, state, frame_key)
+    return State(data=data, odom_pose=odom, time_s=state.time_s + sim.control_dt_s, key=next_key)
+
+
+def sense(sim: Sim, world: World, state: State) -> tuple[State, Observation]:
+    """Observation of the current state (camera frame, lidar, odometry); draws the frame's noise key."""
+    frame_key, next_key = jax.random.split(state.key)
+    return state.replace(key=next_key), observe(sim, world, state, frame_key)
+
+
+def reset(sim: Sim, world: World, pose: jax.Array, key: jax.Array) -> tuple[State, Observation]:
+    """`reset_state` then `sense`: the robot at rest at `pose` and what it sees there."""
+    return sense(sim, world, reset_state(sim, world, pose, key))
+
+
+def step(sim: Sim, world: World, state: State, command: jax.Array,
+         model: mjx.Model | None = None) -> tuple[State, Observation]:
+    """`advance` one control period with command (v, omega), then `sense`."""
+    return sense(sim, world, advance(sim, world, state, command, model))

@@ -1,0 +1,91 @@
+"""World-side subcommands of `vrlpap` (registered in pyproject.toml; importing this is cheap)."""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import time
+from pathlib import Path
+
+from vrlpap_jax.commands import add_config_arguments, config_from_args
+from vrlpap_jax.errors import VrlpapError
+
+WORLD_CHOICES = ("campus", "park", "campus-novel", "park-novel")  # sim.worlds.WORLD_NAMES (checked there)
+
+
+def register_demos(sub) -> None:
+    p = sub.add_parser(
+        "demos", help="generate simulated demonstrations (MJX Jackal driven by hidden terrain preferences)",
+        description="Simulates a Jackal driven by a hidden-preference demonstrator through procedural terrain "
+                    "worlds and writes the demos in the on-disk demo format (frames, timestamps, odometry, "
+                    "calibration, provenance; ground truth as evaluation-only metadata), a picture per demo, "
+                    "and the resolved config next to them.")
+    p.add_argument("--world", help=f"world kind: {', '.join(WORLD_CHOICES)} (default: the config's sim.world)")
+    p.add_argument("--num", type=int, default=16, help="number of demos (default 16)")
+    p.add_argument("--seconds", type=float, help="episode length in seconds (default: the config's sim.episode_s)")
+    p.add_argument("--out", type=Path, required=True, help="output directory (one sub-directory per demo)")
+    p.add_argument("--seed", type=int, help="run seed: worlds, routes and noise derive from it (default: config seed)")
+    p.add_argument("--terrain", action="append", default=[], metavar="NAME=FOLDER",
+                   help="texture of terrain class NAME from a folder of top-down photos (repeatable)")
+    p.add_argument("--cost", action="append", default=[], metavar="NAME=VALUE",
+                   help="hidden cost per metre of terrain class NAME for the demonstrator (repeatable)")
+    p.add_argument("--overwrite", action="store_true", help="replace demos that already exist in --out")
+    p.add_argument("--no-progress", action="store_true", help="no progress bar")
+    add_config_arguments(p)
+    p.set_defaults(run=run_demos)
+
+
+def demos_config(args: argparse.Namespace):
+    """The resolved Config: the config file, --set overrides, then the dedicated flags."""
+    config = config_from_args(args)
+    sim = config.sim
+    changes = {}
+    if args.world is not None:
+        changes["world"] = args.world
+    if args.seconds is not None:
+        if not args.seconds > 0:
+            raise VrlpapError(f"--seconds {args.seconds}: expected a positive episode length in seconds")
+        changes["episode_s"] = float(args.seconds)
+    if args.terrain:
+        changes["terrain"] = (*sim.terrain, *args.terrain)
+    if args.cost:
+        changes["costs"] = (*sim.costs, *args.cost)
+    config = dataclasses.replace(config, sim=dataclasses.replace(sim, **changes))
+    if args.seed is not None:
+        config = dataclasses.replace(config, seed=int(args.seed))
+    return config
+
+
+def run_demos(args: argparse.Namespace) -> int:
+    config = demos_config(args)
+    if args.num < 1:
+        raise VrlpapError(f"--num {args.num}: expected at least one demo")
+
+    from sim.generate import generate_to_disk, plan_demos, world_options
+    from vrlpap_jax.config import save_config
+    from vrlpap_jax.io.atomic import atomic_write_text
+
+    world_options(config.sim)  # bad world names, class names, folders and costs fail before any work
+    start = time.perf_counter()
+    show = not args.no_progress
+    plan = plan_demos(config, args.num, progress=(lambda m: print(m, flush=True)) if show else None)
+    print(f"planned {len(plan.tasks)} demos in {time.perf_counter() - start:.1f} s; simulating "
+          f"{config.sim.episode_s:g} s episodes at {config.sim.physics_hz} Hz physics, "
+          f"{config.sim.camera_hz} Hz camera ({plan.calibration.width}x{plan.calibration.height})", flush=True)
+    args.out.mkdir(parents=True, exist_ok=True)
+    save_config(config, args.out / "config.json")
+    sim_start = time.perf_counter()
+    paths = generate_to_disk(plan, args.out, progress=show, overwrite=args.overwrite)
+    wall = time.perf_counter() - sim_start
+    from vrlpap_jax.io.demo import load_demo
+
+    demos = [load_demo(p) for p in paths]
+    simulated = sum(d.duration_s for d in demos)
+    summary = {"demos": [str(p) for p in paths], "num_demos": len(paths), "world": config.sim.world,
+               "seed": config.seed, "simulated_s": round(simulated, 2), "wall_s": round(wall, 2),
+               "reached_goal": sum(bool(d.provenance.get("reached_goal")) for d in demos)}
+    atomic_write_text(args.out / "summary.json", json.dumps(summary, indent=2))
+    print(f"wrote {len(paths)} demos ({simulated:.0f} s of driving, {summary['reached_goal']} reached their goal) "
+          f"to {args.out} in {wall:.0f} s; resolved config: {args.out / 'config.json'}")
+    return 0
