@@ -313,6 +313,27 @@ def test_import_bag_command_with_mounting_and_time_source(recording, tmp_path, c
     assert "already exists" in capsys.readouterr().err
 
 
+def test_import_with_an_original_runtime_calibration_file(recording, tmp_path, capsys):
+    """The original runtime's K/D/H file has no image size: it comes from the bag's frames."""
+    from vrlpap_jax.calibration import original_runtime_rows
+
+    cal = recording.calibration
+    fs = cv2.FileStorage(str(tmp_path / "camera_calibration.yaml"), cv2.FILE_STORAGE_WRITE)
+    fs.write("D", np.asarray(cal.dist, float).reshape(1, 5))
+    fs.write("K", np.asarray(cal.K, float))
+    fs.write("H", original_runtime_rows(cal))
+    fs.release()
+    assert "image_width" not in (tmp_path / "camera_calibration.yaml").read_text()
+    out = tmp_path / "demos"
+    assert cli_main(["import-bag", str(recording.bags["ros1"]), "--out", str(out), "--image-topic", IMAGE,
+                     "--odom-topic", ODOM, "--calibration", str(tmp_path / "camera_calibration.yaml")]) == 0
+    demo = load_demo(find_demos([out])[0])
+    assert (demo.calibration.width, demo.calibration.height) == (160, 90)
+    H, H_ref = demo.calibration.ground_homography(), cal.ground_homography()
+    np.testing.assert_allclose(H / H[2, 2], H_ref / H_ref[2, 2], rtol=1e-4, atol=1e-4)
+    capsys.readouterr()
+
+
 # --------------------------------------------------------------------------- errors
 
 

@@ -597,6 +597,20 @@ def read_poses(paths: Sequence[str | os.PathLike], topic: str, time_source: str 
         return _read_poses(reader, find_connections(reader, topic, POSE_TYPES, "pose topic"), time_source, topic)
 
 
+def first_frame_size(paths: Sequence[str | os.PathLike], image_topic: str) -> tuple[int, int]:
+    """(width, height) of the first decodable frame of `image_topic` in the first bag of `paths`
+    (for calibration files that carry no image size, like the original runtime's)."""
+    with open_bag(bag_groups(paths)[0]) as reader:
+        conns = find_connections(reader, image_topic, IMAGE_TYPES, "image topic")
+        for conn, _, raw in _read_all(reader, conns, image_topic):
+            try:
+                rgb, _ = decode_frame(reader.deserialize(raw, conn.msgtype), conn.msgtype)
+            except Exception:  # an undecodable frame: try the next one
+                continue
+            return int(rgb.shape[1]), int(rgb.shape[0])
+    raise BagError(f"{paths[0]}: no frame of {image_topic} decodes")
+
+
 def _read_image_stamps(reader, conns, time_source: str, topic: str) -> tuple[np.ndarray, np.ndarray]:
     """(bag times (M,), stamps (M,)) of the image messages, in bag order."""
     bag_t, stamps = [], []

@@ -117,8 +117,23 @@ def register_import_bag(sub) -> None:
     p.set_defaults(run=run_import_bag)
 
 
+def _load_calibration_for_bag(path: Path, bags: list[Path], image_topic: str):
+    """The calibration file; one without an image size (the original runtime's K/D/H form) takes
+    the size of the bag's first frame."""
+    from vrlpap_jax.calibration import load_calibration
+    from vrlpap_jax.io.bags import first_frame_size
+
+    try:
+        return load_calibration(path)
+    except VrlpapError as first:
+        try:
+            return load_calibration(path, image_size=first_frame_size(bags, image_topic))
+        except VrlpapError:
+            raise first from None
+
+
 def run_import_bag(args: argparse.Namespace) -> int:
-    from vrlpap_jax.calibration import extrinsics_from_mounting, load_calibration, load_extrinsics
+    from vrlpap_jax.calibration import extrinsics_from_mounting, load_extrinsics
     from vrlpap_jax.config import save_config
     from vrlpap_jax.io.bags import import_bag
 
@@ -135,7 +150,7 @@ def run_import_bag(args: argparse.Namespace) -> int:
                         extrinsics_from_mounting(_mounting(args.mounting), "--mounting") if args.mounting else None)
     if base_from_camera is not None and args.camera_info_topic is None and args.calibration is None:
         raise VrlpapError(f"{given[0]} gives the extrinsics only: pass --camera-info-topic for the intrinsics")
-    calibration = load_calibration(args.calibration) if args.calibration else None
+    calibration = _load_calibration_for_bag(args.calibration, args.bags, args.image_topic) if args.calibration else None
     if args.start is not None and args.end is not None and args.end <= args.start:
         raise VrlpapError(f"--end ({args.end}) must be after --start ({args.start})")
 
