@@ -4,12 +4,13 @@ Free path length (exact swept-rectangle geometry). The footprint box x in [-rear
 y in [-w, w] moves along the arc. Seen from the robot, an obstacle point turns clockwise about the
 arc's centre (0, 1/c) (for left turns; right turns are mirrored) on a circle of fixed radius, or
 slides straight back when c = 0. The robot first touches the point where that circle first meets
-the box boundary: intersect the circle with the four edge lines (at most 8 points), measure the
-clockwise angle from the point to each intersection inside its edge, and take the smallest as
-arc length (angle / c). A point already inside the box blocks at 0. Every formula is written in
-terms of c (never 1/c) so that c -> 0 tends to the straight case without a branch; the
-original runtime skipped obstacles on curved arcs entirely, and the NumPy reference in
-tests/test_planner_geometry.py (brute-force stepping of the box) checks this for both.
+the box boundary: intersect the circle with the four edge lines (at most 8 points), order the
+intersections that lie on their edge by the clockwise angle from the point (a pseudo-angle, no
+trigonometry), and turn the first into arc length (angle / c, one atan2 per point). A point
+already inside the box blocks at 0. The near roots and the angles are written in terms of c,
+not 1/c, so c -> 0 tends to the straight case (the roots that need 1/c move out of reach). The
+original runtime skipped obstacles on curved arcs entirely; the NumPy reference in
+tests/test_planner_geometry.py (brute-force stepping of the box) checks straight and curved arcs.
 """
 
 from __future__ import annotations
@@ -22,18 +23,57 @@ from vrlpap_jax.planner.arcs import TINY_CURVATURE, _mirror, along_arc, offset_f
 TWO_PI = 2.0 * jnp.pi
 
 
-def _travel_to(c, q, e):
+def _rotation(c, qx, qy, ex, ey):
+    """Scaled sine and cosine of the counter-clockwise angle from q to e about (0, 1/c) (c >= 0):
+    (cross, dot) of u = c (q - centre) = (c qx, c qy - 1) and v likewise for e, with the cross
+    product's factor c kept apart (cross = c * cross_over_c) so that c -> 0 stays exact."""
+    cross_over_c = (ex - qx) + c * (qx * ey - qy * ex)
+    dot = c * c * qx * ex + (c * qy - 1.0) * (c * ey - 1.0)
+    return cross_over_c, dot
+
+
+def _travel_to(c, qx, qy, ex, ey):
     """Arc length after which a point starting at q (robot frame) reaches e, turning clockwise
     about (0, 1/c) (c >= 0); c = 0: sliding straight back. inf when never."""
-    # Vectors from the centre, scaled by c: u = c (q - centre) = (c qx, c qy - 1), v likewise for e.
-    cross_over_c = (e[..., 0] - q[..., 0]) + c * (q[..., 0] * e[..., 1] - q[..., 1] * e[..., 0])
-    dot = c * c * q[..., 0] * e[..., 0] + (c * q[..., 1] - 1.0) * (c * e[..., 1] - 1.0)
+    cross_over_c, dot = _rotation(c, qx, qy, ex, ey)
     ccw = jnp.arctan2(c * cross_over_c, dot)
     straight = c < TINY_CURVATURE
     c_safe = jnp.where(straight, 1.0, c)
     turning = jnp.where(ccw <= 0, -ccw, TWO_PI - ccw) / c_safe
     sliding = jnp.where(cross_over_c <= 0, -cross_over_c, jnp.inf)  # e behind q: reached after q_x - e_x
     return jnp.where(straight, sliding, turning)
+
+
+def _travel_order(c, qx, qy, ex, ey, scale):
+    """A key that orders the intersection points e of one obstacle point q by travel, without
+    atan2: a pseudo-angle of the clockwise rotation (sine in the first quadrant, where small
+    angles need the precision), or the sliding distance on straight arcs. scale = |u|^2."""
+    cross_over_c, dot = _rotation(c, qx, qy, ex, ey)
+    sin_cw = -c * cross_over_c  # |u||v| sin(clockwise angle), |v| = |u|
+    pseudo = jnp.where(dot >= 0, jnp.where(sin_cw >= 0, sin_cw, 4.0 * scale + sin_cw), 2.0 * scale - sin_cw)
+    sliding = jnp.where(cross_over_c <= 0, -cross_over_c, jnp.inf)
+    return jnp.where(c < TINY_CURVATURE, sliding, pseudo)
+
+
+def _edge_intersections(c, qx, qy, box):
+    """The (up to) 8 points (ex, ey, on_edge) where the circle of q about (0, 1/c) meets the box's
+    edge lines, on_edge: the point lies within its edge."""
+    front, rear, hw = box
+    n2 = qx * qx + qy * qy
+    c_safe = jnp.where(c < TINY_CURVATURE, TINY_CURVATURE, c)
+    # Vertical edges x = a: (y - 1/c)^2 = r_p^2 - a^2, roots y = E / (1 + sqrt(1 - cE)) and (1 + sqrt(1 - cE)) / c.
+    for a in (front, -rear):
+        E = 2.0 * qy - c * (n2 - a * a)
+        disc = 1.0 - c * E
+        root = jnp.sqrt(jnp.maximum(disc, 0.0))
+        for y in (E / (1.0 + root), (1.0 + root) / c_safe):
+            yield jnp.full_like(y, a), y, (disc >= 0) & (jnp.abs(y) <= hw)
+    # Horizontal edges y = b: x^2 = |q|^2 - b^2 - 2 (q_y - b) / c.
+    for b in (hw, -hw):
+        x2 = n2 - b * b - 2.0 * (qy - b) / c_safe
+        x = jnp.sqrt(jnp.maximum(x2, 0.0))
+        for xx in (x, -x):
+            yield xx, jnp.full_like(xx, b), (x2 >= 0) & (xx >= -rear) & (xx <= front)
 
 
 def contact_distance(curvature: jax.Array, points: jax.Array, box: tuple[float, float, float]) -> jax.Array:
@@ -45,27 +85,17 @@ def contact_distance(curvature: jax.Array, points: jax.Array, box: tuple[float, 
     front, rear, hw = box
     c, q = _mirror(curvature, points)
     qx, qy = q[:, 0], q[:, 1]
-    n2 = qx * qx + qy * qy
-    c_safe = jnp.where(c < TINY_CURVATURE, TINY_CURVATURE, c)
-    hits = []
-    # Vertical edges x = a: (y - 1/c)^2 = r_p^2 - a^2, roots y = E / (1 + sqrt(1 - cE)) and (1 + sqrt(1 - cE)) / c.
-    for a in (front, -rear):
-        E = 2.0 * qy - c * (n2 - a * a)
-        disc = 1.0 - c * E
-        root = jnp.sqrt(jnp.maximum(disc, 0.0))
-        for y in (E / (1.0 + root), (1.0 + root) / c_safe):
-            ok = (disc >= 0) & (jnp.abs(y) <= hw)
-            hits.append((jnp.stack([jnp.full_like(y, a), y], -1), ok))
-    # Horizontal edges y = b: x^2 = |q|^2 - b^2 - 2 (q_y - b) / c.
-    for b in (hw, -hw):
-        x2 = n2 - b * b - 2.0 * (qy - b) / c_safe
-        x = jnp.sqrt(jnp.maximum(x2, 0.0))
-        for xx in (x, -x):
-            ok = (x2 >= 0) & (xx >= -rear) & (xx <= front)
-            hits.append((jnp.stack([xx, jnp.full_like(xx, b)], -1), ok))
-    travel = jnp.stack([jnp.where(ok, _travel_to(c, q, e), jnp.inf) for e, ok in hits], axis=0)
+    # Keep the first intersection by a cheap key (a running min, no gathers), then one atan2.
+    scale = (c * qx) ** 2 + (c * qy - 1.0) ** 2
+    best_key, best_x, best_y = jnp.full_like(qx, jnp.inf), qx, qy
+    for ex, ey, on_edge in _edge_intersections(c, qx, qy, box):
+        key = jnp.where(on_edge, _travel_order(c, qx, qy, ex, ey, scale), jnp.inf)
+        better = key < best_key
+        best_key = jnp.where(better, key, best_key)
+        best_x, best_y = jnp.where(better, ex, best_x), jnp.where(better, ey, best_y)
+    travel = jnp.where(jnp.isfinite(best_key), _travel_to(c, qx, qy, best_x, best_y), jnp.inf)
     inside = (qx >= -rear) & (qx <= front) & (jnp.abs(qy) <= hw)
-    return jnp.where(inside, 0.0, jnp.min(travel, axis=0))
+    return jnp.where(inside, 0.0, travel)
 
 
 def free_path_length(curvature: jax.Array, points: jax.Array, hit: jax.Array, box: tuple[float, float, float],

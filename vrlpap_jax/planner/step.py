@@ -27,7 +27,7 @@ from vrlpap_jax.planner.config import PlannerConfig, validate_planner_config
 from vrlpap_jax.planner.costmap import CostMap, init_costmap, lookup, recentre, update_from_tiles
 from vrlpap_jax.planner.costs import blur_neighbours, clearance, free_path_length, preference_cost, progress_cost
 from vrlpap_jax.planner.speed import next_speed, speed_cap
-from vrlpap_jax.projection import TileSpec, base_to_world, tile_frame, world_to_base
+from vrlpap_jax.projection import TileSpec, base_to_world, extract_patches, tile_frame, world_to_base
 
 # cost_fn(params, patches (N, S, S, 3) uint8) -> (N,) costs >= 0
 CostFn = Callable[[object, jax.Array], jax.Array]
@@ -128,6 +128,9 @@ class Planner:
     camera: Camera | None
     cost_fn: CostFn | None = None
     tiles: TileSpec = TileSpec()
+    # Indices of the tiles the camera can see at all (validity depends on the camera and the
+    # tile grid, never on the pixels): only these are cut and scored. None: every tile.
+    visible_tiles: tuple[int, ...] | None = None
 
     @property
     def geometric(self) -> bool:
@@ -139,12 +142,17 @@ class Planner:
                             scores=_empty_scores(self.config))
 
     def update_costmap(self, params, costmap: CostMap, image: jax.Array, pose: jax.Array) -> CostMap:
-        """Scores every patch of the frame with cost_fn and writes the valid ones into the map."""
-        tiles = tile_frame(self.camera, image, self.tiles)
-        costs = self.cost_fn(params, tiles.patches).reshape(-1).astype(jnp.float32)
+        """Scores every valid patch of the frame with cost_fn and writes them into the map."""
+        ids = np.arange(len(self.tiles.centres())) if self.visible_tiles is None else np.asarray(self.visible_tiles)
+        centres = self.tiles.centres()[ids]
+        poses = jnp.asarray(np.concatenate([centres, np.zeros_like(centres[:, :1])], axis=-1))
+        patches, validity = extract_patches(self.camera, image, jnp.zeros(3), poses, self.tiles.patch)
+        costs = self.cost_fn(params, patches).reshape(-1).astype(jnp.float32)
         costs = jnp.maximum(jnp.nan_to_num(costs, nan=self.config.uncertainty_cost), 0.0)
-        valid = tiles.validity >= self.tiles.patch.min_validity
-        return update_from_tiles(costmap, costs, valid, pose, self.tiles, self.config)
+        num_tiles = len(self.tiles.centres())
+        all_costs = jnp.zeros(num_tiles, jnp.float32).at[ids].set(costs)
+        valid = jnp.zeros(num_tiles, bool).at[ids].set(validity >= self.tiles.patch.min_validity)
+        return update_from_tiles(costmap, all_costs, valid, pose, self.tiles, self.config)
 
     def step(self, params, state: PlannerState, image: jax.Array, odometry: jax.Array, scan: jax.Array,
              goal: jax.Array) -> tuple[PlannerState, jax.Array]:
@@ -197,7 +205,16 @@ def make_planner(config, camera: Camera | None, cost_fn: CostFn | None = None,
         tiles = tiles or config.tiles
         config = config.planner
     validate_planner_config(config)
-    return Planner(config=config, camera=camera, cost_fn=cost_fn, tiles=tiles or TileSpec())
+    tiles = tiles or TileSpec()
+    visible = None if camera is None else visible_tile_ids(camera, tiles)
+    return Planner(config=config, camera=camera, cost_fn=cost_fn, tiles=tiles, visible_tiles=visible)
+
+
+def visible_tile_ids(camera: Camera, tiles: TileSpec) -> tuple[int, ...]:
+    """Indices of the tiles whose validity reaches tiles.patch.min_validity for this camera."""
+    blank = jnp.zeros((camera.height, camera.width, 3), jnp.uint8)
+    validity = np.asarray(jax.jit(tile_frame, static_argnums=2)(camera, blank, tiles).validity)
+    return tuple(int(k) for k in np.flatnonzero(validity >= tiles.patch.min_validity))
 
 
 def chosen_arc_points(config: PlannerConfig, scores: ArcScores, num: int = 40) -> np.ndarray:

@@ -1,0 +1,135 @@
+"""Planner benchmark: plan_step latency for one robot and throughput for batches of robots.
+
+    python bench/bench_planner.py [--arcs 31 1000] [--samples 80] [--batches 1 4 16] [--out bench/out/planner.json]
+
+Each step is the full tick: a 1280x720 frame tiled into every patch of the default tile grid,
+all patches rescored with the reference-size cost network (vrlpap_jax/models.py f_vis + J_c
+when present; otherwise a conv net of the same shape defined here), the cost map moved and
+updated, every arc scored against a 360-beam scan, the command computed. Rows also give the
+parts alone (tiling, the cost network, the geometric arc scoring) to show where the time goes.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import sys
+from pathlib import Path
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+from common import report, time_call
+
+from vrlpap_jax.camera import jackal_calibration
+from vrlpap_jax.planner import PlannerConfig, make_planner
+from vrlpap_jax.projection import TileSpec, tile_frame
+from vrlpap_jax.synthetic import render_ground, sample_texture_image
+
+
+def reference_cost_network(patch_px: int):
+    """(cost_fn, params, source): f_vis + J_c of the reference size."""
+    try:
+        from vrlpap_jax.models import ModelConfig, init_params, model_functions
+    except ImportError:
+        return _bench_conv_net(patch_px) + ("bench conv net (models.py absent)",)
+    config = ModelConfig()
+    return model_functions(patch_px, config).cost, init_params(jax.random.key(0), patch_px, config), "vrlpap_jax.models"
+
+
+def _bench_conv_net(patch_px: int):
+    """Conv 3->32 5x5, PReLU, pool 2 -> Conv 32->64 5x5, PReLU, pool 2 -> 3136 -> 256 -> 256 -> 6
+    -> 32 -> 32 -> 16 -> 1 (ReLU out), like the reference f_vis + J_c."""
+    keys = iter(jax.random.split(jax.random.key(0), 16))
+    side = ((patch_px - 4) // 2 - 4) // 2
+
+    def dense(n_in, n_out):
+        return {"w": jax.random.normal(next(keys), (n_in, n_out)) / np.sqrt(n_in), "b": jnp.zeros(n_out)}
+
+    params = {"c1": {"w": jax.random.normal(next(keys), (5, 5, 3, 32)) * 0.1, "b": jnp.zeros(32)},
+              "c2": {"w": jax.random.normal(next(keys), (5, 5, 32, 64)) * 0.05, "b": jnp.zeros(64)},
+              "dense": [dense(a, b) for a, b in zip((side * side * 64, 256, 256, 6, 32, 32, 16),
+                                                    (256, 256, 6, 32, 32, 16, 1), strict=True)]}
+
+    def conv_block(x, p):
+        x = jax.lax.conv_general_dilated(x, p["w"], (1, 1), "VALID", dimension_numbers=("NHWC", "HWIO", "NHWC"))
+        x = x + p["b"]
+        x = jnp.where(x > 0, x, 0.25 * x)
+        return jax.lax.reduce_window(x, -jnp.inf, jax.lax.max, (1, 2, 2, 1), (1, 2, 2, 1), "VALID")
+
+    def cost(params, patches):
+        x = patches.astype(jnp.float32) / 127.5 - 1.0
+        x = conv_block(conv_block(x, params["c1"]), params["c2"]).reshape(x.shape[0], -1)
+        for k, p in enumerate(params["dense"]):
+            x = x @ p["w"] + p["b"]
+            x = jnp.where(x > 0, x, 0.25 * x) if k < 3 else jax.nn.relu(x)
+        return x[:, 0]
+
+    return cost, params
+
+
+def scan_with_obstacles(num_beams: int, rng: np.random.Generator) -> np.ndarray:
+    r = rng.uniform(0.8, 8.0, num_beams).astype(np.float32)
+    r[rng.random(num_beams) < 0.3] = np.inf
+    return r
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--arcs", type=int, nargs="+", default=[31, 1000])
+    parser.add_argument("--samples", type=int, default=80)
+    parser.add_argument("--batches", type=int, nargs="+", default=[1, 4, 16])
+    parser.add_argument("--repeats", type=int, default=10)
+    parser.add_argument("--out", default=None)
+    args = parser.parse_args()
+
+    cal = jackal_calibration()
+    camera = cal.camera()
+    tiles = TileSpec()
+    cost_fn, params, source = reference_cost_network(tiles.patch.size_px)
+    texture = jnp.asarray(sample_texture_image())
+    image = jax.jit(lambda p: render_ground(camera, texture, jnp.array([-1.0, -5.0]), 0.01, p))(jnp.zeros(3))
+    rng = np.random.default_rng(0)
+    base = PlannerConfig(samples_per_arc=args.samples)
+    scan = jnp.asarray(scan_with_obstacles(base.lidar.num_beams, rng))
+    odom, goal = jnp.array([0.1, 0.0, 0.02]), jnp.array([20.0, 3.0])
+
+    tiled = jax.jit(lambda im: tile_frame(camera, im, tiles))(image)
+    num_valid = int(jnp.sum(tiled.validity >= tiles.patch.min_validity))
+    rows = []
+
+    def row(part, arcs, batch, t, **extra):
+        rows.append({"part": part, "arcs": arcs, "samples": args.samples if arcs else None, "batch": batch,
+                     "patches": tiled.validity.size, "valid": num_valid, "ms": 1e3 * t["median_s"],
+                     "hz": batch / t["median_s"], "compile_s": t["first_call_s"], **extra})
+
+    row("tile_frame (1280x720)", None, 1, time_call(jax.jit(lambda im: tile_frame(camera, im, tiles)), image,
+                                                     repeats=args.repeats))
+    visible = tiled.patches[np.flatnonzero(np.asarray(tiled.validity) >= tiles.patch.min_validity)]
+    row(f"cost network ({source}), valid patches", None, 1, time_call(jax.jit(cost_fn), params, visible,
+                                                                       repeats=args.repeats))
+    for arcs in args.arcs:
+        config = dataclasses.replace(base, num_arcs=arcs)
+        geo = make_planner(config, camera, None, tiles)
+        row("plan_step geometric (no J_p)", arcs, 1, time_call(jax.jit(geo.step), None, geo.init(), image, odom,
+                                                                 scan, goal, repeats=args.repeats))
+        planner = make_planner(config, camera, cost_fn, tiles)
+        state = planner.init()
+        row("plan_step full-frame rescoring", arcs, 1, time_call(jax.jit(planner.step), params, state, image, odom,
+                                                                   scan, goal, repeats=args.repeats))
+        batched = jax.jit(jax.vmap(planner.step, in_axes=(None, 0, 0, 0, 0, 0)))
+        for b in args.batches:
+            if b == 1:
+                continue
+            stack = jax.tree_util.tree_map(lambda x, b=b: jnp.stack([x] * b), (state, image, odom, scan, goal))
+            row("plan_step full-frame, vmap robots", arcs, b, time_call(batched, params, *stack,
+                                                                       repeats=max(3, args.repeats // 2)))
+    report("planner", rows, ["part", "arcs", "samples", "batch", "patches", "valid", "ms", "hz", "compile_s"],
+           args.out)
+
+
+if __name__ == "__main__":
+    main()
