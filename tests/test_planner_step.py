@@ -283,3 +283,22 @@ def test_closed_loop_drives_around_a_post_to_the_goal(planner, step, render):
             break
     assert np.linalg.norm(goal - pose[:2]) < PCFG.goal_tolerance_m + 0.05
     assert min_gap > 0.0
+
+
+def test_scoring_only_visible_tiles_changes_nothing(planner, render):
+    """Tile validity depends on the camera alone, so the planner cuts only the visible tiles;
+    the cost map equals the one written from every tile of the frame."""
+    from vrlpap_jax.projection import tile_frame
+
+    pose = jnp.array([0.3, -0.2, 0.4])
+    image = render(texture(0.4), pose)
+    validity = np.asarray(tile_frame(CAMERA, image, planner.tiles).validity)
+    assert planner.visible_tiles == tuple(np.flatnonzero(validity >= planner.tiles.patch.min_validity))
+    assert 0 < len(planner.visible_tiles) < validity.size
+    every = dataclasses.replace(planner, visible_tiles=None)
+    cm0 = planner.init().costmap
+    a = jax.jit(planner.update_costmap)(PARAMS, cm0, image, pose)
+    b = jax.jit(every.update_costmap)(PARAMS, cm0, image, pose)
+    np.testing.assert_allclose(a.costs, b.costs, atol=1e-6)
+    np.testing.assert_array_equal(a.seen, b.seen)
+    assert np.asarray(a.seen).any()
