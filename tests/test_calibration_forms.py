@@ -186,3 +186,17 @@ def test_original_runtime_form_errors(tmp_path):
     write_runtime_file(path, ref.K, ref.dist, np.ones((4, 3)))
     with pytest.raises(CalibrationError, match="field H must be an N x 4"):
         load_calibration(path, image_size=(1280, 720))
+
+
+def test_opencv_files_with_extrinsics_ignore_an_unrelated_H(tmp_path):
+    """A FileStorage file with its own base_from_camera reads as before, even with a 3x3 'H' in it."""
+    ref = jackal_calibration()
+    path = tmp_path / "cv.yaml"
+    fs = cv2.FileStorage(str(path), cv2.FILE_STORAGE_WRITE)
+    for name, value in (("image_width", 1280), ("image_height", 720), ("K", ref.K), ("D", ref.dist.reshape(1, 5)),
+                        ("base_from_camera", ref.base_from_camera), ("H", np.eye(3))):
+        fs.write(name, value)
+    fs.release()
+    cal = load_calibration(path)
+    np.testing.assert_allclose(cal.base_from_camera, ref.base_from_camera)
+    assert cal.ground_points is None

@@ -183,8 +183,10 @@ def _read_opencv(path: Path, image_size: tuple[int, int] | None = None) -> Calib
         if D.size not in (4, 5):
             raise CalibrationError(f"{where}: field D must hold 4 or 5 coefficients, got {D.size}")
         D = np.pad(D, (0, 5 - D.size))
-        # The original runtime's form: point pairs in one N x 4 matrix H (module docstring).
-        original = not fs.getNode("H").empty() and fs.getNode("ground_points").empty()
+        # The original runtime's form: point pairs in one N x 4 matrix H (module docstring). A file
+        # with its own extrinsics or point pairs keeps reading as before, whatever H holds.
+        original = not fs.getNode("H").empty() and all(
+            fs.getNode(k).empty() for k in ("ground_points", "image_points", "base_from_camera"))
         width = integer("image_width", None if image_size is None else image_size[0])
         height = integer("image_height", None if image_size is None else image_size[1])
         if original:
