@@ -619,3 +619,36 @@ def test_a_short_training_run_on_imported_demos(imported_for_training, tmp_path)
     losses = [m["loss"] for m in result.metrics if "loss" in m]
     assert losses and np.all(np.isfinite(losses))
     assert {m["phase"] for m in result.metrics if "phase" in m} == {"vis", "cost"}
+
+
+@pytest.mark.parametrize("msgtype", ["geometry_msgs/msg/PoseStamped", "geometry_msgs/msg/PoseWithCovarianceStamped",
+                                     "nav_msgs/msg/Odometry"])
+def test_pose_messages_of_every_supported_type(msgtype):
+    from rosbags.typesys import Stores, get_typestore
+    from scipy.spatial.transform import Rotation
+
+    from vrlpap_jax.io.bags import pose_from_message
+
+    ts = get_typestore(Stores.ROS2_HUMBLE)
+    T = ts.types
+    q = Rotation.from_euler("ZYX", [2.5, 0.1, -0.05]).as_quat()  # yaw 2.5 rad with some roll and pitch
+    pose = T["geometry_msgs/msg/Pose"](position=T["geometry_msgs/msg/Point"](x=1.5, y=-2.0, z=0.3),
+                                       orientation=T["geometry_msgs/msg/Quaternion"](x=q[0], y=q[1], z=q[2], w=q[3]))
+    header = T["std_msgs/msg/Header"](stamp=T["builtin_interfaces/msg/Time"](sec=12, nanosec=250_000_000),
+                                      frame_id="map")
+    with_cov = T["geometry_msgs/msg/PoseWithCovariance"](pose=pose, covariance=np.zeros(36))
+    if msgtype == "geometry_msgs/msg/PoseStamped":
+        msg = T[msgtype](header=header, pose=pose)
+    elif msgtype == "geometry_msgs/msg/PoseWithCovarianceStamped":
+        msg = T[msgtype](header=header, pose=with_cov)
+    else:
+        twist = T["geometry_msgs/msg/TwistWithCovariance"](
+            twist=T["geometry_msgs/msg/Twist"](linear=T["geometry_msgs/msg/Vector3"](x=0, y=0, z=0),
+                                               angular=T["geometry_msgs/msg/Vector3"](x=0, y=0, z=0)),
+            covariance=np.zeros(36))
+        msg = T[msgtype](header=header, child_frame_id="base_link", pose=with_cov, twist=twist)
+    # Round trip through CDR, as it would come out of a bag.
+    msg = ts.deserialize_cdr(ts.serialize_cdr(msg, msgtype), msgtype)
+    stamp, x, y, yaw = pose_from_message(msg, msgtype)
+    assert (stamp, x, y) == (12.25, 1.5, -2.0)
+    assert yaw == pytest.approx(Rotation.from_quat(q).as_euler("ZYX")[0], abs=1e-12)
