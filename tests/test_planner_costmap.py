@@ -166,3 +166,14 @@ def test_costmap_exports():
     far, near, behind = image[10, 5], image[n - 4, 5], image[2 * n - 3, 5]
     assert far[0] > far[1] and near[1] > near[0]  # costly red, cheap green
     np.testing.assert_array_equal(behind, UNSEEN_RGB)
+
+
+def test_drawn_arcs_follow_the_arc_geometry():
+    from vrlpap_jax.planner import arc_pose
+    from vrlpap_jax.planner.viz import arc_points
+
+    curv, length = np.array([-2.5, 0.0, 0.7]), np.array([0.6, 3.0, 2.0])
+    pts = arc_points(curv, length, num=9)
+    s = np.linspace(0, 1, 9)[None] * length[:, None]
+    np.testing.assert_allclose(pts, np.asarray(arc_pose(jnp.asarray(curv[:, None]), jnp.asarray(s)))[..., :2],
+                               atol=1e-5)

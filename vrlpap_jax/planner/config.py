@@ -36,7 +36,7 @@ class PlannerConfig:
     max_accel_mps2: float = 1.5  # speed-up limit for the 1-D speed profile
     max_decel_mps2: float = 2.0  # braking limit: the robot always keeps v^2 / (2 decel) <= free length
     max_angular_speed_radps: float = 2.5  # caps speed on curved arcs at max_angular_speed / |curvature|
-    control_period_s: float = 0.05  # time between plan_step calls (20 Hz)
+    control_period_s: float = 0.1  # time between plan_step calls (10 Hz: the camera rate; sim: 1 / camera_hz)
     goal_tolerance_m: float = 0.3  # within this distance of the goal the command is (0, 0)
     # --- local cost map (robot-centred rolling window, axes aligned with the odometry frame)
     costmap_size_m: float = 10.0  # side of the square window; must hold the arcs (>= 2 horizon_m)

@@ -215,12 +215,3 @@ def visible_tile_ids(camera: Camera, tiles: TileSpec) -> tuple[int, ...]:
     blank = jnp.zeros((camera.height, camera.width, 3), jnp.uint8)
     validity = np.asarray(jax.jit(tile_frame, static_argnums=2)(camera, blank, tiles).validity)
     return tuple(int(k) for k in np.flatnonzero(validity >= tiles.patch.min_validity))
-
-
-def chosen_arc_points(config: PlannerConfig, scores: ArcScores, num: int = 40) -> np.ndarray:
-    """Host-side helper: (num_candidates, num, 2) base-frame points of every candidate arc up to
-    its length (for drawing)."""
-    curv = np.asarray(scores.curvature)
-    length = np.asarray(scores.length)
-    s = np.linspace(0.0, 1.0, num)[None, :] * length[:, None]
-    return np.asarray(arc_pose(jnp.asarray(curv)[:, None], jnp.asarray(s, jnp.float32)))[..., :2]
