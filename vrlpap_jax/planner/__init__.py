@@ -40,7 +40,7 @@ from vrlpap_jax.planner.viz import costmap_array, costmap_image, draw_costmap
 __all__ = [
     "ArcScores", "Candidates", "CostMap", "Planner", "PlannerConfig", "PlannerState", "along_arc", "arc_curvatures",
     "arc_length", "arc_pose", "arc_samples", "blur_neighbours", "candidates", "clearance", "contact_distance",
-    "costmap_array", "costmap_image", "discount_weights", "draw_costmap", "evaluate_arcs", "free_path_length", "init_costmap",
-    "local_costmap", "lookup", "make_planner", "next_speed", "preference_cost", "progress_cost", "read_cells",
-    "recentre", "speed_cap", "update_from_tiles", "validate_planner_config",
+    "costmap_array", "costmap_image", "discount_weights", "draw_costmap", "evaluate_arcs", "free_path_length",
+    "init_costmap", "local_costmap", "lookup", "make_planner", "next_speed", "preference_cost", "progress_cost",
+    "read_cells", "recentre", "speed_cap", "update_from_tiles", "validate_planner_config",
 ]
