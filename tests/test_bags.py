@@ -291,6 +291,8 @@ def test_import_drops_the_final_stop_and_respects_the_window(recording, tmp_path
     assert recording.stamps[-1] - still_since > split.min_stop_s
     assert report.dropped["stopped"] > 0 and stamps.max() <= still_since + 0.2
     assert report.dropped["rate limit"] > 0
+    overview = cv2.imread(report.overviews[0])
+    assert overview is not None and overview.shape == (600, 600, 3)
 
 
 def test_import_bag_command_with_mounting_and_time_source(recording, tmp_path, capsys):

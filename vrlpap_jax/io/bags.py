@@ -553,6 +553,7 @@ class ImportReport:
     """What `import_bag` did: demos written and frames dropped, by reason."""
 
     demos: list[dict] = dataclasses.field(default_factory=list)
+    overviews: list[str] = dataclasses.field(default_factory=list)  # pictures of the track and the demos
     frames_in_window: int = 0
     dropped: dict[str, int] = dataclasses.field(default_factory=dict)
     calibration_source: str = ""
@@ -570,6 +571,7 @@ class ImportReport:
         if self.dropped:
             lines.append("dropped frames: " + ", ".join(f"{k}: {v}" for k, v in sorted(self.dropped.items())))
         lines.append(f"calibration: {self.calibration_source}")
+        lines.extend(f"overview: {p}" for p in self.overviews)
         return "\n".join(lines)
 
 
@@ -729,6 +731,46 @@ def _import_group(group, out_dir, base, image_topic, pose_topic, camera_info_top
             sizes = ", ".join(f"{w}x{h} ({n})" for (w, h), n in sizes_seen.items())
             raise BagError(f"{where}: the frames of {image_topic} are {sizes}, but the calibration "
                            f"({report.calibration_source}) is for {cal.width}x{cal.height} images")
+        written = [d for d in report.demos if Path(d["path"]).name.startswith(base + "_")]
+        if written:
+            report.overviews.append(str(plot_import_overview(
+                out_dir / f"{base}_overview.png", poses, [load_poses_of(d["path"]) for d in written],
+                [Path(d["path"]).name for d in written], title=f"{where}: {pose_topic}")))
+
+
+def load_poses_of(demo_path: str | os.PathLike) -> np.ndarray:
+    with np.load(Path(demo_path) / "poses.npz", allow_pickle=False) as f:
+        return f["odom_poses"]
+
+
+def plot_import_overview(path: Path, all_poses: np.ndarray, demo_poses: Sequence[np.ndarray],
+                         names: Sequence[str], title: str = "") -> Path:
+    """A picture of the whole pose track (grey) with each imported demo drawn over it in colour:
+    where the recording was cut and what was dropped, at a glance."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    from vrlpap_jax.io.atomic import atomic_write_bytes
+
+    fig, ax = plt.subplots(figsize=(6, 6), dpi=100)
+    ax.plot(all_poses[:, 0], all_poses[:, 1], color="0.75", lw=3, label="odometry (grey: in no demo)")
+    for k, (p, n) in enumerate(zip(demo_poses, names, strict=True)):
+        ax.plot(p[:, 0], p[:, 1], lw=1.5, color=f"C{k % 10}", label=f"{n} ({len(p)} frames)")
+        ax.plot(p[0, 0], p[0, 1], "o", color=f"C{k % 10}", ms=5)
+    ax.set_aspect("equal")
+    ax.set_xlabel("x (m, odometry)")
+    ax.set_ylabel("y (m)")
+    ax.set_title(title, fontsize=8)
+    ax.legend(fontsize=7, loc="best")
+    fig.tight_layout()
+    import io
+
+    buf = io.BytesIO()
+    fig.savefig(buf, format="png")
+    plt.close(fig)
+    return atomic_write_bytes(path, buf.getvalue())
 
 
 def _write_segment(out_dir, base, s, segment, frames, stamps, frame_poses, cal, group, image_topic, pose_topic,
