@@ -164,8 +164,8 @@ def labelled_patches(world: World, calibration: Calibration, spec: PatchSpec, nu
     cut = jax.jit(extract_patches, static_argnums=4)
     for v in range(num_views):
         pose = np.array([*rng.uniform(lo, hi), rng.uniform(-np.pi, np.pi)], np.float32)
-        image = render_ground(camera, jnp.asarray(world.texture), jnp.asarray(world.origin_m), world.texel_m,
-                              jnp.asarray(pose))
+        image = _render_many(camera, jnp.asarray(world.texture), jnp.asarray(world.origin_m), world.texel_m,
+                             jnp.asarray(pose)[None])[0]
         forward, left = rng.uniform(0.8, 2.5, per_view), rng.uniform(-1.0, 1.0, per_view)
         c, s = np.cos(pose[2]), np.sin(pose[2])
         centres = pose[:2] + np.stack([c * forward - s * left, s * forward + c * left], -1)

@@ -80,7 +80,7 @@ class VisualEmbedding(nnx.Module):
         self.dense_acts = nnx.List([nnx.PReLU(config.prelu_slope_init) for _ in config.dense_features])
 
     def __call__(self, patches: jax.Array) -> jax.Array:
-        x = normalise_patches(patches, self.convs[0].kernel.value.dtype)
+        x = normalise_patches(patches, self.convs[0].kernel.dtype)
         for conv, act in zip(self.convs, self.conv_acts, strict=True):
             x = nnx.max_pool(act(conv(x)), (2, 2), strides=(2, 2), padding="VALID")
         x = x.reshape(*x.shape[:-3], -1)
@@ -95,10 +95,10 @@ class CostHead(nnx.Module):
     def __init__(self, config: ModelConfig, *, rngs: nnx.Rngs):
         widths = (config.embedding_dim, *config.cost_features, 1)
         self.layers = nnx.List([nnx.Linear(a, b, rngs=rngs) for a, b in itertools.pairwise(widths)])
-        self.layers[-1].bias.value = jnp.full((1,), config.cost_bias_init, jnp.float32)
+        self.layers[-1].bias[...] = jnp.full((1,), config.cost_bias_init, jnp.float32)
 
     def __call__(self, phi: jax.Array) -> jax.Array:
-        x = phi.astype(self.layers[0].kernel.value.dtype)
+        x = phi.astype(self.layers[0].kernel.dtype)
         for layer in self.layers:
             x = jax.nn.relu(layer(x))
         return x[..., 0].astype(jnp.float32)

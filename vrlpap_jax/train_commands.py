@@ -42,7 +42,7 @@ def register_cost(sub) -> None:
     p = sub.add_parser("cost", help="score a folder of top-down ground patch photos with a trained model",
                        description="Resizes every image in --images to the model's patch size and writes "
                                    '{"file name": cost} as JSON.')
-    p.add_argument("--run", type=Path, required=True, help="training run directory (from vrlpap train)")
+    p.add_argument("--run", dest="run_dir", type=Path, required=True, help="training run directory (from vrlpap train)")
     p.add_argument("--images", type=Path, required=True, help="folder of top-down patch photos (PNG/JPEG)")
     p.add_argument("--out", type=Path, required=True, help="output JSON file")
     p.add_argument("--batch-size", type=int, default=256, help="patches per forward pass (default 256)")
@@ -65,7 +65,7 @@ def run_cost(args: argparse.Namespace) -> int:
     files = sorted(p for p in args.images.iterdir() if p.suffix.lower() in IMAGE_SUFFIXES)
     if not files:
         raise VrlpapError(f"{args.images}: no images ({', '.join(IMAGE_SUFFIXES)}) in this folder")
-    run = load_run(args.run)
+    run = load_run(args.run_dir)
     cost = jax.jit(run.cost)
     scores: dict[str, float] = {}
     for start in range(0, len(files), args.batch_size):
@@ -76,5 +76,5 @@ def run_cost(args: argparse.Namespace) -> int:
         values = np.asarray(cost(run.params, padded))[:len(chunk)]
         scores.update({p.name: float(v) for p, v in zip(chunk, values, strict=True)})
     atomic_write_text(args.out, json.dumps(scores, indent=2))
-    print(f"scored {len(scores)} images with {args.run} (step {run.step}): {args.out}")
+    print(f"scored {len(scores)} images with {args.run_dir} (step {run.step}): {args.out}")
     return 0

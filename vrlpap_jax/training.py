@@ -21,6 +21,7 @@ metrics.jsonl (one JSON line per call), checkpoints/ (orbax, see vrlpap_jax.chec
 from __future__ import annotations
 
 import dataclasses
+import functools
 import json
 import math
 import os
@@ -263,7 +264,7 @@ def make_train_call(fns: ModelFunctions, spec: PatchSpec, config: TrainConfig, p
         grads, metrics = jax.grad(loss_fn, has_aux=True)(trainable_part(state.params, phase))
         updates, opt_state = optimizer.update(grads, state.opt_state, trainable_part(state.params, phase))
         trainable = optax.apply_updates(trainable_part(state.params, phase), updates)
-        metrics["grad_norm"] = optax.global_norm(grads)
+        metrics["grad_norm"] = optax.tree.norm(grads)
         return TrainState(state.step + 1, {**state.params, **trainable}, opt_state, state.key), metrics
 
     def call(state: TrainState, data: TrainData):
@@ -282,6 +283,15 @@ def make_state(step: int, params: Params, opt_state, key: jax.Array, mesh: Mesh)
     replicated = NamedSharding(mesh, P())
     return TrainState(jax.device_put(jnp.asarray(step, jnp.int32), replicated), params, opt_state,
                       jax.device_put(key, replicated))
+
+
+@functools.lru_cache(maxsize=32)
+def cached_train_call(spec: PatchSpec, model: ModelConfig, config: TrainConfig, phase: str, phase_steps: int,
+                      mesh: Mesh, num_steps: int) -> Callable:
+    """`make_train_call` memoised on its (hashable) settings: runs in one process that share a
+    config (resume, tests, fine-tuning after training) reuse the compiled step."""
+    return make_train_call(model_functions(spec.size_px, model), spec, config, phase,
+                           make_optimizer(config, phase_steps), mesh, num_steps)
 
 
 # --------------------------------------------------------------------------- run
@@ -378,7 +388,6 @@ def train(config, demos: Sequence, run_dir: str | os.PathLike, *, resume: bool =
     mesh = make_mesh(devices)
     dataset = build_dataset(demos, spec, config.triplets, tcfg.frame_scale)
     data = device_data(dataset, mesh)
-    fns = model_functions(spec.size_px, config.model)
     root_key = jax.random.key(config.seed)
     key_init, key_batches = jax.random.split(root_key)
     params = init_params(key_init, spec.size_px, config.model)
@@ -441,7 +450,6 @@ def train(config, demos: Sequence, run_dir: str | os.PathLike, *, resume: bool =
             if opt_phase != phase or opt_state is None:
                 opt_state = replicate(jax.device_get(optimizer.init(trainable_part(params, phase))), mesh)
                 opt_phase = phase
-            calls: dict[int, Callable] = {}
             state = make_state(step, params, opt_state, key_batches, mesh)
             while step < end:
                 if stop_after_steps is not None and step >= stop_after_steps:
@@ -449,10 +457,9 @@ def train(config, demos: Sequence, run_dir: str | os.PathLike, *, resume: bool =
                 n = min(tcfg.steps_per_call, end - step)
                 if stop_after_steps is not None:
                     n = min(n, stop_after_steps - step)
-                if n not in calls:
-                    calls[n] = make_train_call(fns, spec, tcfg, phase, optimizer, mesh, n)
+                call = cached_train_call(spec, config.model, tcfg, phase, end - first, mesh, n)
                 t0 = time.perf_counter()
-                state, metrics = calls[n](state, data)
+                state, metrics = call(state, data)
                 metrics = {k: float(v) for k, v in jax.device_get(metrics).items()}
                 elapsed = time.perf_counter() - t0
                 step = int(state.step)

@@ -55,7 +55,7 @@ class TripletConfig:
     path_step_m: float = 0.1  # spacing of candidate states along a hypothesised path (metres)
     max_length_ratio: float = 1.0  # a hypothesised path must be shorter than this times the demo's length
     arc_bulges: tuple[float, ...] = ()  # extra circular-arc hypotheses: sagitta / chord, each tried on both sides
-    max_view_distance_m: float = 6.0  # skip (t1, t3) pairs farther apart than this before the exact validity test
+    max_view_distance_m: float = 5.0  # ground farther than this from the camera pose is not used (too few pixels)
     max_frames_back: int = 200  # t3 - t1 is at most this many frames (bounds the pair enumeration)
     max_triples_per_demo: int = 200_000  # uniform subset of (t1, t2, t3) triples when a demo has more
     dissimilars_per_triple: int = 1  # dissimilar states drawn per (t1, t2, t3) triple
@@ -232,10 +232,11 @@ def pair_validity(camera: Camera, camera_poses: np.ndarray, ground_poses: np.nda
 
 
 class DemoTriplets(NamedTuple):
-    """Triplets of one demo with frame ids local to the demo (t1, t2), poses in its own frame."""
+    """Triplets of one demo with frame ids local to the demo (t1 < t2 < t3), poses in its own frame."""
 
     t1: np.ndarray
     t2: np.ndarray
+    t3: np.ndarray
     ground_pose: np.ndarray
     dissimilar_pose: np.ndarray
 
@@ -316,6 +317,7 @@ def mine_demo(name: str, poses: np.ndarray, camera: Camera, spec: PatchSpec, con
     choice = np.array([d[rng.integers(len(d))] for d in (by_frame[t] for t in triples[:, 0])])
     counts["num_triplets"] = len(triples)
     result = DemoTriplets(triples[:, 0].astype(np.int32), triples[:, 1].astype(np.int32),
+                          triples[:, 2].astype(np.int32),
                           poses[triples[:, 2]].astype(np.float32), far[choice].astype(np.float32))
     log.info("demo %s: %d triplets from %d triples", name, len(triples), counts["num_triples"])
     return result, MiningReport(kept=True, reason="", **report, **counts)

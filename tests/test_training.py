@@ -1,0 +1,240 @@
+"""Losses on hand-worked cases, a tiny training run, checkpoints and resume, sharding, the CLI."""
+
+import io
+import json
+import os
+import subprocess
+import sys
+import textwrap
+from pathlib import Path
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from configs.base import Config
+from vrlpap_jax.camera import jackal_calibration, scaled_calibration
+from vrlpap_jax.checkpoint import CheckpointError
+from vrlpap_jax.cli import main
+from vrlpap_jax.config import config_from_dict, load_config
+from vrlpap_jax.detour_demos import labelled_patches, preference_demos, procedural_class_tiles
+from vrlpap_jax.inference import load_run
+from vrlpap_jax.io.demo import write_demo
+from vrlpap_jax.io.images import write_image
+from vrlpap_jax.models import init_params, model_functions
+from vrlpap_jax.training import (
+    Progress,
+    batch_losses,
+    cost_loss,
+    l2_distance,
+    train,
+    triplet_loss,
+)
+
+REPO = Path(__file__).resolve().parents[1]
+LOSS_TOL = 1e-6
+RESUME_TOL = 1e-6  # resumed vs uninterrupted params: same steps, same batches, same maths
+SHARD_TOL = 1e-5  # 4 devices vs 1: only the reduction order differs
+BF16_LOSS_TOL = 0.1  # relative
+OVERRIDES = ["train.vis_steps=100", "train.cost_steps=100", "train.steps_per_call=50",
+             "train.checkpoint_every_steps=50", "train.learning_rate=0.003", "triplets.max_triples_per_demo=5000"]
+COSTS = [0.0, 1.0, 2.0]  # hidden demonstrator costs of the three procedural classes
+
+
+# --------------------------------------------------------------------------- losses
+
+
+def test_triplet_loss_hand_worked():
+    a = jnp.array([[0.0, 0.0], [0.0, 0.0]])
+    s = jnp.array([[3.0, 4.0], [0.0, 1.0]])  # |a - s| = 5, 1
+    d = jnp.array([[0.0, 1.0], [6.0, 8.0]])  # |a - d| = 1, 10
+    np.testing.assert_allclose(triplet_loss(a, s, d, 1.0), [5.0 - 1.0 + 1.0, 0.0], atol=LOSS_TOL)
+    np.testing.assert_allclose(triplet_loss(a, s, d, 9.5), [13.5, 0.5], atol=LOSS_TOL)
+
+
+def test_cost_loss_hand_worked_sums_both_pairs():
+    c_a, c_s, c_d = jnp.array([1.0, 0.0, 3.0]), jnp.array([2.0, 0.0, 0.0]), jnp.array([2.5, 5.0, 1.0])
+    # max(1 - 2.5 + 1, 0) + max(2 - 2.5 + 1, 0) = 0 + 0.5; 0 + 0; max(3 - 1 + 1) + max(0 - 1 + 1) = 3 + 0.
+    np.testing.assert_allclose(cost_loss(c_a, c_s, c_d, 1.0), [0.5, 0.0, 3.0], atol=LOSS_TOL)
+
+
+def test_l2_gradient_is_finite_at_zero_distance():
+    g = jax.grad(lambda x: jnp.sum(triplet_loss(x, x, x + 1.0, 2.0)))(jnp.zeros((3, 6)))
+    assert np.all(np.isfinite(np.asarray(g)))
+    np.testing.assert_allclose(l2_distance(jnp.zeros(2), jnp.array([3.0, 4.0])), 5.0, atol=LOSS_TOL)
+
+
+# --------------------------------------------------------------------------- a tiny run
+
+
+@pytest.fixture(scope="module")
+def setup():
+    cal = scaled_calibration(jackal_calibration(), 0.125)  # 160x90
+    demos, worlds = preference_demos(cal, procedural_class_tiles(3), COSTS, pairs=[(0, 1), (1, 2), (0, 2)],
+                                     step_m=0.2)
+    return cal, demos, worlds, load_config("tiny", OVERRIDES)
+
+
+@pytest.fixture(scope="module")
+def run(setup, tmp_path_factory):
+    _, demos, _, config = setup
+    out = tmp_path_factory.mktemp("runs") / "full"
+    return train(config, demos, out)
+
+
+def test_run_directory_holds_config_metrics_and_checkpoints(run, setup):
+    config = setup[3]
+    doc = json.loads((run.run_dir / "config.json").read_text())
+    assert config_from_dict(Config, doc["config"]) == config
+    info = json.loads((run.run_dir / "run.json").read_text())
+    assert info["num_triplets"] > 0 and [m["kept"] for m in info["mining"]] == [True] * 3
+    lines = [json.loads(x) for x in (run.run_dir / "metrics.jsonl").read_text().splitlines()]
+    assert [x["step"] for x in lines] == [50, 100, 150, 200]
+    assert [x["phase"] for x in lines] == ["vis", "vis", "cost", "cost"]
+    assert sorted(int(p.name) for p in (run.run_dir / "checkpoints").iterdir() if p.name.isdigit())[-1] == 200
+    assert run.step == 200
+
+
+def test_training_learns_the_demonstrated_preferences(run, setup):
+    cal, _, worlds, config = setup
+    first, last = run.metrics[0], run.metrics[-1]
+    assert last["loss_vis"] < first["loss_vis"]
+    assert last["cost_order"] > 0.8
+    loaded = load_run(run.run_dir)
+    per_class = {}
+    for world in worlds:
+        lp = labelled_patches(world, cal, config.tiles.patch, num_views=12, seed=1)
+        costs = np.asarray(jax.jit(loaded.cost)(loaded.params, lp["patches"]))
+        for c in np.unique(lp["labels"][lp["pure"]]):
+            per_class.setdefault(int(c), []).append(costs[lp["pure"] & (lp["labels"] == c)])
+    means = [np.mean(np.concatenate(per_class[c])) for c in range(3)]
+    assert means[0] < means[2] and means[1] < means[2]
+
+
+def test_resume_after_interruption_gives_the_uninterrupted_result(run, setup, tmp_path):
+    _, demos, _, config = setup
+    out = tmp_path / "interrupted"
+    part = train(config, demos, out, stop_after_steps=100)
+    assert part.step == 100
+    with pytest.raises(Exception, match="--resume"):
+        train(config, demos, out)
+    resumed = train(config, demos, out, resume=True)
+    assert resumed.step == 200 and [m["step"] for m in resumed.metrics] == [150, 200]
+    for a, b in zip(jax.tree.leaves(resumed.params), jax.tree.leaves(run.params), strict=True):
+        np.testing.assert_allclose(np.asarray(a), np.asarray(b), atol=RESUME_TOL)
+
+
+def test_load_run_and_fine_tune_init(run, setup, tmp_path):
+    _, demos, _, config = setup
+    loaded = load_run(run.run_dir)
+    assert loaded.step == 200 and loaded.patch == config.tiles.patch
+    for a, b in zip(jax.tree.leaves(loaded.params), jax.tree.leaves(run.params), strict=True):
+        np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+    fine = train(config, demos[:1], tmp_path / "fine", init_run=run.run_dir, stop_after_steps=0)
+    for a, b in zip(jax.tree.leaves(fine.params), jax.tree.leaves(run.params), strict=True):
+        np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+
+
+def test_checkpoint_of_another_architecture_is_a_clear_error(run, setup, tmp_path):
+    _, demos, _, config = setup
+    other = load_config("tiny", [*OVERRIDES, "model.dense_features=[24, 24]"])
+    with pytest.raises(CheckpointError, match="another architecture.*dense_features"):
+        train(other, demos[:1], run.run_dir, resume=True)
+    with pytest.raises(CheckpointError, match="another architecture"):
+        train(other, demos[:1], tmp_path / "x", init_run=run.run_dir)
+    with pytest.raises(CheckpointError, match="not a training run"):
+        load_run(tmp_path)
+
+
+def test_bfloat16_loss_is_close_to_float32(setup):
+    _, _, _, config = setup
+    fns = model_functions(16, config.model)
+    params = init_params(jax.random.key(0), 16, config.model)
+    patches = jnp.asarray(np.random.default_rng(0).integers(0, 256, (8, 3, 16, 16, 3), dtype=np.uint8))
+    validity = jnp.ones((8, 3))
+    full, _ = batch_losses(fns, params, patches, validity, "joint", config.train, 0.85)
+    import dataclasses
+
+    half, _ = batch_losses(fns, params, patches, validity, "joint",
+                           dataclasses.replace(config.train, compute_dtype="bfloat16"), 0.85)
+    assert abs(float(half) - float(full)) <= BF16_LOSS_TOL * abs(float(full))
+
+
+def test_progress_line_shows_steps_rate_and_eta():
+    stream = io.StringIO()
+    progress = Progress(200, 64, True, stream)
+    progress.update(50, "vis", {"loss": 0.5}, 1234.0)
+    progress.update(100, "vis", {"loss": 0.25}, 1234.0)
+    text = stream.getvalue()
+    assert "step     100/200" in text and "1,234 triplets/s" in text and "ETA" in text and "0.2500" in text
+
+
+# --------------------------------------------------------------------------- CLI
+
+
+def test_cli_train_and_cost(setup, run, tmp_path):
+    cal, demos, _, _ = setup
+    root = tmp_path / "demos"
+    for d in demos:
+        write_demo(root / d.name, d.frames_rgb, d.timestamps_s, d.odom_poses, cal)
+    out = tmp_path / "cli_run"
+    sets = [a for o in OVERRIDES for a in ("--set", o)]
+    assert main(["train", "--demos", str(root), "--out", str(out), "--config", "tiny", *sets]) == 0
+    assert main(["train", "--demos", str(root), "--out", str(out), "--config", "tiny", *sets]) == 2  # exists
+    assert main(["train", "--demos", str(tmp_path / "nope"), "--out", str(tmp_path / "r2")]) == 2
+    images = tmp_path / "photos"
+    rng = np.random.default_rng(0)
+    for i in range(3):
+        write_image(images / f"p{i}.png", rng.integers(0, 256, (40 + i, 50, 3), dtype=np.uint8))
+    (images / "notes.txt").write_text("not an image")
+    costs_path = tmp_path / "costs.json"
+    assert main(["cost", "--run", str(out), "--images", str(images), "--out", str(costs_path)]) == 0
+    costs = json.loads(costs_path.read_text())
+    assert sorted(costs) == ["p0.png", "p1.png", "p2.png"] and all(v >= 0 for v in costs.values())
+    assert main(["cost", "--run", str(tmp_path), "--images", str(images), "--out", str(costs_path)]) == 2
+
+
+# --------------------------------------------------------------------------- sharding
+
+SHARDED_SCRIPT = textwrap.dedent("""
+    import json, sys
+    import jax, jax.numpy as jnp, numpy as np
+    from vrlpap_jax.camera import jackal_calibration, scaled_calibration
+    from vrlpap_jax.config import load_config
+    from vrlpap_jax.detour_demos import preference_demos, procedural_class_tiles
+    from vrlpap_jax.models import init_params, model_functions
+    from vrlpap_jax.training import device_data, make_mesh, make_optimizer, make_state, make_train_call
+    from vrlpap_jax.training import replicate, trainable_part
+    from vrlpap_jax.triplets import build_dataset
+    assert jax.device_count() == 4
+    config = load_config("tiny", ["train.batch_size=16"])
+    cal = scaled_calibration(jackal_calibration(), 0.125)
+    demos, _ = preference_demos(cal, procedural_class_tiles(2), [0.0, 1.0], step_m=0.4)
+    dataset = build_dataset(demos, config.tiles.patch, config.triplets)
+    spec, fns = config.tiles.patch, model_functions(16, config.model)
+    out = {}
+    for n in (1, 4):
+        mesh = make_mesh(jax.devices()[:n])
+        params = init_params(jax.random.key(0), 16, config.model)
+        opt = make_optimizer(config.train, 100)
+        state = make_state(0, replicate(params, mesh), replicate(opt.init(trainable_part(params, "joint")), mesh),
+                           jax.random.key(1), mesh)
+        call = make_train_call(fns, spec, config.train, "joint", opt, mesh, 2)
+        state, metrics = call(state, device_data(dataset, mesh))
+        out[n] = {"loss": float(metrics["loss"]), "params": [np.asarray(x).ravel()[:8].tolist()
+                                                             for x in jax.tree.leaves(state.params)]}
+    json.dump(out, sys.stdout)
+""")
+
+
+def test_sharded_training_on_4_devices_matches_1_device():
+    env = dict(os.environ, XLA_FLAGS="--xla_force_host_platform_device_count=4", JAX_PLATFORMS="cpu")
+    proc = subprocess.run([sys.executable, "-c", SHARDED_SCRIPT], cwd=REPO, env=env, capture_output=True,
+                          text=True, timeout=600)
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    out = json.loads(proc.stdout.strip().splitlines()[-1])
+    assert out["1"]["loss"] > 0
+    np.testing.assert_allclose(out["4"]["loss"], out["1"]["loss"], rtol=SHARD_TOL)
+    for a, b in zip(out["4"]["params"], out["1"]["params"], strict=True):
+        np.testing.assert_allclose(a, b, rtol=1e-4, atol=1e-5)
