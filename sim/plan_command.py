@@ -1,0 +1,109 @@
+"""`vrlpap plan`: the planner closed loop in a simulated world (sim/closed_loop.py)."""
+
+from __future__ import annotations
+
+import argparse
+from pathlib import Path
+
+from vrlpap_jax.commands import add_config_arguments, config_from_args
+from vrlpap_jax.errors import VrlpapError
+
+WORLD_CHOICES = ("campus", "park", "campus-novel", "park-novel")  # sim.worlds.WORLD_NAMES (checked there)
+
+
+def register_plan(sub) -> None:
+    p = sub.add_parser(
+        "plan", help="drive the arc planner closed loop in a simulated world",
+        description="Drives the simulated Jackal from a start to a goal with the arc planner (VRL-PAP's learned "
+                    "cost from --run, or --geometric without it) and writes the trajectory (npz, CSV), a summary "
+                    "(length, time, collisions, seconds on each terrain class), a strip of BEV / cost map / arc "
+                    "pictures, the trajectory over the terrain map and the resolved config.")
+    p.add_argument("--world", help=f"world kind: {', '.join(WORLD_CHOICES)} (default: the config's sim.world)")
+    p.add_argument("--run", type=Path,
+                   help="training run directory (made by `vrlpap train`); needed unless --geometric")
+    p.add_argument("--out", type=Path, required=True, help="output directory (created)")
+    p.add_argument("--start", type=float, nargs=2, metavar=("X", "Y"), help="start in world metres "
+                   "(default: a start/goal pair whose straight line crosses costly terrain)")
+    p.add_argument("--goal", type=float, nargs=2, metavar=("X", "Y"), help="goal in world metres")
+    p.add_argument("--geometric", action="store_true", help="pure geometric planner (no learned cost, no --run)")
+    p.add_argument("--seconds", type=float, default=60.0, help="longest drive in simulated seconds (default 60)")
+    p.add_argument("--seed", type=int, help="world seed and sensor noise (default: the config's seed)")
+    p.add_argument("--no-progress", action="store_true", help="no progress lines")
+    add_config_arguments(p)
+    p.set_defaults(run=run_plan)
+
+
+def run_plan(args: argparse.Namespace) -> int:
+    import dataclasses
+
+    import jax
+    import numpy as np
+
+    from sim import env
+    from sim.closed_loop import DriveSpec, make_drive, write_outputs
+    from sim.generate import world_options
+    from sim.worlds import make_world, obstacle_distance, sample_start_goal, world_bounds
+    from vrlpap_jax.calibration import calibration_from_config
+    from vrlpap_jax.config import save_config
+    from vrlpap_jax.planner import make_planner
+
+    config = config_from_args(args)
+    if not args.geometric and args.run is None:
+        raise VrlpapError("--run RUN is needed (a training run directory), or --geometric for the planner without "
+                          "the learned cost")
+    if (args.start is None) != (args.goal is None):
+        raise VrlpapError("--start X Y and --goal X Y go together (or give neither for a sampled pair)")
+    if not args.seconds > 0:
+        raise VrlpapError(f"--seconds {args.seconds}: expected a positive duration")
+    seed = config.seed if args.seed is None else args.seed
+    sim_config = dataclasses.replace(config.sim, world=args.world or config.sim.world, lidar=config.planner.lidar)
+    config = dataclasses.replace(config, sim=sim_config)
+    world = make_world(sim_config.world, seed, **world_options(sim_config))
+
+    if args.start is None:
+        start_xy, goal = (np.asarray(p, np.float32) for p in sample_start_goal(world, seed, 1)[0])
+    else:
+        start_xy, goal = np.asarray(args.start, np.float32), np.asarray(args.goal, np.float32)
+        x0, y0, x1, y1 = world_bounds(world)
+        for name, xy in (("--start", start_xy), ("--goal", goal)):
+            if not (x0 < xy[0] < x1 and y0 < xy[1] < y1):
+                raise VrlpapError(f"{name} {xy[0]} {xy[1]}: outside world {world.name!r}, which spans "
+                                  f"x {x0}..{x1} m and y {y0}..{y1} m")
+        if float(obstacle_distance(world, jax.numpy.asarray(start_xy[None]))[0]) < 0.5:
+            raise VrlpapError(f"--start {start_xy[0]} {start_xy[1]}: within 0.5 m of an obstacle in world "
+                              f"{world.name!r}; choose a clear start")
+    heading = float(np.arctan2(goal[1] - start_xy[1], goal[0] - start_xy[0]))
+    start = np.array([start_xy[0], start_xy[1], heading], np.float32)
+
+    calibration = calibration_from_config(config.camera)
+    camera = calibration.camera()
+    sim = env.make_sim(sim_config, calibration)
+    # The planner's speed profile must know how long each command is held: one camera period.
+    planner_config = dataclasses.replace(config.planner, control_period_s=sim.control_dt_s)
+    config = dataclasses.replace(config, planner=planner_config)
+    if args.geometric:
+        planner, params, mode = make_planner(planner_config, camera, None, config.tiles), None, "geometric"
+    else:
+        from vrlpap_jax.inference import load_run
+
+        run = load_run(args.run)
+        tiles = dataclasses.replace(config.tiles, patch=run.patch)
+        planner, params, mode = make_planner(planner_config, camera, run.cost, tiles), run.params, "vrlpap"
+    spec = DriveSpec(max_steps=max(1, round(args.seconds / sim.control_dt_s)),
+                     chunk_steps=max(1, min(50, round(args.seconds / sim.control_dt_s))))
+    progress = None if args.no_progress else (lambda line: print(f"vrlpap plan: {line}", flush=True))
+    if progress:
+        progress(f"{mode} planner in {world.name} (seed {seed}): start {start[0]:.1f} {start[1]:.1f}, "
+                 f"goal {goal[0]:.1f} {goal[1]:.1f}, up to {args.seconds:.0f} s")
+    drive = make_drive(sim, world, planner, camera, spec)
+    log = drive(params, start, goal, jax.random.key(seed), progress)
+    args.out.mkdir(parents=True, exist_ok=True)
+    save_config(config, args.out / "config.json")
+    summary = write_outputs(args.out, log, world, planner_config, start, goal, sim.control_dt_s,
+                            {"planner": mode, "world": world.name, "seed": seed,
+                             "run": None if args.run is None else str(args.run)})
+    terrain = ", ".join(f"{k} {v:.1f} s" for k, v in summary["terrain_s"].items())
+    print(f"{'reached' if summary['reached'] else 'did not reach'} the goal: {summary['length_m']:.1f} m in "
+          f"{summary['time_s']:.1f} s, {summary['collisions']} collisions; {terrain}")
+    print(f"wrote {args.out}/summary.json, trajectory.npz, trajectory.csv, strip.png, map.png, config.json")
+    return 0
