@@ -336,6 +336,62 @@ def test_import_with_an_original_runtime_calibration_file(recording, tmp_path, c
     capsys.readouterr()
 
 
+def test_poses_from_tf(recording, tmp_path):
+    """Bags without an odometry topic: the robot's pose is one transform of /tf."""
+    from rosbags.rosbag2 import StoragePlugin, Writer
+    from rosbags.typesys import Stores, get_typestore
+
+    ts = get_typestore(Stores.ROS2_HUMBLE)
+    T = ts.types
+    t, xy, yaw = recording.odom_ref
+
+    def transform(stamp, parent, child, x, y, theta):
+        sec = int(stamp)
+        return T["geometry_msgs/msg/TransformStamped"](
+            header=T["std_msgs/msg/Header"](stamp=T["builtin_interfaces/msg/Time"](
+                sec=sec, nanosec=round((stamp - sec) * 1e9)), frame_id=parent), child_frame_id=child,
+            transform=T["geometry_msgs/msg/Transform"](
+                translation=T["geometry_msgs/msg/Vector3"](x=x, y=y, z=0.0),
+                rotation=T["geometry_msgs/msg/Quaternion"](x=0.0, y=0.0, z=np.sin(theta / 2), w=np.cos(theta / 2))))
+
+    bag = tmp_path / "tf_bag"
+    Img, Header, Time = T["sensor_msgs/msg/CompressedImage"], T["std_msgs/msg/Header"], T["builtin_interfaces/msg/Time"]
+    with Writer(bag, version=9, storage_plugin=StoragePlugin.MCAP) as w:
+        tf = w.add_connection("/tf", "tf2_msgs/msg/TFMessage", typestore=ts)
+        img = w.add_connection(IMAGE, Img.__msgtype__, typestore=ts)
+        for stamp, (x, y), theta in zip(t, xy, yaw, strict=True):
+            msg = T["tf2_msgs/msg/TFMessage"](transforms=[
+                transform(stamp, "base_link", "camera_link", 0.15, 0.0, 0.0),  # another pair in the same message
+                transform(stamp, "/odom", "base_link", x, y, theta)])
+            w.write(tf, round(stamp * 1e9), ts.serialize_cdr(msg, "tf2_msgs/msg/TFMessage"))
+        for stamp, data in zip(recording.stamps, recording.jpegs, strict=True):
+            header = Header(stamp=Time(sec=int(stamp), nanosec=round((stamp % 1) * 1e9)), frame_id="camera")
+            w.write(img, round(stamp * 1e9), ts.serialize_cdr(Img(header=header, format="jpeg",
+                                                                  data=np.frombuffer(data, np.uint8)), Img.__msgtype__))
+    summary = bag_info([bag])
+    assert summary.ready and "odom -> base_link" in {x.name: x.detail for x in summary.topics}["/tf"]
+    with pytest.raises(BagError, match=r"--tf-frames PARENT CHILD.*base_link -> camera_link \(3060\), "
+                                       r"odom -> base_link \(3060\)"):
+        import_bag([bag], tmp_path / "a", IMAGE, "/tf", calibration=recording.calibration)
+    with pytest.raises(BagError, match="no transform map -> base_link"):
+        import_bag([bag], tmp_path / "b", IMAGE, "/tf", calibration=recording.calibration,
+                   tf_frames=("map", "base_link"))
+    out = tmp_path / "demos"
+    assert cli_main(["import-bag", str(bag), "--out", str(out), "--image-topic", IMAGE, "--odom-topic", "/tf",
+                     "--tf-frames", "odom", "base_link", "--calibration", str(_saved(recording.calibration, tmp_path)),
+                     "--max-rate", "0"]) == 0
+    stamp_index = {round(x, 6): i for i, x in enumerate(recording.stamps)}
+    for demo in (load_demo(p) for p in find_demos([out])):
+        idx = np.array([stamp_index[round(x, 6)] for x in demo.timestamps_s])
+        np.testing.assert_allclose(demo.odom_poses[:, :2], recording.true_poses[idx, :2], atol=POSE_TOL_M)
+
+
+def _saved(cal, directory):
+    from vrlpap_jax.calibration import save_calibration
+
+    return save_calibration(cal, directory / "calibration.yaml")
+
+
 # --------------------------------------------------------------------------- errors
 
 

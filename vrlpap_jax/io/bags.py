@@ -6,8 +6,9 @@ Reads through the `rosbags` library:
 
 Messages: camera frames as sensor_msgs/Image (rgb8, bgr8, rgba8, bgra8, mono8, mono16, bayer_*8,
 yuv422/uyvy, yuv422_yuy2) or sensor_msgs/CompressedImage (JPEG, PNG); poses as nav_msgs/Odometry,
-geometry_msgs/PoseStamped or PoseWithCovarianceStamped (x, y and yaw are kept; z, roll and pitch
-are dropped); the camera from sensor_msgs/CameraInfo (intrinsics only, see calibration.py).
+geometry_msgs/PoseStamped, PoseWithCovarianceStamped, or one parent -> child transform of /tf
+(tf2_msgs/TFMessage; x, y and yaw are kept; z, roll and pitch are dropped); the camera from
+sensor_msgs/CameraInfo (intrinsics only, see calibration.py).
 
 Import (`import_bag`): frames are stamped by their header stamps (time_source="header"; zero
 stamps fall back to the bag's receive time) or the bag's receive times (time_source="bag", for
@@ -40,7 +41,9 @@ from vrlpap_jax.io.align import SplitConfig, interpolate_poses, rate_limit, spli
 
 IMAGE_TYPES = ("sensor_msgs/msg/Image", "sensor_msgs/msg/CompressedImage")
 CAMERA_INFO_TYPES = ("sensor_msgs/msg/CameraInfo",)
-POSE_TYPES = ("nav_msgs/msg/Odometry", "geometry_msgs/msg/PoseStamped", "geometry_msgs/msg/PoseWithCovarianceStamped")
+TF_TYPE = "tf2_msgs/msg/TFMessage"  # /tf: poses of one parent -> child frame pair (tf_frames)
+POSE_TYPES = ("nav_msgs/msg/Odometry", "geometry_msgs/msg/PoseStamped", "geometry_msgs/msg/PoseWithCovarianceStamped",
+              TF_TYPE)
 ROS2_STORAGE_SUFFIXES = (".db3", ".mcap")
 
 
@@ -297,8 +300,8 @@ class BagSummary:
         if not images:
             missing.append("a camera image topic (sensor_msgs/Image or sensor_msgs/CompressedImage)")
         if not poses:
-            missing.append("a pose topic (nav_msgs/Odometry, geometry_msgs/PoseStamped or "
-                           "PoseWithCovarianceStamped)")
+            missing.append("a pose topic (nav_msgs/Odometry, geometry_msgs/PoseStamped, "
+                           "PoseWithCovarianceStamped, or /tf)")
         parts = [f"images: {', '.join(t.name for t in images) or 'none'}",
                  f"poses: {', '.join(t.name for t in poses) or 'none'}",
                  f"camera_info: {', '.join(t.name for t in infos) or 'none (pass --calibration FILE)'}"]
@@ -344,6 +347,8 @@ def _first_message_detail(reader, topic: str, msgtype: str) -> str:
             K = np.asarray(getattr(msg, "K", getattr(msg, "k", np.zeros(9))))
             state = "uncalibrated (K = 0)" if not np.any(K) else f"fx {K[0]:.1f}"
             return f"{msg.width}x{msg.height} {msg.distortion_model or 'no model'}, {state}"
+        if msgtype == TF_TYPE:
+            return "frames " + ", ".join(sorted({f"{a} -> {b}" for a, b in _tf_pairs(msg)}))
         child = getattr(msg, "child_frame_id", "")
         return f"frame {msg.header.frame_id or '?'}" + (f" -> {child}" if child else "")
     except Exception as e:  # a summary must not fail on one odd message
@@ -575,11 +580,39 @@ class ImportReport:
         return "\n".join(lines)
 
 
-def _read_poses(reader, conns, time_source: str, topic: str) -> tuple[np.ndarray, np.ndarray]:
+def _tf_pairs(msg) -> Iterator[tuple[str, str]]:
+    for tf in msg.transforms:
+        yield tf.header.frame_id.strip("/"), tf.child_frame_id.strip("/")
+
+
+def _tf_poses(msg, frames: tuple[str, str]) -> Iterator[tuple[float, float, float, float]]:
+    """(stamp_s, x, y, yaw) of each transform parent -> child in a tf2_msgs/TFMessage."""
+    for tf, pair in zip(msg.transforms, _tf_pairs(msg), strict=True):
+        if pair == frames:
+            t, q = tf.transform.translation, tf.transform.rotation
+            yield stamp_seconds(tf.header), float(t.x), float(t.y), float(yaw_from_quaternion(q.x, q.y, q.z, q.w))
+
+
+def _read_poses(reader, conns, time_source: str, topic: str,
+                tf_frames: tuple[str, str] | None = None) -> tuple[np.ndarray, np.ndarray]:
     rows = []
+    pairs: dict[tuple[str, str], int] = {}
+    frames = None if tf_frames is None else (tf_frames[0].strip("/"), tf_frames[1].strip("/"))
     for conn, t_ns, raw in _read_all(reader, conns, topic):
-        stamp, x, y, yaw = pose_from_message(reader.deserialize(raw, conn.msgtype), conn.msgtype)
-        rows.append((t_ns * 1e-9 if time_source == "bag" or stamp == 0 else stamp, x, y, yaw))
+        msg = reader.deserialize(raw, conn.msgtype)
+        if conn.msgtype == TF_TYPE:
+            for pair in _tf_pairs(msg):
+                pairs[pair] = pairs.get(pair, 0) + 1
+            found = list(_tf_poses(msg, frames)) if frames else []
+        else:
+            found = [pose_from_message(msg, conn.msgtype)]
+        for stamp, x, y, yaw in found:
+            rows.append((t_ns * 1e-9 if time_source == "bag" or stamp == 0 else stamp, x, y, yaw))
+    if pairs and not rows:
+        listed = ", ".join(f"{a} -> {b} ({n})" for (a, b), n in sorted(pairs.items()))
+        need = (f"no transform {frames[0]} -> {frames[1]}" if frames else
+                "a /tf pose topic needs the frame pair: pass --tf-frames PARENT CHILD (e.g. odom base_link)")
+        raise BagError(f"{', '.join(map(str, reader.paths))}: {topic}: {need}; its transforms: {listed}")
     a = np.asarray(rows, dtype=np.float64).reshape(-1, 4)
     a = a[np.all(np.isfinite(a), axis=1)]
     a = a[np.argsort(a[:, 0], kind="stable")]
@@ -588,15 +621,17 @@ def _read_poses(reader, conns, time_source: str, topic: str) -> tuple[np.ndarray
     return a[keep, 0], a[keep, 1:]
 
 
-def read_poses(paths: Sequence[str | os.PathLike], topic: str, time_source: str = "header"
-               ) -> tuple[np.ndarray, np.ndarray]:
+def read_poses(paths: Sequence[str | os.PathLike], topic: str, time_source: str = "header",
+               tf_frames: tuple[str, str] | None = None) -> tuple[np.ndarray, np.ndarray]:
     """All poses of `topic` in one bag: stamps (N,) seconds, strictly increasing, and (N, 3)
-    (x, y, yaw) in the topic's frame (the odometry frame for nav_msgs/Odometry)."""
+    (x, y, yaw) in the topic's frame (the odometry frame for nav_msgs/Odometry). For a /tf topic,
+    `tf_frames` = (parent, child) picks the transform (a direct one: chains are not composed)."""
     groups = bag_groups(paths)
     if len(groups) != 1:
         raise BagError("read_poses: pass one ROS 2 bag, or the .bag files of one ROS 1 recording")
     with open_bag(groups[0]) as reader:
-        return _read_poses(reader, find_connections(reader, topic, POSE_TYPES, "pose topic"), time_source, topic)
+        return _read_poses(reader, find_connections(reader, topic, POSE_TYPES, "pose topic"), time_source, topic,
+                           tf_frames)
 
 
 def first_frame_size(paths: Sequence[str | os.PathLike], image_topic: str) -> tuple[int, int]:
@@ -630,11 +665,13 @@ def import_bag(paths: Sequence[str | os.PathLike], out_dir: str | os.PathLike, i
                camera_info_topic: str | None = None, calibration: Calibration | None = None,
                base_from_camera: np.ndarray | None = None, start_s: float | None = None, end_s: float | None = None,
                config: BagImportConfig = BagImportConfig(), rectified: bool = False, name: str | None = None,
-               overwrite: bool = False, progress: Callable[[int, int], None] | None = None) -> ImportReport:
+               overwrite: bool = False, progress: Callable[[int, int], None] | None = None,
+               tf_frames: tuple[str, str] | None = None) -> ImportReport:
     """Imports one bag (or one group of split ROS 1 files; several bags are imported in turn) into
     demos under `out_dir` named `<name>_<k>` (name: the first bag's stem).
 
     start_s / end_s: the time window, seconds after the bag's first message (like rosbag play -s/-u).
+    tf_frames: (parent, child), e.g. ("odom", "base_link"), when pose_topic is /tf.
     Raises BagError for missing topics or a bag that cannot be read; see the module docstring.
     """
     if config.time_source not in ("header", "bag"):
@@ -645,12 +682,12 @@ def import_bag(paths: Sequence[str | os.PathLike], out_dir: str | os.PathLike, i
         base = name or group[0].stem
         _import_group(group, out_dir, f"{base}_{g}" if len(bag_groups(paths)) > 1 and name else base,
                       image_topic, pose_topic, camera_info_topic, calibration, base_from_camera, start_s, end_s,
-                      config, rectified, overwrite, progress, report)
+                      config, rectified, overwrite, progress, report, tf_frames)
     return report
 
 
 def _import_group(group, out_dir, base, image_topic, pose_topic, camera_info_topic, calibration, base_from_camera,
-                  start_s, end_s, config, rectified, overwrite, progress, report) -> None:
+                  start_s, end_s, config, rectified, overwrite, progress, report, tf_frames) -> None:
     from vrlpap_jax.io.demo import write_demo
     from vrlpap_jax.io.images import encode_image
 
@@ -660,7 +697,7 @@ def _import_group(group, out_dir, base, image_topic, pose_topic, camera_info_top
         pose_conns = find_connections(reader, pose_topic, POSE_TYPES, "pose topic")
         cal, report.calibration_source = calibration_for_import(reader, image_topic, camera_info_topic, calibration,
                                                                 base_from_camera, rectified)
-        pose_t, poses = _read_poses(reader, pose_conns, config.time_source, pose_topic)
+        pose_t, poses = _read_poses(reader, pose_conns, config.time_source, pose_topic, tf_frames)
         if len(pose_t) < 2:
             raise BagError(f"{where}: {pose_topic} has {len(pose_t)} usable pose(s); at least 2 are needed")
         bag_t, stamps = _read_image_stamps(reader, image_conns, config.time_source, image_topic)

@@ -94,7 +94,10 @@ def register_import_bag(sub) -> None:
     p.add_argument("--out", type=Path, required=True, help="directory the demos are written into")
     p.add_argument("--image-topic", required=True, help="camera topic (sensor_msgs/Image or CompressedImage)")
     p.add_argument("--odom-topic", "--pose-topic", dest="pose_topic", required=True,
-                   help="nav_msgs/Odometry, geometry_msgs/PoseStamped or PoseWithCovarianceStamped topic")
+                   help="nav_msgs/Odometry, geometry_msgs/PoseStamped or PoseWithCovarianceStamped topic, "
+                        "or /tf with --tf-frames")
+    p.add_argument("--tf-frames", nargs=2, metavar=("PARENT", "CHILD"),
+                   help="with --odom-topic /tf: the transform that is the robot's pose, e.g. odom base_link")
     p.add_argument("--camera-info-topic", help="sensor_msgs/CameraInfo topic for the intrinsics")
     p.add_argument("--calibration", type=Path,
                    help="calibration file (ROS YAML, OpenCV YAML, or the original runtime's K/D/H file); with "
@@ -164,7 +167,8 @@ def run_import_bag(args: argparse.Namespace) -> int:
     report = import_bag(args.bags, args.out, args.image_topic, args.pose_topic,
                         camera_info_topic=args.camera_info_topic, calibration=calibration,
                         base_from_camera=base_from_camera, start_s=args.start, end_s=args.end, config=settings,
-                        rectified=args.rectified, name=args.name, overwrite=args.overwrite, progress=progress)
+                        rectified=args.rectified, name=args.name, overwrite=args.overwrite, progress=progress,
+                        tf_frames=tuple(args.tf_frames) if args.tf_frames else None)
     print(report.summary())
     if not report.demos:
         raise VrlpapError("no demo written: every piece of the recording was too short, stopped or without poses "
