@@ -137,7 +137,7 @@ def test_load_run_and_fine_tune_init(run, setup, tmp_path):
 
 
 def test_checkpoint_of_another_architecture_is_a_clear_error(run, setup, tmp_path):
-    _, demos, _, config = setup
+    demos = setup[1]
     other = load_config("tiny", [*OVERRIDES, "model.dense_features=[24, 24]"])
     with pytest.raises(CheckpointError, match="another architecture.*dense_features"):
         train(other, demos[:1], run.run_dir, resume=True)

@@ -1,6 +1,7 @@
 """Triplet mining on constructed demos: a detour around a grass square, and a straight drive."""
 
 import dataclasses
+import itertools
 import shutil
 
 import jax
@@ -42,7 +43,7 @@ def world_and_demos():
 
 @pytest.fixture(scope="module")
 def mined(world_and_demos):
-    cal, world, detour, _ = world_and_demos
+    cal, _, detour, _ = world_and_demos
     triplets, report = mine_demo("detour", detour.odom_poses, cal.camera(), SPEC, CONFIG, np.random.default_rng(0))
     return triplets, report
 
@@ -96,7 +97,8 @@ def test_enumeration_is_exhaustive_against_a_brute_force_count(world_and_demos, 
     # Brute force: every (t1, t3) view, every far state, then count triples by loops.
     i3, i1 = np.meshgrid(np.arange(T), np.arange(T), indexing="ij")
     reach = CONFIG.max_view_distance_m
-    m = (i1 < i3) & (i3 - i1 <= CONFIG.max_frames_back) & (np.linalg.norm(poses[i3, :2] - poses[i1, :2], axis=-1) <= reach)
+    m = (i1 < i3) & (i3 - i1 <= CONFIG.max_frames_back)
+    m &= np.linalg.norm(poses[i3, :2] - poses[i1, :2], axis=-1) <= reach
     see = np.zeros((T, T), bool)
     see[i3[m], i1[m]] = pair_validity(camera, poses[i1[m]], poses[i3[m]], SPEC) >= SPEC.min_validity
     far = np.unique(np.round(triplets.dissimilar_pose, 4), axis=0)  # states mining found usable
@@ -120,7 +122,7 @@ def test_subsampling_is_a_uniform_subset_without_repeats(world_and_demos, mined)
     cal, _, detour, _ = world_and_demos
     full, _ = mined
     cap = dataclasses.replace(CONFIG, max_triples_per_demo=500)
-    sub, report = mine_demo("detour", detour.odom_poses, cal.camera(), SPEC, cap, np.random.default_rng(5))
+    sub, _ = mine_demo("detour", detour.odom_poses, cal.camera(), SPEC, cap, np.random.default_rng(5))
     rows = np.stack([sub.t1, sub.t2, sub.t3], 1)
     assert len(rows) == 500 and len(np.unique(rows, axis=0)) == 500
     all_rows = {tuple(r) for r in np.stack([full.t1, full.t2, full.t3], 1)}
@@ -174,7 +176,7 @@ def test_distance_to_path_matches_dense_sampling():
     rng = np.random.default_rng(0)
     path = np.cumsum(rng.normal(0, 1, (6, 2)), axis=0)
     pts = rng.normal(0, 3, (50, 2))
-    dense = np.concatenate([np.linspace(a, b, 2001) for a, b in zip(path[:-1], path[1:], strict=True)])
+    dense = np.concatenate([np.linspace(a, b, 2001) for a, b in itertools.pairwise(path)])
     ref = np.min(np.linalg.norm(pts[:, None] - dense[None], axis=-1), axis=1)
     np.testing.assert_allclose(distance_to_path(pts, path), ref, atol=5e-3)
 

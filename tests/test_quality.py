@@ -1,0 +1,98 @@
+"""Evaluation metrics against SciPy / brute force, plots, and a training run on the real photos."""
+
+from pathlib import Path
+
+import numpy as np
+import pytest
+from scipy.stats import kendalltau
+
+from vrlpap_jax import quality
+
+SHARED = Path(__file__).resolve().parents[1].parent / "shared"
+PHOTOS = SHARED / "data" / "terrain_patches"
+TAU_TOL = 1e-12
+
+
+@pytest.mark.parametrize("seed", range(4))
+def test_kendall_tau_matches_scipy_with_ties(seed):
+    rng = np.random.default_rng(seed)
+    x, y = rng.integers(0, 4, 12).astype(float), rng.integers(0, 5, 12).astype(float)
+    assert abs(quality.kendall_tau(x, y) - kendalltau(x, y).statistic) < TAU_TOL
+    assert quality.kendall_tau([1, 2, 3], [3, 2, 1]) == -1.0
+    assert np.isnan(quality.kendall_tau([1, 1, 1], [1, 2, 3]))
+
+
+def test_knn_accuracy_matches_a_brute_force_vote():
+    rng = np.random.default_rng(0)
+    x = np.concatenate([rng.normal(c * 2.0, 1.0, (20, 3)) for c in range(3)])
+    y = np.repeat(np.arange(3), 20)
+    k = 5
+    correct = 0
+    for i in range(len(x)):
+        d = np.linalg.norm(x - x[i], axis=1)
+        d[i] = np.inf
+        near = np.argsort(d, kind="stable")[:k]
+        votes = np.bincount(y[near], minlength=3)
+        winners = np.flatnonzero(votes == votes.max())
+        pred = y[near[0]] if y[near[0]] in winners else winners[0]
+        correct += pred == y[i]
+    assert quality.knn_accuracy(x, y, k) == pytest.approx(correct / len(x))
+    assert quality.knn_accuracy(np.repeat(np.eye(3), 5, axis=0), np.repeat(np.arange(3), 5), 3) == 1.0
+
+
+def test_viewpoint_invariance_ratio():
+    a = np.array([[0.0, 0.0], [10.0, 0.0], [0.0, 10.0]])
+    assert quality.viewpoint_invariance(a, a) == 0.0
+    b = a + np.array([1.0, 0.0])
+    ratio = quality.viewpoint_invariance(a, b, seed=0)
+    assert 0.0 < ratio < 0.2
+
+
+def test_class_costs_and_hybrid_between():
+    costs = np.array([1.0, 3.0, 5.0, 7.0])
+    per_class = quality.class_costs(costs, np.array([0, 0, 1, 1]))
+    assert per_class == {0: 2.0, 1: 6.0}
+    parts = np.array([[0, 1], [0, 1], [1, 0]])
+    assert quality.hybrid_between(np.array([4.0, 7.0, 2.0]), parts, per_class) == pytest.approx(2 / 3)
+    assert quality.hybrid_between(np.array([4.0, 6.5, 2.0]), parts, per_class, tolerance=0.5) == 1.0
+
+
+def test_plots_are_written(tmp_path):
+    rng = np.random.default_rng(0)
+    emb = rng.normal(size=(30, 6))
+    labels = np.repeat(np.arange(3), 10)
+    p1 = quality.plot_embedding(emb, labels, tmp_path / "emb.png", ["a", "b", "c"])
+    p2 = quality.plot_class_costs({0: 0.1, 1: 0.5, 2: 0.9}, {0: 0.0, 1: 1.0, 2: 2.0}, tmp_path / "cost.png",
+                                  ["a", "b", "c"])
+    for p in (p1, p2):
+        assert p.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    np.testing.assert_allclose(np.abs(np.corrcoef(quality.pca_2d(emb).T)[0, 1]), 0.0, atol=1e-9)
+
+
+@pytest.mark.slow
+@pytest.mark.skipif(not PHOTOS.is_dir(), reason="real terrain photos (../shared/data/terrain_patches) absent")
+def test_costs_learned_on_photo_textured_worlds_order_the_classes(tmp_path):
+    """Worlds tiled with the real photos, one detour demo per class pair ordered by hidden costs."""
+    import jax
+
+    from vrlpap_jax.camera import jackal_calibration, scaled_calibration
+    from vrlpap_jax.config import load_config
+    from vrlpap_jax.detour_demos import PHOTO_CLASSES, photo_class_tiles, preference_demos
+    from vrlpap_jax.inference import load_run, resize_patches
+    from vrlpap_jax.io.images import read_image
+    from vrlpap_jax.training import train
+
+    hidden = [0.0, 1.0, 2.0, 4.0, 3.0]  # pavers < concrete < brick < mulch < grass
+    cal = scaled_calibration(jackal_calibration(), 0.125)
+    demos, _ = preference_demos(cal, photo_class_tiles(PHOTOS), hidden, step_m=0.15, texel_m=0.01)
+    config = load_config("tiny", ["train.vis_steps=300", "train.cost_steps=300", "train.batch_size=128",
+                                  "train.learning_rate=0.003"])
+    run = load_run(train(config, demos, tmp_path / "run").run_dir)
+    cost = jax.jit(run.cost)
+    learned = []
+    for name in PHOTO_CLASSES:
+        patches = resize_patches([read_image(p) for p in sorted((PHOTOS / name).glob("*.png"))], run.patch.size_px)
+        learned.append(float(np.mean(np.asarray(cost(run.params, patches)))))
+    tau = quality.kendall_tau(learned, hidden)
+    print("per-class learned costs", dict(zip(PHOTO_CLASSES, learned, strict=True)), "tau", tau)
+    assert tau >= 0.6
