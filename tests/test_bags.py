@@ -599,6 +599,32 @@ def test_interpolation_never_extrapolates_and_respects_gaps():
     out, valid = align.interpolate_poses(t, poses, t, max_gap_s=1.5)
     assert valid.all()
     np.testing.assert_allclose(out, poses)
+    # An odometry jump (10 m in 0.1 s) is not interpolated across.
+    t = np.array([0.0, 0.1, 0.2, 0.3])
+    poses = np.array([[0, 0, 0], [0.1, 0, 0], [10.1, 0, 0], [10.2, 0, 0]], float)
+    _, valid = align.interpolate_poses(t, poses, np.array([0.05, 0.15, 0.2, 0.25]), max_speed_mps=5.0)
+    np.testing.assert_array_equal(valid, [True, False, True, True])
+
+
+@settings(max_examples=80, deadline=None)
+@given(st.floats(-3, 3), st.floats(-3, 3), st.floats(-3.1, 3.1))
+def test_se2_log_inverts_exp(vx, vy, w):
+    xi = np.array([vx, vy, w])
+    np.testing.assert_allclose(align.se2_log(align.se2_exp(xi)), xi, atol=1e-9)
+
+
+def test_se2_exp_is_continuous_through_the_small_angle_series():
+    for w in (0.9 * align.SMALL_ANGLE_RAD, 1.1 * align.SMALL_ANGLE_RAD):
+        np.testing.assert_allclose(align.se2_exp(np.array([1.0, 0.5, w])), _arc_pose(1.0, 0.5, w), atol=1e-12)
+
+
+def _arc_pose(vx, vy, w):
+    """Closed-form exp of the twist (vx, vy, w) with a numerically safe w -> 0 (a Taylor step)."""
+    if abs(w) < 1e-3:
+        a, b = 1 - w * w / 6 + w ** 4 / 120, w / 2 - w ** 3 / 24
+    else:
+        a, b = np.sin(w) / w, (1 - np.cos(w)) / w
+    return np.array([a * vx - b * vy, b * vx + a * vy, w])
 
 
 @settings(max_examples=60, deadline=None)

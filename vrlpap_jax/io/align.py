@@ -70,13 +70,13 @@ def se2_log(pose: np.ndarray) -> np.ndarray:
 
 
 def interpolate_poses(times_s: np.ndarray, poses: np.ndarray, query_s: np.ndarray,
-                      max_gap_s: float = np.inf) -> tuple[np.ndarray, np.ndarray]:
+                      max_gap_s: float = np.inf, max_speed_mps: float = np.inf) -> tuple[np.ndarray, np.ndarray]:
     """Poses at `query_s`, interpolated along the SE(2) geodesic between the bracketing samples.
 
     times_s: (N,) strictly increasing seconds; poses: (N, 3) (x, y, theta); query_s: (Q,) seconds.
     Returns (Q, 3) poses (theta wrapped to [-pi, pi)) and a (Q,) bool validity: False where the
-    query lies outside [times_s[0], times_s[-1]] or strictly between samples more than `max_gap_s`
-    apart.
+    query lies outside [times_s[0], times_s[-1]], or strictly between samples more than `max_gap_s`
+    apart or implying a speed above `max_speed_mps` (an odometry reset or jump, not motion).
     Invalid rows hold NaN. The turn between two samples must be below pi (any real odometry rate).
     """
     times_s, poses = np.asarray(times_s, dtype=float), np.asarray(poses, dtype=float)
@@ -94,8 +94,10 @@ def interpolate_poses(times_s: np.ndarray, poses: np.ndarray, query_s: np.ndarra
         out = np.where(inside[:, None], poses[0], np.nan)
         return out, inside
     span = times_s[hi] - times_s[lo]
-    # A query exactly at a sample is answered even next to a gap.
-    valid = inside & ((span <= max_gap_s) | (query_s == times_s[lo]) | (query_s == times_s[hi]))
+    speed = np.hypot(*(poses[hi, :2] - poses[lo, :2]).T) / span
+    # A query exactly at a sample is answered even next to a gap or a jump.
+    valid = inside & (((span <= max_gap_s) & (speed <= max_speed_mps)) | (query_s == times_s[lo]) |
+                      (query_s == times_s[hi]))
     alpha = np.clip((query_s - times_s[lo]) / span, 0.0, 1.0)
     delta = se2_log(se2_between(poses[lo], poses[hi]))
     out = se2_compose(poses[lo], se2_exp(alpha[:, None] * delta))
@@ -127,6 +129,7 @@ class SplitConfig:
 
     max_frame_gap_s: float = 1.0  # frames further apart than this start a new demo (dropped frames, pauses)
     max_pose_gap_s: float = 0.5  # no pose for a frame when its bracketing pose samples are further apart
+    max_pose_speed_mps: float = 5.0  # ... or imply a faster motion than this (an odometry reset or jump)
     stop_speed_mps: float = 0.05  # below this speed (and stop_turn_rate_rps) the robot counts as stopped
     stop_turn_rate_rps: float = 0.1  # turning slower than this (rad/s) while slow counts as stopped
     min_stop_s: float = 2.0  # a stop at least this long ends a demo; its frames are dropped

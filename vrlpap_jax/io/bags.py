@@ -718,7 +718,8 @@ def _import_group(group, out_dir, base, image_topic, pose_topic, camera_info_top
             cand = cand[unique]
         kept = cand[rate_limit(stamps[cand], config.max_rate_hz)]
         report.count("rate limit", len(cand) - len(kept))
-        frame_poses, valid = interpolate_poses(pose_t, poses, stamps[kept], config.split.max_pose_gap_s)
+        frame_poses, valid = interpolate_poses(pose_t, poses, stamps[kept], config.split.max_pose_gap_s,
+                                               config.split.max_pose_speed_mps)
         if len(kept) and not valid.any():
             raise BagError(
                 f"{where}: no frame of {image_topic} falls within the poses of {pose_topic}: frames span "
