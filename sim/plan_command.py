@@ -19,7 +19,7 @@ def register_plan(sub) -> None:
                     "(length, time, collisions, seconds on each terrain class), a strip of BEV / cost map / arc "
                     "pictures, the trajectory over the terrain map and the resolved config.")
     p.add_argument("--world", help=f"world kind: {', '.join(WORLD_CHOICES)} (default: the config's sim.world)")
-    p.add_argument("--run", type=Path,
+    p.add_argument("--run", dest="run_dir", type=Path, metavar="RUN",
                    help="training run directory (made by `vrlpap train`); needed unless --geometric")
     p.add_argument("--out", type=Path, required=True, help="output directory (created)")
     p.add_argument("--start", type=float, nargs=2, metavar=("X", "Y"), help="start in world metres "
@@ -48,7 +48,7 @@ def run_plan(args: argparse.Namespace) -> int:
     from vrlpap_jax.planner import make_planner
 
     config = config_from_args(args)
-    if not args.geometric and args.run is None:
+    if not args.geometric and args.run_dir is None:
         raise VrlpapError("--run RUN is needed (a training run directory), or --geometric for the planner without "
                           "the learned cost")
     if (args.start is None) != (args.goal is None):
@@ -86,7 +86,7 @@ def run_plan(args: argparse.Namespace) -> int:
     else:
         from vrlpap_jax.inference import load_run
 
-        run = load_run(args.run)
+        run = load_run(args.run_dir)
         tiles = dataclasses.replace(config.tiles, patch=run.patch)
         planner, params, mode = make_planner(planner_config, camera, run.cost, tiles), run.params, "vrlpap"
     spec = DriveSpec(max_steps=max(1, round(args.seconds / sim.control_dt_s)),
@@ -101,7 +101,7 @@ def run_plan(args: argparse.Namespace) -> int:
     save_config(config, args.out / "config.json")
     summary = write_outputs(args.out, log, world, planner_config, start, goal, sim.control_dt_s,
                             {"planner": mode, "world": world.name, "seed": seed,
-                             "run": None if args.run is None else str(args.run)})
+                             "run": None if args.run_dir is None else str(args.run_dir)})
     terrain = ", ".join(f"{k} {v:.1f} s" for k, v in summary["terrain_s"].items())
     print(f"{'reached' if summary['reached'] else 'did not reach'} the goal: {summary['length_m']:.1f} m in "
           f"{summary['time_s']:.1f} s, {summary['collisions']} collisions; {terrain}")
