@@ -492,7 +492,7 @@ def _campus_layout(rng, grid, class_names, novel) -> _Terrain:
     for i, x in enumerate(xs):
         paths.append(((x, 0.0), (x, L), rng.uniform(1.8, 3.0), kinds[2 + i]))
     # A short spur from the middle of one block to a boundary: a dead end the planner must not take.
-    sx = rng.uniform(xs[0] + 3, xs[1] - 3)
+    sx = xs[0] + rng.uniform(0.3, 0.7) * (xs[1] - xs[0])
     paths.append(((sx, ys[1]), (sx, L), rng.uniform(1.5, 2.2), materials[rng.integers(3)]))
     for p0, p1, w, m in paths:
         cls[_segment_distance(grid.X, grid.Y, p0, p1) < w / 2] = cid[m]
