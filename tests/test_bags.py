@@ -437,10 +437,21 @@ def test_truncated_bags_fail_with_a_clear_error(recording, tmp_path):
         storage.write_bytes(storage.read_bytes()[: storage.stat().st_size // 3])
         with pytest.raises(BagError, match=f"cut_{kind}.*(truncated or damaged|cannot read)"):
             import_bag([cut], tmp_path / kind, IMAGE, ODOM, calibration=recording.calibration)
-    lone = tmp_path / "lone.mcap"
-    shutil.copy(next(recording.bags["mcap"].glob("*.mcap")), lone)
-    with pytest.raises(BagError, match="without its bag directory's metadata.yaml"):
-        bag_info([lone])
+    with pytest.raises(BagError, match="a directory without metadata.yaml is not a ROS 2 bag"):
+        bag_info([tmp_path])
+
+
+def test_lone_ros2_storage_files_read_like_their_bag(recording, tmp_path):
+    """An .mcap or .db3 without its metadata.yaml (e.g. from another recorder) reads by itself."""
+    for kind, suffix in (("mcap", ".mcap"), ("db3", ".db3")):
+        lone = tmp_path / f"lone{suffix}"
+        shutil.copy(next(recording.bags[kind].glob(f"*{suffix}")), lone)
+        inside = next(recording.bags[kind].glob(f"*{suffix}"))
+        assert bag_info([lone]).topics == bag_info([recording.bags[kind]]).topics == bag_info([inside]).topics
+        t, poses = read_poses([lone], ODOM)
+        t_dir, poses_dir = read_poses([recording.bags[kind]], ODOM)
+        np.testing.assert_array_equal(t, t_dir)
+        np.testing.assert_array_equal(poses, poses_dir)
 
 
 @needs_bag

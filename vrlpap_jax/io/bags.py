@@ -2,7 +2,8 @@
 
 Reads through the `rosbags` library:
 - ROS 1: one or more `.bag` files (split recordings of one session are merged in time);
-- ROS 2: a bag directory (metadata.yaml + `.db3` or `.mcap` files), or one of its storage files.
+- ROS 2: a bag directory (metadata.yaml + `.db3` or `.mcap` files), one of its storage files, or
+  a lone `.mcap`/`.db3` file without metadata.yaml.
 
 Messages: camera frames as sensor_msgs/Image (rgb8, bgr8, rgba8, bgra8, mono8, mono16, bayer_*8,
 yuv422/uyvy, yuv422_yuy2) or sensor_msgs/CompressedImage (JPEG, PNG); poses as nav_msgs/Odometry,
@@ -69,8 +70,8 @@ class BagImportConfig:
 
 def bag_groups(paths: Sequence[str | os.PathLike]) -> list[list[Path]]:
     """Groups of paths that rosbags opens together: all ROS 1 files as one group (a session split
-    into several files), each ROS 2 bag directory alone. A ROS 2 storage file stands for its
-    directory."""
+    into several files), each ROS 2 bag alone. A ROS 2 storage file (.db3, .mcap) stands for its
+    bag directory when it has one (metadata.yaml beside it), else for itself."""
     ros1, ros2 = [], []
     for p in map(Path, paths):
         if not p.exists():
@@ -80,12 +81,11 @@ def bag_groups(paths: Sequence[str | os.PathLike]) -> list[list[Path]]:
         elif p.is_dir() and (p / "metadata.yaml").is_file():
             ros2.append(p)
         elif p.is_file() and p.suffix in ROS2_STORAGE_SUFFIXES:
-            if not (p.parent / "metadata.yaml").is_file():
-                raise BagError(f"{p}: a ROS 2 storage file without its bag directory's metadata.yaml "
-                               f"(expected {p.parent / 'metadata.yaml'}); pass the bag directory that "
-                               "`ros2 bag record` wrote")
-            if p.parent not in ros2:
-                ros2.append(p.parent)
+            # In its bag directory the file stands for the directory (which may hold split files);
+            # alone (e.g. an .mcap from another recorder) rosbags reads the file itself.
+            home = p.parent if (p.parent / "metadata.yaml").is_file() else p
+            if home not in ros2:
+                ros2.append(home)
         elif p.is_dir():
             raise BagError(f"{p}: a directory without metadata.yaml is not a ROS 2 bag")
         else:
