@@ -504,6 +504,41 @@ def test_reindex_keeps_the_messages_of_a_partly_written_lz4_chunk(recording, tmp
     assert report.demos
 
 
+@pytest.mark.parametrize("compressed", [False, True])
+def test_reindex_salvages_a_truncated_mcap(recording, tmp_path, capsys, compressed):
+    from rosbags.highlevel import AnyReader
+    from rosbags.rosbag2 import CompressionFormat, CompressionMode, StoragePlugin, Writer
+    from rosbags.typesys import Stores, get_typestore
+
+    ts = get_typestore(Stores.ROS2_HUMBLE)
+    with AnyReader([recording.bags["mcap"]]) as reader:
+        messages = [(c.topic, c.msgtype, t, bytes(raw)) for c, t, raw in reader.messages()]  # in time order
+    src = tmp_path / "rec"
+    writer = Writer(src, version=9, storage_plugin=StoragePlugin.MCAP)
+    if compressed:
+        writer.set_compression(CompressionMode.STORAGE, CompressionFormat.ZSTD)  # zstd chunks
+    conns = {}
+    with writer:
+        for topic, msgtype, t, raw in messages:
+            if topic not in conns:
+                conns[topic] = writer.add_connection(topic, msgtype, typestore=ts)
+            writer.write(conns[topic], t, raw)
+    data = next(src.glob("*.mcap")).read_bytes()
+    cut = tmp_path / "cut.mcap"
+    cut.write_bytes(data[: int(len(data) * 0.6)])
+    assert cli_main(["bag-info", str(cut)]) == 2
+    assert "vrlpap bag-reindex" in capsys.readouterr().err
+    assert cli_main(["bag-reindex", str(cut), "--out", str(tmp_path / "fixed")]) == 0
+    with AnyReader([tmp_path / "fixed"]) as reader:
+        salvaged = [(c.topic, t, bytes(raw)) for c, t, raw in reader.messages()]
+    original = {(topic, t, raw) for topic, _, t, raw in messages}
+    assert set(salvaged) <= original  # byte-exact, nothing invented
+    assert len(salvaged) > 0.5 * len(messages)
+    report = import_bag([tmp_path / "fixed"], tmp_path / "demos", IMAGE, ODOM, camera_info_topic=INFO,
+                        base_from_camera=recording.calibration.base_from_camera)
+    assert report.demos
+
+
 # --------------------------------------------------------------------------- frames and alignment
 
 

@@ -109,9 +109,10 @@ def open_bag(paths: Sequence[Path]) -> Iterator:
         reader.open()
     except (AnyReaderError, OSError, ValueError, KeyError, struct.error) as e:
         detail = " ".join(str(a) for a in e.args) or type(e).__name__
-        hint = (" The bag looks truncated or damaged: a recording cut off before it was closed has no "
-                "index (ROS 1: `vrlpap bag-reindex BAG --out FIXED.bag` keeps what is there; ROS 2: "
-                "`ros2 bag reindex`).") if _looks_truncated(detail) else ""
+        hint = ""
+        if _looks_truncated(detail):
+            hint = (" The bag looks truncated or damaged: a recording cut off before it was closed has no "
+                    "index; `vrlpap bag-reindex FILE --out NEW` keeps what is there (ROS 1 .bag, ROS 2 .mcap).")
         raise BagError(f"{names}: cannot read the bag ({detail}).{hint}") from None
     try:
         yield reader
@@ -258,6 +259,149 @@ def _connection_fields(payload: bytes) -> Iterator[tuple[bytes, bytes]]:
         key, _, value = payload[p + 4: p + 4 + flen].partition(b"=")
         yield key, value
         p += 4 + flen
+
+
+MCAP_MAGIC = b"\x89MCAP0\r\n"
+MCAP_SCHEMA, MCAP_CHANNEL, MCAP_MESSAGE, MCAP_CHUNK = 0x03, 0x04, 0x05, 0x06
+
+
+def _mcap_records(buf: bytes, pos: int, partial: bool = False) -> Iterator[tuple[int, bytes]]:
+    """(opcode, content) of each complete MCAP record from buf[pos:]; the first incomplete one
+    ends the scan (yielded with what there is when `partial`)."""
+    while pos + 9 <= len(buf):
+        op, (size,) = buf[pos], struct.unpack_from("<Q", buf, pos + 1)
+        end = pos + 9 + size
+        if end > len(buf):
+            if partial:
+                yield op, buf[pos + 9:]
+            return
+        yield op, buf[pos + 9: end]
+        pos = end
+
+
+def _mcap_string(rec: bytes, pos: int) -> tuple[str, int]:
+    (n,) = struct.unpack_from("<I", rec, pos)
+    return rec[pos + 4: pos + 4 + n].decode(), pos + 4 + n
+
+
+def _mcap_chunk_records(content: bytes) -> bytes:
+    """The records of a Chunk record (whole, or cut off: then what decompresses)."""
+    pos = 8 + 8 + 8 + 4  # start time, end time, uncompressed size, crc
+    compression, pos = _mcap_string(content, pos)
+    (size,) = struct.unpack_from("<Q", content, pos)
+    data = content[pos + 8: pos + 8 + size]
+    if compression == "":
+        return data
+    if compression == "lz4":
+        import lz4.frame
+
+        return lz4.frame.LZ4FrameDecompressor().decompress(data)
+    if compression == "zstd":
+        try:
+            from compression import zstd  # Python >= 3.14
+        except ImportError:
+            from backports import zstd  # what rosbags uses before 3.14
+
+        return zstd.ZstdDecompressor().decompress(data)
+    raise BagError(f"MCAP chunk compression {compression!r} is not supported")
+
+
+def reindex_mcap(src: str | os.PathLike, dst: str | os.PathLike) -> dict:
+    """Rewrites the readable part of a ROS 2 MCAP file (e.g. one cut off while recording: no
+    summary, no footer) as a new ROS 2 bag directory at `dst`. Returns counts of what was kept.
+
+    Scans the records in file order (schemas, channels, messages, inside chunks or not), keeping
+    every complete message, including those of a last, partly written chunk.
+    """
+    from rosbags.rosbag2 import StoragePlugin, Writer
+    from rosbags.typesys import Stores, get_types_from_msg, get_typestore
+
+    src, dst = Path(src), Path(dst)
+    buf = src.read_bytes()
+    if not buf.startswith(MCAP_MAGIC):
+        raise BagError(f"{src}: not an MCAP file (no MCAP magic)")
+    if dst.exists():
+        raise BagError(f"{dst}: already exists")
+    schemas: dict[int, tuple[str, str, str]] = {}
+    channels: dict[int, tuple[str, int, str]] = {}
+    kept: dict[int, object] = {}
+    stats = {"chunks": 0, "messages": 0, "connections": 0, "bytes_read": len(buf)}
+    fallback = get_typestore(Stores.ROS2_HUMBLE)
+    tmp = dst.with_name(f".{dst.name}.tmp")
+    if tmp.exists():
+        import shutil
+
+        shutil.rmtree(tmp)
+
+    def connection(writer, cid: int):
+        topic, schema_id, encoding = channels[cid]
+        name, schema_encoding, text = schemas.get(schema_id, ("", "", ""))
+        if schema_encoding == "ros2msg" and text:
+            store = get_typestore(Stores.EMPTY)
+            store.register(get_types_from_msg(text, name))
+            return writer.add_connection(topic, name, msgdef=text, rihs01=store.hash_rihs01(name),
+                                         serialization_format=encoding)
+        return writer.add_connection(topic, name, typestore=fallback, serialization_format=encoding)
+
+    def handle(writer, op: int, rec: bytes) -> None:
+        if op == MCAP_SCHEMA:
+            (sid,) = struct.unpack_from("<H", rec, 0)
+            name, pos = _mcap_string(rec, 2)
+            encoding, pos = _mcap_string(rec, pos)
+            (n,) = struct.unpack_from("<I", rec, pos)
+            schemas[sid] = (name, encoding, rec[pos + 4: pos + 4 + n].decode())
+        elif op == MCAP_CHANNEL:
+            cid, sid = struct.unpack_from("<HH", rec, 0)
+            topic, pos = _mcap_string(rec, 4)
+            encoding, _ = _mcap_string(rec, pos)
+            channels[cid] = (topic, sid, encoding)
+        elif op == MCAP_MESSAGE:
+            (cid,), (log_time,) = struct.unpack_from("<H", rec, 0), struct.unpack_from("<Q", rec, 6)
+            if cid not in channels:
+                return  # its channel record was lost
+            if cid not in kept:
+                try:
+                    kept[cid] = connection(writer, cid)
+                except Exception:  # an unknown message type without a usable schema: its messages are lost
+                    kept[cid] = None
+            if kept[cid] is not None:
+                writer.write(kept[cid], log_time, rec[22:])
+                stats["messages"] += 1
+
+    try:
+        with Writer(tmp, version=9, storage_plugin=StoragePlugin.MCAP) as writer:
+            for op, content in _mcap_records(buf, len(MCAP_MAGIC), partial=True):
+                if op != MCAP_CHUNK:
+                    handle(writer, op, content)
+                    continue
+                stats["chunks"] += 1
+                try:
+                    inner = _mcap_chunk_records(content)
+                except (BagError, struct.error, ValueError, OSError, EOFError, RuntimeError):
+                    continue  # an undecodable (truncated) last chunk
+                for inner_op, rec in _mcap_records(inner, 0):
+                    handle(writer, inner_op, rec)
+        stats["connections"] = sum(1 for c in kept.values() if c is not None)
+        if not stats["messages"]:
+            raise BagError(f"{src}: no complete message records found; nothing to reindex")
+        os.replace(tmp, dst)
+    finally:
+        if tmp.exists():
+            import shutil
+
+            shutil.rmtree(tmp)
+    return stats
+
+
+def reindex_bag(src: str | os.PathLike, dst: str | os.PathLike) -> dict:
+    """`reindex_ros1_bag` for a .bag file, `reindex_mcap` for an .mcap file."""
+    suffix = Path(src).suffix
+    if suffix == ".bag":
+        return reindex_ros1_bag(src, dst)
+    if suffix == ".mcap":
+        return reindex_mcap(src, dst)
+    raise BagError(f"{src}: bag-reindex reads ROS 1 .bag and ROS 2 .mcap files (a .db3 is an SQLite database: "
+                   "its complete rows stay readable as they are)")
 
 
 # --------------------------------------------------------------------------- bag-info

@@ -46,19 +46,21 @@ def run_bag_info(args: argparse.Namespace) -> int:
 
 
 def register_bag_reindex(sub) -> None:
-    p = sub.add_parser("bag-reindex", help="rebuild a truncated ROS 1 bag's index (like rosbag reindex, no ROS)",
-                       description="A ROS 1 recording cut off before it was closed has no index and no reader "
-                                   "opens it. This writes the complete messages it holds (including those of a "
-                                   "partly written last chunk, where its compression allows) to a new bag.")
-    p.add_argument("bag", type=Path, help="the damaged .bag file")
-    p.add_argument("--out", type=Path, required=True, help="the new .bag file")
+    p = sub.add_parser("bag-reindex", help="salvage a truncated ROS 1 .bag or ROS 2 .mcap (no ROS needed)",
+                       description="A recording cut off before it was closed has no index (ROS 1) or no summary "
+                                   "and footer (MCAP), and no reader opens it. This writes the complete messages "
+                                   "it holds (including those of a partly written last chunk, where its "
+                                   "compression allows) to a new bag.")
+    p.add_argument("bag", type=Path, help="the damaged .bag or .mcap file")
+    p.add_argument("--out", type=Path, required=True,
+                   help="the new bag: a .bag file (ROS 1), or a ROS 2 bag directory (MCAP)")
     p.set_defaults(run=run_bag_reindex)
 
 
 def run_bag_reindex(args: argparse.Namespace) -> int:
-    from vrlpap_jax.io.bags import reindex_ros1_bag
+    from vrlpap_jax.io.bags import reindex_bag
 
-    stats = reindex_ros1_bag(args.bag, args.out)
+    stats = reindex_bag(args.bag, args.out)
     print(f"wrote {args.out}: {stats['messages']} messages on {stats['connections']} connections from "
           f"{stats['chunks']} chunks of {args.bag}")
     return 0
