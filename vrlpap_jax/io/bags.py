@@ -400,8 +400,8 @@ def reindex_bag(src: str | os.PathLike, dst: str | os.PathLike) -> dict:
         return reindex_ros1_bag(src, dst)
     if suffix == ".mcap":
         return reindex_mcap(src, dst)
-    raise BagError(f"{src}: bag-reindex reads ROS 1 .bag and ROS 2 .mcap files (a .db3 is an SQLite database: "
-                   "its complete rows stay readable as they are)")
+    raise BagError(f"{src}: bag-reindex reads ROS 1 .bag and ROS 2 .mcap files (a .db3 left without its "
+                   "metadata.yaml reads as it is: pass the .db3 file to bag-info/import-bag)")
 
 
 # --------------------------------------------------------------------------- bag-info
