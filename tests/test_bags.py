@@ -473,7 +473,7 @@ def test_reindex_keeps_the_messages_of_a_partly_written_lz4_chunk(recording, tmp
     from rosbags.highlevel import AnyReader
     from rosbags.rosbag1 import Writer
 
-    from vrlpap_jax.io.bags import reindex_ros1_bag
+    from vrlpap_jax.io.reindex import reindex_ros1_bag
 
     # The recording again as an LZ4 bag of ONE chunk, cut in its middle: only a reader of partly
     # written chunks gets anything back.

@@ -58,7 +58,7 @@ def register_bag_reindex(sub) -> None:
 
 
 def run_bag_reindex(args: argparse.Namespace) -> int:
-    from vrlpap_jax.io.bags import reindex_bag
+    from vrlpap_jax.io.reindex import reindex_bag
 
     stats = reindex_bag(args.bag, args.out)
     print(f"wrote {args.out}: {stats['messages']} messages on {stats['connections']} connections from "
