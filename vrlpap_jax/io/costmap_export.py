@@ -12,7 +12,7 @@ Nav2 cost bytes (nav2_costmap_2d/cost_values.hpp): 0 free, 1..252 graded, 253 in
 lethal, 255 unknown. Learned costs map to bytes by `learned_cost_to_nav2`:
 
     byte = 0                                  cost <= 0 (the cheapest ground)
-    byte = round(252 * cost / max_cost)       0 < cost < max_cost, clipped to 1..252 above 0.5/252
+    byte = round(252 * cost / max_cost)       0 < cost < max_cost (below max_cost / 504: 0, free)
     byte = 252                                cost >= max_cost (costly but still traversable)
     byte = 254                                cost >= lethal_cost (only when a lethal_cost is set)
     byte = 253                                cells of an inscribed_mask (geometry, never learned)
