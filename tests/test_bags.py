@@ -295,6 +295,34 @@ def test_import_drops_the_final_stop_and_respects_the_window(recording, tmp_path
     assert overview is not None and overview.shape == (600, 600, 3)
 
 
+def test_a_recording_split_into_several_ros1_files_imports_as_one(recording, imported, tmp_path):
+    from rosbags.highlevel import AnyReader
+    from rosbags.rosbag1 import Writer
+
+    with AnyReader([recording.bags["ros1"]]) as reader:
+        messages = [(c.topic, c.msgtype, c.msgdef.data, c.digest, t, bytes(raw)) for c, t, raw in reader.messages()]
+    middle = messages[len(messages) // 2][4]
+    parts = [tmp_path / "rec_0.bag", tmp_path / "rec_1.bag"]  # like rosbag record --split
+    for k, path in enumerate(parts):
+        with Writer(path) as w:
+            conns = {}
+            for topic, msgtype, msgdef, digest, t, raw in messages:
+                if (t < middle) != (k == 0):
+                    continue
+                if topic not in conns:
+                    conns[topic] = w.add_connection(topic, msgtype, msgdef=msgdef, md5sum=digest)
+                w.write(conns[topic], t, raw)
+    report = import_bag(parts[::-1], tmp_path / "demos", IMAGE, ODOM, camera_info_topic=INFO,
+                        base_from_camera=recording.calibration.base_from_camera,
+                        config=BagImportConfig(max_rate_hz=0.0))
+    whole = [load_demo(p) for p in find_demos([imported["ros1"][0]])]
+    split = [load_demo(p) for p in find_demos([tmp_path / "demos"])]
+    assert len(split) == len(whole) and report.dropped == imported["ros1"][1].dropped
+    for a, b in zip(whole, split, strict=True):
+        np.testing.assert_array_equal(a.timestamps_s, b.timestamps_s)
+        np.testing.assert_array_equal(a.odom_poses, b.odom_poses)
+
+
 def test_import_bag_command_with_mounting_and_time_source(recording, tmp_path, capsys):
     out = tmp_path / "demos"
     args = ["import-bag", str(recording.bags["mcap"]), "--out", str(out), "--image-topic", IMAGE,
