@@ -50,7 +50,7 @@ from vrlpap_jax.models import (
     model_functions,
     param_shapes,
 )
-from vrlpap_jax.projection import PatchSpec, project_patch
+from vrlpap_jax.projection import PatchSpec, project_patches_from_frames
 from vrlpap_jax.triplets import TripletDataset
 
 PHASES = ("vis", "cost", "joint")
@@ -161,17 +161,22 @@ def device_data(dataset: TripletDataset, mesh: Mesh) -> TrainData:
 
 def cut_triplet(data: TrainData, index: jax.Array, spec: PatchSpec) -> tuple[jax.Array, jax.Array]:
     """The three patches of triplet `index`: (3, S, S, 3) uint8 (anchor, similar, dissimilar) and
-    their validity (3,). Anchor and dissimilar come from frame_a, similar from frame_s."""
+    their validity (3,). Anchor and dissimilar come from frame_a, similar from frame_s.
+
+    Pixels are read straight from the frame stack (`project_patches_from_frames`, one flat gather):
+    no per-triplet copy of a whole frame, whatever the batch size.
+    """
     fa, fs = data.frame_a[index], data.frame_s[index]
+    frame_ids = jnp.stack([fa, fs, fa])
+    ground = jnp.stack([data.ground_pose[index], data.ground_pose[index], data.dissimilar_pose[index]])
 
     def view(frame, ground_pose):
         camera = jax.tree.map(lambda x: x[data.frame_camera[frame]], data.cameras)
-        return project_patch(camera, data.frames[frame], data.frame_poses[frame], ground_pose, spec)
+        patch, validity = project_patches_from_frames(camera, data.frames, frame[None], data.frame_poses[frame][None],
+                                                      ground_pose[None], spec)
+        return patch[0], validity[0]
 
-    a, va = view(fa, data.ground_pose[index])
-    s, vs = view(fs, data.ground_pose[index])
-    d, vd = view(fa, data.dissimilar_pose[index])
-    return jnp.stack([a, s, d]), jnp.stack([va, vs, vd])
+    return jax.vmap(view)(frame_ids, ground)
 
 
 def cut_batch(data: TrainData, indices: jax.Array, spec: PatchSpec) -> tuple[jax.Array, jax.Array]:
