@@ -173,8 +173,8 @@ def labelled_patches(world: World, calibration: Calibration, spec: PatchSpec, nu
         patches, validity = cut(camera, image, jnp.asarray(pose), jnp.asarray(ground), spec)
         offsets = np.array([[a, b] for a in (-0.5, 0, 0.5) for b in (-0.5, 0, 0.5)]) * spec.size_m * 0.98
         corner_labels = world.label_at(centres[:, None] + offsets[None])
-        keep = np.asarray(validity) >= spec.min_validity
-        pure = np.all(corner_labels == corner_labels[:, :1], axis=1)
+        keep = (np.asarray(validity) >= spec.min_validity) & np.all(corner_labels >= 0, axis=1)  # inside the world
+        pure = np.all(corner_labels == corner_labels[:, :1], axis=1) & (corner_labels[:, 0] >= 0)
         centre = world.label_at(centres)
         parts = np.stack([corner_labels.min(1), corner_labels.max(1)], -1)
         out["patches"].append(np.asarray(patches)[keep])

@@ -446,6 +446,7 @@ def train(config, demos: Sequence, run_dir: str | os.PathLike, *, resume: bool =
 
     last_saved = step
     current_phase = opt_phase
+    state = None
     try:
         for phase, first, end in plan:
             if step >= end:
@@ -487,8 +488,14 @@ def train(config, demos: Sequence, run_dir: str | os.PathLike, *, resume: bool =
         if step != last_saved:
             save(current_phase)
     except KeyboardInterrupt:
-        if step != last_saved and current_phase is not None:
-            save(current_phase)  # the last completed call: --resume continues from here
+        # Save the newest state so --resume continues from here. If the interrupt came while a
+        # call was being dispatched, that call owns (was donated) the buffers: keep the last checkpoint.
+        try:
+            if state is not None and int(state.step) != last_saved:
+                step, params, opt_state = int(state.step), state.params, state.opt_state
+                save(current_phase)
+        except RuntimeError:
+            print("interrupted mid-call: resuming will restart from the last checkpoint", file=sys.stderr)
         raise
     finally:
         progress.close()
