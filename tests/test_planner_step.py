@@ -302,3 +302,33 @@ def test_scoring_only_visible_tiles_changes_nothing(planner, render):
     np.testing.assert_allclose(a.costs, b.costs, atol=1e-6)
     np.testing.assert_array_equal(a.seen, b.seen)
     assert np.asarray(a.seen).any()
+
+
+def test_speed_options_and_blur_in_the_candidate_set():
+    """Two speed options double the candidates (option-major); slow options have shorter arcs
+    (speed * horizon_s); the blur runs over neighbour arcs of one option; jit equals eager."""
+    cfg = dataclasses.replace(PCFG, speed_options=(0.25, 1.0), arc_blur=0.25, horizon_s=2.0)
+    rng = np.random.default_rng(1)
+    points = jnp.asarray(rng.uniform(-3, 3, (40, 2)), jnp.float32)
+    hit = jnp.asarray(rng.random(40) < 0.5)
+    goal = jnp.array([6.0, 1.0])
+
+    def score(points, hit):
+        return evaluate_arcs(cfg, points, hit, goal, lambda xy: jnp.sin(3 * xy[:, 0]) ** 2 + 0.1 * xy[:, 1] ** 2)
+
+    jitted = jax.jit(score)(points, hit)
+    eager = score(points, hit)
+    for a, b in zip(jax.tree_util.tree_leaves(jitted), jax.tree_util.tree_leaves(eager), strict=True):
+        np.testing.assert_allclose(np.asarray(a, float), np.asarray(b, float), rtol=1e-5, atol=1e-5)
+    n = cfg.num_arcs
+    assert jitted.total.shape == (2 * n,)
+    lengths = np.asarray(jitted.length).reshape(2, n)
+    assert np.all(lengths[0] <= 0.25 * cfg.max_speed_mps * cfg.horizon_s + 1e-6)
+    assert np.all(lengths[0] <= lengths[1] + 1e-6)
+    # the blur mixes neighbours within an option, never across the option boundary
+    raw = jax.jit(lambda p, h: evaluate_arcs(dataclasses.replace(cfg, arc_blur=0.0), p, h, goal,
+                                             lambda xy: jnp.sin(3 * xy[:, 0]) ** 2 + 0.1 * xy[:, 1] ** 2))(points, hit)
+    from vrlpap_jax.planner import blur_neighbours
+
+    want = np.asarray(blur_neighbours(raw.preference.reshape(2, n), 0.25)).ravel()
+    np.testing.assert_allclose(jitted.preference, want, atol=1e-6)
