@@ -162,6 +162,7 @@ def test_exported_map_loads_where_map_server_puts_it(cost_map, tmp_path, fmt):
     np.testing.assert_allclose(float_map[~unknown], cost[~unknown].astype(np.float32))
     meta = json.loads(paths["json"].read_text())
     assert meta["max_cost"] == 2.0 and meta["unknown_cells"] == int(unknown.sum())
+    assert meta["nav2_params"]["static_layer"]["trinary_costmap"] is False
 
 
 def test_export_rejects_bad_input(tmp_path):

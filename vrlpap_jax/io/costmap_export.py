@@ -27,7 +27,10 @@ them). The YAML says `mode: scale, negate: 1`, so map_server reads occupancy = b
 free_thresh = 0.5 / 255 makes byte 0 free, occupied_thresh = 253.5 / 255 makes 254 and 255
 occupied, and bytes between scale linearly to occupancy 0..100 (about byte * 100 / 253); Nav2's
 static layer turns occupancy v into cost v * 254 / 100, so a round trip through map_server keeps
-the graded costs within a few bytes. Unknown cells: the PNG form has an alpha channel (0 for
+the graded costs within a few bytes. Nav2's defaults throw the grading away: set the static
+layer's `trinary_costmap: false` (default true: every cell below lethal becomes free) and the
+costmap's `track_unknown_space: true` (default false: unknown becomes free); STEM.json repeats
+this under "nav2_params". Unknown cells: the PNG form has an alpha channel (0 for
 unknown), which Nav2's map_server reads as unknown in scale mode; a PGM has none, so map_server
 reads unknown (255) cells as occupied: the conservative choice. Use the PNG to keep them unknown.
 """
@@ -177,7 +180,9 @@ def write_nav2_costmap(path_stem: str | os.PathLike, cost: np.ndarray, resolutio
                           "254 lethal, 255 unknown; rows of the .npy run along +y (OccupancyGrid order)",
             "max_cost": max_cost, "lethal_cost": mapping.lethal_cost, "resolution_m": float(resolution_m),
             "origin": list(origin), "shape": list(cost.shape), "frame_id": frame_id,
-            "unknown_cells": int(unknown.sum()), "image": paths["image"].name}
+            "unknown_cells": int(unknown.sum()), "image": paths["image"].name,
+            "nav2_params": {"static_layer": {"trinary_costmap": False, "lethal_cost_threshold": 100},
+                            "costmap": {"track_unknown_space": True}}}
     atomic_write_text(paths["json"], json.dumps(meta, indent=2))
     return paths
 
