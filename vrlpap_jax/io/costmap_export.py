@@ -32,7 +32,8 @@ layer's `trinary_costmap: false` (default true: every cell below lethal becomes 
 costmap's `track_unknown_space: true` (default false: unknown becomes free); STEM.json repeats
 this under "nav2_params". Unknown cells: the PNG form has an alpha channel (0 for
 unknown), which Nav2's map_server reads as unknown in scale mode; a PGM has none, so map_server
-reads unknown (255) cells as occupied: the conservative choice. Use the PNG to keep them unknown.
+reads unknown (255) cells as occupied: the conservative choice. Use the PNG to keep them unknown
+(ROS 1's map_server tests the thresholds before alpha, so it reads them as occupied either way).
 """
 
 from __future__ import annotations
