@@ -443,6 +443,18 @@ def test_wrong_topic_type_missing_extrinsics_and_clock_mismatch(recording, tmp_p
         import_bag([bag], tmp_path, IMAGE, "/odom", calibration=recording.calibration)
 
 
+def test_given_extrinsics_replace_the_calibration_files(recording, tmp_path):
+    from vrlpap_jax.camera import base_from_camera_mounting
+
+    other = dataclasses.replace(recording.calibration,
+                                base_from_camera=base_from_camera_mounting(1.0, pitch=np.deg2rad(40.0)))
+    report = import_bag([recording.bags["db3"]], tmp_path, IMAGE, ODOM, calibration=other,
+                        base_from_camera=recording.calibration.base_from_camera)
+    demo = load_demo(report.demos[0]["path"])
+    np.testing.assert_allclose(demo.calibration.base_from_camera, recording.calibration.base_from_camera, atol=1e-9)
+    assert report.calibration_source == "calibration file + given extrinsics"
+
+
 def test_frames_outside_the_poses_are_never_extrapolated(recording, tmp_path):
     t, _, _ = recording.odom_ref
     report = import_bag([recording.bags["ros1"]], tmp_path, IMAGE, ODOM, calibration=recording.calibration,

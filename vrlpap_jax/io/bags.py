@@ -387,8 +387,8 @@ def calibration_for_import(reader, image_topic: str, camera_info_topic: str | No
     """The demo's calibration and a note of where it came from.
 
     camera_info (given, or `<image topic's namespace>/camera_info` when no calibration is given)
-    supplies the intrinsics; the extrinsics come from `base_from_camera` or `calibration`. With
-    only a calibration, it is used as it is.
+    supplies the intrinsics, else the calibration file does; the extrinsics come from
+    `base_from_camera` when given, else from the calibration file.
     """
     from vrlpap_jax.calibration import calibration_from_camera_info
 
@@ -401,6 +401,9 @@ def calibration_for_import(reader, image_topic: str, camera_info_topic: str | No
             raise BagError(f"{where}: no calibration: pass --calibration FILE, or --camera-info-topic TOPIC with "
                            f"--mounting/--extrinsics (no {sibling} in the bag; it has: {describe_topics(reader)})")
     if camera_info_topic is None:
+        if base_from_camera is not None:  # the file's intrinsics, the given camera pose
+            return dataclasses.replace(calibration, base_from_camera=np.asarray(base_from_camera, float),
+                                       ground_points=None, image_points=None), "calibration file + given extrinsics"
         return calibration, "calibration file"
     conns = find_connections(reader, camera_info_topic, CAMERA_INFO_TYPES, "camera_info topic")
     if base_from_camera is None and calibration is None:

@@ -104,10 +104,12 @@ def register_import_bag(sub) -> None:
     p.add_argument("--calibration", type=Path,
                    help="calibration file (ROS YAML, OpenCV YAML, or the original runtime's K/D/H file); with "
                         "--camera-info-topic only its extrinsics are used")
-    p.add_argument("--extrinsics", type=Path, help="YAML with the camera's extrinsics block (height_m, pitch_deg, ...)")
+    p.add_argument("--extrinsics", type=Path,
+                   help="YAML with the camera's extrinsics block (height_m, pitch_deg, ...); replaces those of "
+                        "--calibration")
     p.add_argument("--mounting", nargs="+", metavar="KEY=VALUE", default=None,
                    help="camera mounting in the base frame: height_m=0.6 pitch_deg=25 [roll_deg= yaw_deg= x_m= y_m=] "
-                        "(metres, degrees; positive pitch looks down)")
+                        "(metres, degrees; positive pitch looks down); replaces the extrinsics of --calibration")
     p.add_argument("--rectified", action="store_true",
                    help="the image topic is rectified (image_rect): intrinsics from camera_info's P, no distortion")
     p.add_argument("--start", type=float, help="start of the window, seconds after the bag's first message")
