@@ -186,6 +186,13 @@ def test_export_costmap_command(cost_map, tmp_path, capsys):
     assert occupancy[cell_of(spot, res_read, origin_read)] == 100
     assert cli_main(["export-costmap", str(tmp_path / "missing.npy"), "--out", str(tmp_path / "x"),
                      "--resolution", "0.1"]) == 2
+    # The planner's "never seen" value becomes unknown.
+    sentinel = np.where(np.isnan(cost), 0.5, cost)
+    np.save(tmp_path / "sentinel.npy", sentinel)
+    assert cli_main(["export-costmap", str(tmp_path / "sentinel.npy"), "--out", str(tmp_path / "s"),
+                     "--resolution", str(res), "--unknown-value", "0.5"]) == 0
+    occupancy, _, _ = map_server_load(tmp_path / "s.yaml")
+    np.testing.assert_array_equal(occupancy == -1, sentinel == 0.5)
 
 
 def test_bev_to_grid_puts_cells_at_their_ground_points():

@@ -198,6 +198,8 @@ def register_export_costmap(sub) -> None:
                    help="map-frame pose of cell [0, 0]'s lower-left corner (metres, radians; default 0 0 0)")
     p.add_argument("--max-cost", type=float, help="learned cost mapped to 252 (default: the map's largest)")
     p.add_argument("--lethal-cost", type=float, help="learned costs at or above this become lethal (254)")
+    p.add_argument("--unknown-value", type=float,
+                   help="cells holding exactly this value are unknown too (e.g. the planner's uncertainty_cost)")
     p.add_argument("--format", choices=("png", "pgm"), default="png", help="image format (default png: keeps "
                                                                              "unknown cells unknown via alpha)")
     p.set_defaults(run=run_export_costmap)
@@ -214,7 +216,10 @@ def run_export_costmap(args: argparse.Namespace) -> int:
         raise VrlpapError(f"{args.cost}: not a readable .npy array ({e})") from e
     if args.out.with_suffix(".npy").resolve() == args.cost.resolve():
         raise VrlpapError(f"--out {args.out} would overwrite the input {args.cost}; choose another stem")
-    paths = write_nav2_costmap(args.out, cost, args.resolution, args.origin,
+    if cost.ndim != 2 or not np.issubdtype(cost.dtype, np.number):
+        raise VrlpapError(f"{args.cost}: expected a 2-D numeric array, got {cost.dtype} of shape {cost.shape}")
+    unknown = None if args.unknown_value is None else cost == np.asarray(args.unknown_value, cost.dtype)
+    paths = write_nav2_costmap(args.out, cost, args.resolution, args.origin, unknown_mask=unknown,
                                mapping=Nav2CostMapping(args.max_cost, args.lethal_cost), image_format=args.format)
     meta = json.loads(paths["json"].read_text())
     print(f"wrote {paths['image']} + {paths['yaml'].name} ({cost.shape[1]}x{cost.shape[0]} cells at "
