@@ -332,3 +332,14 @@ def test_speed_options_and_blur_in_the_candidate_set():
 
     want = np.asarray(blur_neighbours(raw.preference.reshape(2, n), 0.25)).ravel()
     np.testing.assert_allclose(jitted.preference, want, atol=1e-6)
+
+
+def test_wrong_sensor_shapes_raise_a_clear_error(planner):
+    from vrlpap_jax.errors import VrlpapError
+
+    state = planner.init()
+    image = jnp.zeros((CAMERA.height, CAMERA.width, 3), jnp.uint8)
+    with pytest.raises(VrlpapError, match="scan"):
+        jax.eval_shape(planner.step, PARAMS, state, image, jnp.zeros(3), jnp.zeros(17), FAR_GOAL)
+    with pytest.raises(VrlpapError, match="image"):
+        jax.eval_shape(planner.step, PARAMS, state, image[:, :-1], jnp.zeros(3), NO_SCAN, FAR_GOAL)

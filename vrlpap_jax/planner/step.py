@@ -21,6 +21,7 @@ import numpy as np
 from flax import struct
 
 from vrlpap_jax.camera import Camera
+from vrlpap_jax.errors import VrlpapError
 from vrlpap_jax.lidar import scan_to_points
 from vrlpap_jax.planner.arcs import arc_length, arc_pose, arc_samples, candidates
 from vrlpap_jax.planner.config import PlannerConfig, validate_planner_config
@@ -164,6 +165,7 @@ class Planner:
         odometry-frame goal. Returns the new state and command (2,) = (v m/s, omega rad/s).
         """
         cfg = self.config
+        self._check_shapes(image, scan)
         pose = _sanitise_pose(odometry)
         goal = jnp.clip(jnp.nan_to_num(jnp.asarray(goal, jnp.float32)), -MAX_POSITION_M, MAX_POSITION_M)
         costmap = recentre(state.costmap, pose[:2], cfg)
@@ -183,6 +185,15 @@ class Planner:
         new_state = PlannerState(costmap=costmap, pose=pose, command=command, started=jnp.asarray(True),
                                  scores=scores)
         return new_state, command
+
+    def _check_shapes(self, image, scan) -> None:
+        """Trace-time checks (shapes are static): a clear error instead of silent garbage."""
+        if np.shape(scan) != (self.config.lidar.num_beams,):
+            raise VrlpapError(f"plan_step scan: expected ({self.config.lidar.num_beams},) ranges on planner.lidar's "
+                              f"beams, got shape {tuple(np.shape(scan))}")
+        if not self.geometric and tuple(np.shape(image)) != (self.camera.height, self.camera.width, 3):
+            raise VrlpapError(f"plan_step image: expected ({self.camera.height}, {self.camera.width}, 3) for the "
+                              f"planner's camera, got shape {tuple(np.shape(image))}")
 
     def command(self, v_now: jax.Array, scores: ArcScores, goal_base: jax.Array) -> jax.Array:
         """(v, omega) (2,) along the chosen arc; (0, 0) when no arc is free or at the goal."""
