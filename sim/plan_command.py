@@ -95,10 +95,10 @@ def run_plan(args: argparse.Namespace) -> int:
     if progress:
         progress(f"{mode} planner in {world.name} (seed {seed}): start {start[0]:.1f} {start[1]:.1f}, "
                  f"goal {goal[0]:.1f} {goal[1]:.1f}, up to {args.seconds:.0f} s")
-    drive = make_drive(sim, world, planner, camera, spec)
-    log = drive(params, start, goal, jax.random.key(seed), progress)
     args.out.mkdir(parents=True, exist_ok=True)
     save_config(config, args.out / "config.json")
+    drive = make_drive(sim, world, planner, camera, spec)
+    log = drive(params, start, goal, jax.random.key(seed), progress)
     summary = write_outputs(args.out, log, world, planner_config, start, goal, sim.control_dt_s,
                             {"planner": mode, "world": world.name, "seed": seed,
                              "run": None if args.run_dir is None else str(args.run_dir)})
