@@ -184,10 +184,16 @@ def batched_model(robot: Robot, worlds: World, xy: jax.Array) -> tuple[mjx.Model
 # --------------------------------------------------------------------------- physics state
 
 
+# Base height at rest: the wheels sink this little into the soft contact under the robot's weight.
+# Starting there (not at exactly zero penetration, where MJX and MuJoCo C disagree on whether
+# the contact is active) starts both at rest, with the same contacts.
+REST_HEIGHT_M = constants.WHEEL_RADIUS_M - 2e-4
+
+
 def pose_qpos(pose: jax.Array) -> jax.Array:
     """(x, y, theta) -> free-joint qpos (7,) of the robot standing on the ground."""
     half = 0.5 * pose[2]
-    return jnp.stack([pose[0], pose[1], jnp.asarray(constants.WHEEL_RADIUS_M, pose.dtype),
+    return jnp.stack([pose[0], pose[1], jnp.asarray(REST_HEIGHT_M, pose.dtype),
                       jnp.cos(half), jnp.zeros_like(half), jnp.zeros_like(half), jnp.sin(half)])
 
 
