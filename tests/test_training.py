@@ -1,5 +1,6 @@
 """Losses on hand-worked cases, a tiny training run, checkpoints and resume, sharding, the CLI."""
 
+import dataclasses
 import io
 import json
 import os
@@ -15,7 +16,7 @@ import pytest
 
 from configs.base import Config
 from vrlpap_jax.camera import jackal_calibration, scaled_calibration
-from vrlpap_jax.checkpoint import CheckpointError
+from vrlpap_jax.checkpoint import CheckpointError, latest_step
 from vrlpap_jax.cli import main
 from vrlpap_jax.config import config_from_dict, load_config
 from vrlpap_jax.detour_demos import labelled_patches, preference_demos, procedural_class_tiles
@@ -125,6 +126,24 @@ def test_resume_after_interruption_gives_the_uninterrupted_result(run, setup, tm
         np.testing.assert_allclose(np.asarray(a), np.asarray(b), atol=RESUME_TOL)
 
 
+def test_ctrl_c_saves_the_newest_state_and_resume_continues(run, setup, tmp_path, monkeypatch):
+    _, demos, _, config = setup
+    out = tmp_path / "ctrl_c"
+
+    def interrupt(self, step, phase, metrics, rate):
+        if step == 150:  # after the call, before its regular checkpoint
+            raise KeyboardInterrupt
+
+    monkeypatch.setattr(Progress, "update", interrupt)
+    with pytest.raises(KeyboardInterrupt):
+        train(config, demos, out)
+    assert latest_step(out) == 150
+    monkeypatch.undo()
+    resumed = train(config, demos, out, resume=True)
+    for a, b in zip(jax.tree.leaves(resumed.params), jax.tree.leaves(run.params), strict=True):
+        np.testing.assert_allclose(np.asarray(a), np.asarray(b), atol=RESUME_TOL)
+
+
 def test_load_run_and_fine_tune_init(run, setup, tmp_path):
     _, demos, _, config = setup
     loaded = load_run(run.run_dir)
@@ -154,8 +173,6 @@ def test_bfloat16_loss_is_close_to_float32(setup):
     patches = jnp.asarray(np.random.default_rng(0).integers(0, 256, (8, 3, 16, 16, 3), dtype=np.uint8))
     validity = jnp.ones((8, 3))
     full, _ = batch_losses(fns, params, patches, validity, "joint", config.train, 0.85)
-    import dataclasses
-
     half, _ = batch_losses(fns, params, patches, validity, "joint",
                            dataclasses.replace(config.train, compute_dtype="bfloat16"), 0.85)
     assert abs(float(half) - float(full)) <= BF16_LOSS_TOL * abs(float(full))

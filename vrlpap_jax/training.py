@@ -9,7 +9,7 @@ on both. Each phase has its own optax optimiser (AdamW, warmup + cosine schedule
 
 Scale: the dataset (frames, poses, triplet indices) lives on device, replicated; every step draws
 its batch of triplet indices on device from fold_in(key, step), cuts the three patches of each
-triplet with `project_patch` inside the jitted step, and runs `steps_per_call` steps per call with
+triplet with `project_patches_from_frames` inside the jitted step, and runs `steps_per_call` steps per call with
 lax.scan. The batch axis is sharded over a Mesh of all devices (data parallel; XLA inserts the
 gradient all-reduce), so 1 or N devices compute the same loss. With `distributed` set,
 `jax.distributed.initialize()` joins the hosts first; every host mines the same dataset.
@@ -299,6 +299,14 @@ def cached_train_call(spec: PatchSpec, model: ModelConfig, config: TrainConfig, 
                            make_optimizer(config, phase_steps), mesh, num_steps)
 
 
+def _step_settings(config: TrainConfig) -> TrainConfig:
+    """`config` with the fields that do not change the compiled step set to their defaults
+    (so e.g. another checkpoint interval or step count reuses the compiled call)."""
+    return dataclasses.replace(config, vis_steps=0, cost_steps=0, joint_steps=0, steps_per_call=0,
+                               checkpoint_every_steps=0, keep_checkpoints=0, frame_scale=1.0, distributed=False,
+                               progress=False)
+
+
 # --------------------------------------------------------------------------- run
 
 
@@ -463,7 +471,7 @@ def train(config, demos: Sequence, run_dir: str | os.PathLike, *, resume: bool =
                 n = min(tcfg.steps_per_call, end - step)
                 if stop_after_steps is not None:
                     n = min(n, stop_after_steps - step)
-                call = cached_train_call(spec, config.model, tcfg, phase, end - first, mesh, n)
+                call = cached_train_call(spec, config.model, _step_settings(tcfg), phase, end - first, mesh, n)
                 t0 = time.perf_counter()
                 state, metrics = call(state, data)
                 metrics = {k: float(v) for k, v in jax.device_get(metrics).items()}
