@@ -7,6 +7,8 @@ all patches rescored with the reference-size cost network (vrlpap_jax/models.py 
 when present; otherwise a conv net of the same shape defined here), the cost map moved and
 updated, every arc scored against a 360-beam scan, the command computed. Rows also give the
 parts alone (tiling, the cost network, the geometric arc scoring) to show where the time goes.
+`ms`/`hz` are wall-clock medians; `cpu_ms` is process CPU time per call, which stays meaningful
+when other jobs share the cores (on an idle machine wall ~ cpu_ms / cores busy).
 """
 
 from __future__ import annotations
@@ -14,6 +16,7 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import sys
+import time
 from pathlib import Path
 
 import jax
@@ -71,6 +74,16 @@ def _bench_conv_net(patch_px: int):
     return cost, params
 
 
+def cpu_seconds_per_call(fn, *args, calls: int = 3) -> float:
+    """Process CPU seconds (all threads) per call: the work itself, little affected by other
+    processes sharing the cores (wall time on an idle machine ~ this / cores used)."""
+    jax.block_until_ready(fn(*args))
+    t = time.process_time()
+    for _ in range(calls):
+        jax.block_until_ready(fn(*args))
+    return (time.process_time() - t) / calls
+
+
 def scan_with_obstacles(num_beams: int, rng: np.random.Generator) -> np.ndarray:
     r = rng.uniform(0.8, 8.0, num_beams).astype(np.float32)
     r[rng.random(num_beams) < 0.3] = np.inf
@@ -101,34 +114,32 @@ def main() -> None:
     num_valid = int(jnp.sum(tiled.validity >= tiles.patch.min_validity))
     rows = []
 
-    def row(part, arcs, batch, t, **extra):
+    def row(part, arcs, batch, fn, *fn_args, repeats=args.repeats):
+        t = time_call(fn, *fn_args, repeats=repeats)
         rows.append({"part": part, "arcs": arcs, "samples": args.samples if arcs else None, "batch": batch,
                      "patches": tiled.validity.size, "valid": num_valid, "ms": 1e3 * t["median_s"],
-                     "hz": batch / t["median_s"], "compile_s": t["first_call_s"], **extra})
+                     "hz": batch / t["median_s"], "cpu_ms": 1e3 * cpu_seconds_per_call(fn, *fn_args),
+                     "compile_s": t["first_call_s"]})
 
-    row("tile_frame (1280x720)", None, 1, time_call(jax.jit(lambda im: tile_frame(camera, im, tiles)), image,
-                                                     repeats=args.repeats))
+    row("tile_frame (1280x720)", None, 1, jax.jit(lambda im: tile_frame(camera, im, tiles)), image)
     visible = tiled.patches[np.flatnonzero(np.asarray(tiled.validity) >= tiles.patch.min_validity)]
-    row(f"cost network ({source}), valid patches", None, 1, time_call(jax.jit(cost_fn), params, visible,
-                                                                       repeats=args.repeats))
+    row(f"cost network ({source}), valid patches", None, 1, jax.jit(cost_fn), params, visible)
     for arcs in args.arcs:
         config = dataclasses.replace(base, num_arcs=arcs)
         geo = make_planner(config, camera, None, tiles)
-        row("plan_step geometric (no J_p)", arcs, 1, time_call(jax.jit(geo.step), None, geo.init(), image, odom,
-                                                                 scan, goal, repeats=args.repeats))
+        row("plan_step geometric (no J_p)", arcs, 1, jax.jit(geo.step), None, geo.init(), image, odom, scan, goal)
         planner = make_planner(config, camera, cost_fn, tiles)
         state = planner.init()
-        row("plan_step full-frame rescoring", arcs, 1, time_call(jax.jit(planner.step), params, state, image, odom,
-                                                                   scan, goal, repeats=args.repeats))
+        row("plan_step full-frame rescoring", arcs, 1, jax.jit(planner.step), params, state, image, odom, scan, goal)
         batched = jax.jit(jax.vmap(planner.step, in_axes=(None, 0, 0, 0, 0, 0)))
         for b in args.batches:
             if b == 1:
                 continue
             stack = jax.tree_util.tree_map(lambda x, b=b: jnp.stack([x] * b), (state, image, odom, scan, goal))
-            row("plan_step full-frame, vmap robots", arcs, b, time_call(batched, params, *stack,
-                                                                       repeats=max(3, args.repeats // 2)))
-    report("planner", rows, ["part", "arcs", "samples", "batch", "patches", "valid", "ms", "hz", "compile_s"],
-           args.out)
+            row("plan_step full-frame, vmap robots", arcs, b, batched, params, *stack,
+                repeats=max(3, args.repeats // 2))
+    report("planner", rows, ["part", "arcs", "samples", "batch", "patches", "valid", "ms", "hz", "cpu_ms",
+                             "compile_s"], args.out)
 
 
 if __name__ == "__main__":
