@@ -43,8 +43,9 @@ MIN_HIT_M = 1e-3
 class RenderSpec:
     """Static renderer settings (hashable: a jit static argument or closed over)."""
 
-    max_visible_cylinders: int = 10  # cylinders (trees, bollards) in view nearest the camera, tested per pixel
-    max_visible_boxes: int = 4  # boxes (benches, tables) in view nearest the camera, tested per pixel
+    max_visible_cylinders: int = 4  # cylinders (trees, bollards) tested per pixel: the nearest that can be in its strip
+    max_visible_boxes: int = 2  # boxes (benches, tables) tested per pixel, likewise
+    strip_columns: int = 16  # image columns per culling strip (rounded down to a divisor of the width)
     aniso_taps: int = 2  # texture taps along the footprint's long axis (1: plain trilinear mip)
     max_anisotropy: float = 4.0  # the mip level follows at least long_axis / this (limits aliasing)
     lod_bias: float = 0.0  # added to the mip level (positive: blurrier)
@@ -69,8 +70,10 @@ class CameraRays:
     the ray meets the ground (clamped far away), ground_t: (H, W) distance along the ray to it
     (inf: no ground hit). footprint_major: (H, W, 2) ground-plane vector of the pixel's long
     footprint axis (metres per pixel), footprint_minor: (H, W) length of its short axis.
-    view_azimuth: () bearing of the view's centre from the base x axis; half_fov: () largest
-    horizontal bearing of any pixel from it (radians; obstacles outside are skipped).
+    view_azimuth: () bearing of the view's centre from the base x axis; strip_bearings: (S, 2)
+    smallest and largest bearing of the rays of each strip of `strip_columns` image columns,
+    relative to view_azimuth (radians; each strip tests only the obstacles it can see).
+    noise: (H, W, 3) int8 sensor-noise pattern (`noise_pattern`).
     """
 
     origin: jax.Array
@@ -80,11 +83,15 @@ class CameraRays:
     footprint_major: jax.Array
     footprint_minor: jax.Array
     view_azimuth: jax.Array
-    half_fov: jax.Array
+    strip_bearings: jax.Array
+    noise: jax.Array
+    strip_columns: int = struct.field(pytree_node=False)
 
 
-def camera_rays(camera: Camera, base_from_camera: jax.Array) -> CameraRays:
-    """The rays of every raw pixel (distortion removed the camera's way). base_from_camera: (4, 4)."""
+def camera_rays(camera: Camera, base_from_camera: jax.Array,
+                strip_target: int = RenderSpec.strip_columns) -> CameraRays:
+    """The rays of every raw pixel (distortion removed the camera's way). base_from_camera: (4, 4);
+    strip_target: columns per obstacle-culling strip (rounded down to a divisor of the width)."""
     T = jnp.asarray(base_from_camera, jnp.float32)
     v, u = jnp.meshgrid(jnp.arange(camera.height, dtype=jnp.float32),
                         jnp.arange(camera.width, dtype=jnp.float32), indexing="ij")
@@ -113,12 +120,10 @@ def camera_rays(camera: Camera, base_from_camera: jax.Array) -> CameraRays:
     minor = jnp.where(ok, jnp.minimum(nu, nv), approx_minor)
     centre = jnp.mean(d[..., :2].reshape(-1, 2), axis=0)
     view_az = jnp.arctan2(centre[1], centre[0])
-    az = jnp.arctan2(d[..., 1], d[..., 0]) - view_az
-    half = jnp.max(jnp.abs(jnp.mod(az + jnp.pi, 2 * jnp.pi) - jnp.pi))
-    # A ray close to vertical has an ill-defined bearing: then every bearing can be in view.
-    half = jnp.where(jnp.min(jnp.linalg.norm(d[..., :2], axis=-1)) < 0.05, jnp.pi, half)
+    columns = strip_width(camera.width, strip_target)
     return CameraRays(origin=o, dirs=d, ground_xy=g, ground_t=t, footprint_major=major_vec, footprint_minor=minor,
-                      view_azimuth=view_az, half_fov=half)
+                      view_azimuth=view_az, strip_bearings=_strip_bearings(d, view_az, columns),
+                      noise=noise_pattern(camera.height, camera.width), strip_columns=columns)
 
 
 def _central_diff(a: jax.Array, axis: int) -> jax.Array:
@@ -147,7 +152,7 @@ def render_camera(camera: Camera, base_from_camera: jax.Array, world: World, pos
     key: a typed PRNG key for per-frame exposure, shadow strength and sensor noise (None: the
     nominal frame, deterministic). Vmappable over pose, world and key.
     """
-    return render_rays(camera_rays(camera, base_from_camera), world, pose, key, spec)
+    return render_rays(camera_rays(camera, base_from_camera, spec.strip_columns), world, pose, key, spec)
 
 
 def render_rays(rays: CameraRays, world: World, pose: jax.Array, key: jax.Array | None = None,
@@ -155,26 +160,32 @@ def render_rays(rays: CameraRays, world: World, pose: jax.Array, key: jax.Array 
     """`render_camera` with precomputed `camera_rays` (the fast path for many frames)."""
     linear = render_linear(rays, world, pose, spec, _frame_params(key, spec))
     if key is not None and spec.noise_std > 0:
-        linear = linear + spec.noise_std * hash_noise(jax.random.fold_in(key, 3), linear.shape)
+        linear = linear + spec.noise_std * frame_noise(rays, jax.random.fold_in(key, 3))
     return jnp.clip(jnp.round(linear), 0, 255).astype(jnp.uint8)
 
 
-def hash_noise(key: jax.Array, shape: tuple[int, int, int]) -> jax.Array:
-    """(H, W, 3) zero-mean, unit-std uniform noise from an integer hash of the pixel index.
+# The stored noise pattern holds unit-std noise scaled by this into int8.
+NOISE_SCALE = 32.0
 
-    Much cheaper on the CPU than jax.random.normal over every pixel (one key draw per frame,
-    then a PCG-style hash fused with the rest of the image math); the distribution's shape does
-    not matter for sensor noise, only its scale.
+
+def noise_pattern(height: int, width: int) -> jax.Array:
+    """(H, W, 3) int8 unit-std Gaussian noise times NOISE_SCALE (clipped at 4 std)."""
+    noise = jax.random.normal(jax.random.key(20240613), (height, width, 3))
+    return jnp.round(jnp.clip(noise, -3.97, 3.97) * NOISE_SCALE).astype(jnp.int8)
+
+
+def frame_noise(rays: CameraRays, key: jax.Array) -> jax.Array:
+    """(H, W, 3) zero-mean unit-std sensor noise for one frame.
+
+    The camera's stored noise pattern, rolled by a random offset and flipped in sign at random:
+    per-pixel random numbers cost more than the rest of the frame on a CPU, and sensor noise
+    needs only the right scale and no structure, not fresh draws per pixel.
     """
-    seed = jax.random.bits(key, (), jnp.uint32)
-    h, w, _ = shape
-    idx = jax.lax.broadcasted_iota(jnp.uint32, (h, w), 0) * jnp.uint32(w) + jax.lax.broadcasted_iota(
-        jnp.uint32, (h, w), 1)
-    x = idx * jnp.uint32(747796405) + seed
-    x = ((x >> ((x >> 28) + jnp.uint32(4))) ^ x) * jnp.uint32(277803737)
-    x = (x >> 22) ^ x
-    channels = jnp.stack([x & 1023, (x >> 10) & 1023, (x >> 20) & 1023], -1).astype(jnp.float32)
-    return (channels + 0.5 - 512.0) * (np.sqrt(12.0) / 1024.0)
+    shift_key, sign_key = jax.random.split(key)
+    h, w, _ = rays.noise.shape
+    shift = jax.random.randint(shift_key, (2,), 0, jnp.array([h, w]))
+    sign = jnp.where(jax.random.bernoulli(sign_key), 1.0, -1.0) / NOISE_SCALE
+    return jnp.roll(rays.noise, (shift[0], shift[1]), axis=(0, 1)).astype(jnp.float32) * sign
 
 
 @struct.dataclass
@@ -207,7 +218,8 @@ def render_linear(rays: CameraRays, world: World, pose: jax.Array, spec: RenderS
     major = rays.footprint_major @ R.T
 
     ground = _ground_colour(world, ground_xy, major, rays.footprint_minor, spec, params)
-    hit_t, hit_rgb = _obstacle_hits(world, origin, dirs, pose[2] + rays.view_azimuth, rays.half_fov, spec)
+    hit_t, hit_rgb = _obstacle_hits(world, origin, dirs, pose[2] + rays.view_azimuth, rays.strip_bearings,
+                                    rays.strip_columns, spec)
     sky = _sky_colour(dirs, spec)
     horizon = jnp.asarray(spec.sky_horizon_rgb, jnp.float32)
 
@@ -233,15 +245,16 @@ def _ground_colour(world: World, xy: jax.Array, major: jax.Array, minor: jax.Arr
     offsets = (jnp.arange(taps, dtype=jnp.float32) + 0.5) / taps - 0.5
     mips = world.texture_mips
 
-    def sample(cls):
+    def sample(cls, taps):
         total = 0.0
         for k in range(taps):
-            p = xy + offsets[k] * major
+            p = xy + offsets[k] * major if taps > 1 else xy
             total = total + _sample_mips(mips, world.texture_size, cls, (p - world.origin_m) / world.texture_m, lod)
         return total / taps
 
-    colour = sample(a)
-    colour = colour + w[..., None] * (sample(b) - colour)
+    colour = sample(a, taps)
+    # The second class of hybrid cells (weight <= 0.5, most cells pure) with one tap: half the cost.
+    colour = colour + w[..., None] * (sample(b, 1) - colour)
     light = _sample_clamped(world.light_map, (xy - world.origin_m) / world.cell_m - 0.5)
     shade = 1.0 - params.shadow_strength * light[..., 0]
     return colour * (shade * light[..., 1])[..., None]
@@ -308,32 +321,59 @@ def _sample_clamped(grid: jax.Array, uv: jax.Array) -> jax.Array:
 # --------------------------------------------------------------------------- obstacles
 
 
-def visible_obstacles(world: World, origin_xy: jax.Array, heading: jax.Array, half_fov: jax.Array, kind: int,
-                      count: int) -> tuple[jax.Array, jax.Array]:
-    """The `count` obstacle slots of `kind` nearest to the camera that can be in its view.
+def strip_width(width: int, target: int = 16) -> int:
+    """Columns per culling strip: the largest divisor of the image width up to `target`."""
+    return max(d for d in range(1, min(target, width) + 1) if width % d == 0)
 
-    A slot can be seen when its bounding circle (canopy included) overlaps the wedge of
-    horizontal bearings heading +- half_fov. Returns slots (count,) int32 and valid (count,)
-    bool (False pads when fewer are in view).
+
+def _strip_bearings(d: jax.Array, view_az: jax.Array, columns: int) -> jax.Array:
+    """(S, 2) smallest and largest horizontal bearing (relative to view_az) of each strip's rays."""
+    az = jnp.arctan2(d[..., 1], d[..., 0]) - view_az
+    az = jnp.mod(az + jnp.pi, 2 * jnp.pi) - jnp.pi
+    H, W = az.shape
+    strips = az.reshape(H, W // columns, columns)
+    lo, hi = jnp.min(strips, axis=(0, 2)), jnp.max(strips, axis=(0, 2))
+    # A ray close to vertical has an ill-defined bearing: its strip may see any bearing.
+    steep = jnp.min(jnp.linalg.norm(d[..., :2], axis=-1).reshape(H, W // columns, columns), axis=(0, 2)) < 0.05
+    return jnp.stack([jnp.where(steep, -jnp.pi, lo), jnp.where(steep, jnp.pi, hi)], -1)
+
+
+def visible_obstacles(world: World, origin_xy: jax.Array, heading: jax.Array, bearings: jax.Array, kind: int,
+                      count: int) -> tuple[jax.Array, jax.Array]:
+    """Per culling strip, the `count` obstacle slots of `kind` nearest the camera that it can see.
+
+    A strip sees a slot when the slot's bounding circle (canopy included) overlaps the strip's
+    wedge of bearings, `bearings` (S, 2) relative to `heading`. Returns slots (S, count) int32
+    and valid (S, count) bool (False pads when fewer are in view).
     """
     v = world.obstacle_xy - origin_xy
     dist = jnp.linalg.norm(v, axis=-1)
     bound = jnp.where(world.obstacle_kind == BOX, jnp.linalg.norm(world.obstacle_size, axis=-1),
                       jnp.maximum(world.obstacle_size[:, 0], world.canopy_radius))
+    spread = jnp.where(dist > bound, jnp.arcsin(jnp.clip(bound / jnp.maximum(dist, 1e-6), 0.0, 1.0)), jnp.pi)
     bearing = jnp.arctan2(v[:, 1], v[:, 0]) - heading
-    bearing = jnp.abs(jnp.mod(bearing + jnp.pi, 2 * jnp.pi) - jnp.pi)
-    spread = jnp.arcsin(jnp.clip(bound / jnp.maximum(dist, 1e-6), 0.0, 1.0))
-    seen = (world.obstacle_kind == kind) & ((bearing <= half_fov + spread) | (dist <= bound))
-    score = jnp.where(seen, -dist, -jnp.inf)
+    centre = 0.5 * (bearings[:, 0] + bearings[:, 1])
+    half = 0.5 * (bearings[:, 1] - bearings[:, 0])
+    off = jnp.abs(jnp.mod(bearing[None, :] - centre[:, None] + jnp.pi, 2 * jnp.pi) - jnp.pi)  # (S, K)
+    seen = (world.obstacle_kind == kind)[None, :] & (off <= half[:, None] + spread[None, :])
+    score = jnp.where(seen, -dist[None, :], -jnp.inf)
     values, slots = jax.lax.top_k(score, count)
     return slots, jnp.isfinite(values)
 
 
-def _obstacle_hits(world: World, origin: jax.Array, dirs: jax.Array, heading: jax.Array, half_fov: jax.Array,
-                   spec: RenderSpec):
-    """Nearest obstacle hit per ray: distance (H, W) (inf: none) and shaded colour (H, W, 3)."""
+def _obstacle_hits(world: World, origin: jax.Array, dirs: jax.Array, heading: jax.Array, bearings: jax.Array,
+                   columns: int, spec: RenderSpec):
+    """Nearest obstacle hit per ray: distance (H, W) (inf: none) and shaded colour (H, W, 3).
+
+    The image is cut into vertical strips of `columns` columns; each strip tests only the few
+    obstacles that can appear in it (`visible_obstacles`), nearest first.
+    """
     sun = world.sun_dir
     canopy_rgb = jnp.asarray(spec.canopy_rgb, jnp.float32)
+    H, W = dirs.shape[:2]
+    S = W // columns
+    strip_dirs = dirs.reshape(H, S, columns, 3).transpose(1, 0, 2, 3)  # (S, H, columns, 3)
+    K = world.max_obstacles
 
     def shade(rgb, n, z):
         # Lambert from the sun plus ambient; darker near the ground (ambient occlusion).
@@ -346,40 +386,47 @@ def _obstacle_hits(world: World, origin: jax.Array, dirs: jax.Array, heading: ja
         closer = t < best_t
         return jnp.where(closer, t, best_t), jnp.where(closer[..., None], rgb, best_rgb)
 
-    def cylinder(carry, p):
-        ok, xy, size, height, rgb, c_radius, c_z = p
-        t, n = _ray_cylinder(origin, dirs, xy, size[0], height)
-        t = jnp.where(ok, t, jnp.inf)
-        colour = shade(rgb, n, origin[2] + jnp.where(jnp.isfinite(t), t, 0.0) * dirs[..., 2])
-        if spec.canopies:
-            t_can, n_can = _ray_spheroid(origin, dirs, xy, c_radius, c_z)
-            t_can = jnp.where(ok & (c_radius > 0), t_can, jnp.inf)
-            lit = spec.ambient + (1 - spec.ambient) * jnp.maximum(jnp.sum(n_can * sun, -1), 0.0)
-            colour = jnp.where((t_can < t)[..., None], canopy_rgb * lit[..., None], colour)
-            t = jnp.minimum(t, t_can)
-        return keep_nearest(carry, t, colour), None
+    def one_strip(d, cyl_slots, cyl_ok, box_slots, box_ok):
+        def cylinder(carry, p):
+            ok, k = p
+            xy, radius, height = world.obstacle_xy[k], world.obstacle_size[k, 0], world.obstacle_height[k]
+            t, n = _ray_cylinder(origin, d, xy, radius, height)
+            t = jnp.where(ok, t, jnp.inf)
+            colour = shade(world.obstacle_rgb[k], n, origin[2] + jnp.where(jnp.isfinite(t), t, 0.0) * d[..., 2])
+            if spec.canopies:
+                c_radius = world.canopy_radius[k]
+                t_can, n_can = _ray_spheroid(origin, d, xy, c_radius, world.canopy_z[k])
+                t_can = jnp.where(ok & (c_radius > 0), t_can, jnp.inf)
+                lit = spec.ambient + (1 - spec.ambient) * jnp.maximum(jnp.sum(n_can * sun, -1), 0.0)
+                colour = jnp.where((t_can < t)[..., None], canopy_rgb * lit[..., None], colour)
+                t = jnp.minimum(t, t_can)
+            return keep_nearest(carry, t, colour), None
 
-    def box(carry, p):
-        ok, xy, size, yaw, height, rgb = p
-        t, n = _ray_box(origin, dirs, xy, size, yaw, height)
-        t = jnp.where(ok, t, jnp.inf)
-        colour = shade(rgb, n, origin[2] + jnp.where(jnp.isfinite(t), t, 0.0) * dirs[..., 2])
-        return keep_nearest(carry, t, colour), None
+        def box(carry, p):
+            ok, k = p
+            t, n = _ray_box(origin, d, world.obstacle_xy[k], world.obstacle_size[k], world.obstacle_yaw[k],
+                            world.obstacle_height[k])
+            t = jnp.where(ok, t, jnp.inf)
+            colour = shade(world.obstacle_rgb[k], n, origin[2] + jnp.where(jnp.isfinite(t), t, 0.0) * d[..., 2])
+            return keep_nearest(carry, t, colour), None
 
-    carry = (jnp.full(dirs.shape[:-1], jnp.inf, jnp.float32), jnp.zeros(dirs.shape, jnp.float32))
-    K = world.max_obstacles
-    if spec.max_visible_cylinders > 0:
-        slots, ok = visible_obstacles(world, origin[:2], heading, half_fov, CYLINDER,
-                                      min(spec.max_visible_cylinders, K))
-        carry, _ = jax.lax.scan(cylinder, carry, (ok, world.obstacle_xy[slots], world.obstacle_size[slots],
-                                                  world.obstacle_height[slots], world.obstacle_rgb[slots],
-                                                  world.canopy_radius[slots], world.canopy_z[slots]))
-    if spec.max_visible_boxes > 0:
-        slots, ok = visible_obstacles(world, origin[:2], heading, half_fov, BOX, min(spec.max_visible_boxes, K))
-        carry, _ = jax.lax.scan(box, carry, (ok, world.obstacle_xy[slots], world.obstacle_size[slots],
-                                             world.obstacle_yaw[slots], world.obstacle_height[slots],
-                                             world.obstacle_rgb[slots]))
-    return carry
+        carry = (jnp.full(d.shape[:-1], jnp.inf, jnp.float32), jnp.zeros(d.shape, jnp.float32))
+        if cyl_slots is not None:
+            carry, _ = jax.lax.scan(cylinder, carry, (cyl_ok, cyl_slots))
+        if box_slots is not None:
+            carry, _ = jax.lax.scan(box, carry, (box_ok, box_slots))
+        return carry
+
+    def select(kind, count):
+        if count <= 0:
+            return None, None
+        return visible_obstacles(world, origin[:2], heading, bearings, kind, min(count, K))
+
+    cyl_slots, cyl_ok = select(CYLINDER, spec.max_visible_cylinders)
+    box_slots, box_ok = select(BOX, spec.max_visible_boxes)
+    in_axes = (0, *(None if a is None else 0 for a in (cyl_slots, cyl_ok, box_slots, box_ok)))
+    t, rgb = jax.vmap(one_strip, in_axes=in_axes)(strip_dirs, cyl_slots, cyl_ok, box_slots, box_ok)
+    return t.transpose(1, 0, 2).reshape(H, W), rgb.transpose(1, 0, 2, 3).reshape(H, W, 3)
 
 
 def _ray_cylinder(o, d, centre, radius, height):

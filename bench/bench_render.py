@@ -1,0 +1,83 @@
+"""Camera renderer benchmark: frames per second for batches of robots in a campus world.
+
+    python bench/bench_render.py [--sizes 640x360 1280x720] [--batch 1 4] [--worlds] [--out FILE]
+
+Each row renders `batch` frames in one jitted, vmapped call (`sim.render.render_rays`, camera
+rays precomputed, per-frame exposure/noise keys), from poses spread over the world's sidewalks.
+With --worlds every frame comes from a different world (a stacked batch sharing textures), as
+in demo generation; otherwise all poses share one world. The default run takes under a minute
+on a 2-core CPU.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from pathlib import Path
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from common import report, time_call
+
+from sim.render import RenderSpec, camera_rays, render_rays
+from sim.worlds import make_world, sample_start_goal, stack_worlds, world_in_axes
+from vrlpap_jax.camera import jackal_calibration, scaled_calibration
+
+
+def parse_size(text: str) -> tuple[int, int]:
+    w, _, h = text.partition("x")
+    return int(w), int(h)
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--sizes", nargs="+", default=["640x360", "1280x720"], help="WIDTHxHEIGHT (1280x720 scaled)")
+    parser.add_argument("--batch", type=int, nargs="+", default=[1, 4], help="frames per jitted call")
+    parser.add_argument("--world", default="campus")
+    parser.add_argument("--worlds", action="store_true", help="a different world per frame (stacked batch)")
+    parser.add_argument("--aniso-taps", type=int, default=RenderSpec().aniso_taps)
+    parser.add_argument("--min-seconds", type=float, default=1.0, help="time each row for at least this long")
+    parser.add_argument("--out", default=None, help="write the rows as JSON here")
+    args = parser.parse_args()
+
+    spec = RenderSpec(aniso_taps=args.aniso_taps)
+    max_batch = max(args.batch)
+    seeds = range(max_batch if args.worlds else 1)
+    worlds = [make_world(args.world, seed=s) for s in seeds]
+    pairs = sample_start_goal(worlds[0], seed=0, num=max_batch)
+    heading = np.arctan2(pairs[:, 1, 1] - pairs[:, 0, 1], pairs[:, 1, 0] - pairs[:, 0, 0])
+    poses = jnp.asarray(np.column_stack([pairs[:, 0], heading]), jnp.float32)
+    keys = jax.random.split(jax.random.key(0), max_batch)
+
+    rows = []
+    base = jackal_calibration()
+    for size in args.sizes:
+        width, height = parse_size(size)
+        calibration = scaled_calibration(base, width / base.width)
+        if calibration.height != height:
+            raise SystemExit(f"--sizes {size}: the camera is {base.width}x{base.height}; give a scaled size")
+        rays = camera_rays(calibration.camera(), calibration.base_from_camera)
+        for batch in args.batch:
+            if args.worlds:
+                world = stack_worlds(worlds[:batch], share_textures=True)
+                axes = (None, world_in_axes(world), 0, 0)
+            else:
+                world = worlds[0]
+                axes = (None, None, 0, 0)
+            fn = jax.jit(jax.vmap(lambda r, w, p, k: render_rays(r, w, p, k, spec), in_axes=axes))
+            t = time_call(fn, rays, world, poses[:batch], keys[:batch], repeats=3, min_seconds=args.min_seconds)
+            fps = batch / t["median_s"]
+            rows.append({"size": f"{calibration.width}x{calibration.height}", "batch": batch,
+                         "worlds": batch if args.worlds else 1, "ms_per_call": 1e3 * t["median_s"],
+                         "frames_per_s": fps, "mpix_per_s": fps * calibration.width * calibration.height / 1e6,
+                         "compile_s": t["first_call_s"], "aniso_taps": spec.aniso_taps})
+            print(f"  {rows[-1]['size']} batch {batch}: {fps:.1f} frames/s", flush=True)
+    report("render", rows, ["size", "batch", "worlds", "ms_per_call", "frames_per_s", "mpix_per_s", "compile_s"],
+           args.out)
+
+
+if __name__ == "__main__":
+    main()
