@@ -141,6 +141,7 @@ def ranges_from_points(points: np.ndarray) -> np.ndarray:
        v_now=st.floats(0, 2), goal=st.tuples(st.floats(-10, 10), st.floats(-10, 10)))
 def test_never_commands_motion_toward_an_obstacle_inside_the_stopping_distance(geometric, pts, v_now, goal):
     planner, gstep = geometric
+    pts = pts[np.hypot(pts[:, 0], pts[:, 1]) > 0.01]  # lidars have a minimum range (and float32 flushes 1e-45 to 0)
     scan, on_beams = ranges_from_points(pts)
     state = planner.init()
     state = state.replace(command=jnp.array([v_now, 0.0], jnp.float32))
