@@ -17,6 +17,7 @@ from __future__ import annotations
 import csv
 import dataclasses
 import json
+import time
 from collections.abc import Callable
 from pathlib import Path
 from typing import NamedTuple
@@ -101,13 +102,18 @@ def make_drive(sim: env.Sim, world: World, planner: Planner, camera: Camera,
         carry = (state, obs, planner.init(), jnp.asarray(False))
         goal = jnp.asarray(goal, jnp.float32)
         logs = []
+        wall0 = time.perf_counter()
         for k in range(0, spec.max_steps, spec.chunk_steps):
             carry, log = chunk_jit(params, goal, carry)
             logs.append(jax.device_get(log))
             if progress:
                 t = float(logs[-1][6][-1])
                 d = float(np.linalg.norm(np.asarray(logs[-1][0][-1, :2]) - np.asarray(goal)))
-                progress(f"tick {k + spec.chunk_steps}/{spec.max_steps}: t = {t:.1f} s, {d:.1f} m to the goal")
+                done_ticks = k + spec.chunk_steps
+                rate = done_ticks / max(time.perf_counter() - wall0, 1e-9)  # includes the first chunk's compile
+                eta = (spec.max_steps - done_ticks) / rate
+                progress(f"tick {done_ticks}/{spec.max_steps}: t = {t:.1f} s, {d:.1f} m to the goal, "
+                         f"{rate:.1f} ticks/s, at most {eta:.0f} s left")
             if bool(carry[3]):
                 break
         fields = [np.concatenate([np.asarray(c[i]) for c in logs]) for i in range(len(DriveLog._fields))]
