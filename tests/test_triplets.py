@@ -8,6 +8,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
 from vrlpap_jax.camera import jackal_calibration, scaled_calibration
 from vrlpap_jax.detour_demos import detour_poses, procedural_class_tiles, render_demo, square_world
@@ -221,3 +223,23 @@ def test_nan_poses_and_frame_count_mismatch_are_clear_errors(world_and_demos, tm
     (missing / "frames" / "000005.png").unlink()
     with pytest.raises(DemoFormatError, match="11 frame files .* 12 poses"):
         build_dataset([load_demo(missing)], SPEC, CONFIG)
+
+
+def _se2(pose: np.ndarray, motion: np.ndarray) -> np.ndarray:
+    c, s = np.cos(motion[2]), np.sin(motion[2])
+    xy = pose[:, :2] @ np.array([[c, s], [-s, c]]) + motion[:2]
+    return np.concatenate([xy, pose[:, 2:] + motion[2]], axis=1)
+
+
+@settings(max_examples=8, deadline=None)
+@given(st.floats(-50, 50), st.floats(-50, 50), st.floats(-np.pi, np.pi))
+def test_validity_is_invariant_to_a_rigid_motion_of_the_world(world_and_demos, x, y, theta):
+    cal = world_and_demos[0]
+    rng = np.random.default_rng(3)
+    cams = np.concatenate([rng.uniform(-2, 2, (32, 2)), rng.uniform(-np.pi, np.pi, (32, 1))], 1)
+    ground = cams + np.concatenate([rng.uniform(0, 3, (32, 2)), rng.uniform(-3, 3, (32, 1))], 1)
+    motion = np.array([x, y, theta])
+    before = pair_validity(cal.camera(), cams, ground, SPEC, chunk=32)
+    after = pair_validity(cal.camera(), _se2(cams, motion), _se2(ground, motion), SPEC, chunk=32)
+    # A sample exactly on the image border may flip under float32 rounding: allow one sample.
+    np.testing.assert_allclose(after, before, atol=1.0 / SPEC.size_px**2 + 1e-6)
