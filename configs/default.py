@@ -1,7 +1,36 @@
-"""The embedded default: the built-in Jackal camera at full resolution, paper-sized patches."""
+"""The embedded default: the main job (`vrlpap eval`) end to end in <= 30 minutes on a 2-core CPU.
+
+The paper-sized setup (1280x720 camera, 40 px patches at 1 cm, the reference network, more demos
+and trials) is configs/full.py, for a GPU. What is smaller here and why:
+- camera at quarter resolution (320x180): rendering and patch cutting scale with pixels;
+- patches of 20 px at 2 cm (still 0.4 m of ground, the paper's size): at 320x180 the camera has
+  about 2 cm/px at 3 m, so 1 cm patches would only interpolate;
+- f_vis with the reference layout but narrower (16/32 channels, 128-wide dense layers);
+- 2 x 8 demos of <= 40 s, 4 evaluation trajectories x 2 trials.
+"""
+
+import dataclasses
 
 from configs.base import Config
+from sim.config import SimConfig
+from sim.evaluation import EvalConfig
+from vrlpap_jax.calibration import CameraConfig
+from vrlpap_jax.models import ModelConfig
+from vrlpap_jax.planner.config import PlannerConfig
+from vrlpap_jax.projection import PatchSpec, TileSpec
+from vrlpap_jax.training import TrainConfig
 
 
 def get_config() -> Config:
-    return Config()
+    return dataclasses.replace(
+        Config(),
+        camera=CameraConfig(image_scale=0.25),
+        tiles=TileSpec(x_range_m=(0.6, 4.2), y_range_m=(-2.0, 2.0), patch=PatchSpec(size_px=20, resolution_m=0.02)),
+        model=ModelConfig(conv_features=(16, 32), dense_features=(128, 128)),
+        planner=PlannerConfig(samples_per_arc=40, weight_preference=4.0),
+        train=TrainConfig(batch_size=256, vis_steps=1500, cost_steps=800, progress=False),
+        sim=SimConfig(episode_s=40.0, num_worlds=4, texture_px=128),
+        eval=EvalConfig(train_demos=8, trajectories=4, trials=2, trajectory_s=60.0, park_trajectories=2,
+                        adapt_demos=3, adapt_demo_s=20.0, adapt_steps=300, adapt_trajectories=2,
+                        extended_world_size_m=80.0, extended_s=600.0),
+    )

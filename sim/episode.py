@@ -14,7 +14,7 @@ checks for a collision (footprint against the obstacles), unsafe terrain or a la
 and, if it steps in, puts the robot back on the reference path (the planner's memory is reset,
 as a carried robot's odometry would jump). Goals are visited in order; the episode is done when
 the last is reached. The annotated-geometric baseline steers with a carrot on a guide path
-(`EpisodeSpec.carrot_m`) instead of the goal itself.
+(`EpisodeInputs.carrot_m`) instead of the goal itself.
 """
 
 from __future__ import annotations
@@ -44,7 +44,6 @@ from vrlpap_jax.projection import base_to_world, world_to_base
 class EpisodeSpec:
     max_steps: int = 600  # control ticks (at the camera rate: 600 = 60 s at 10 Hz)
     goal_tolerance_m: float = 0.6  # a goal counts as reached this close
-    carrot_m: float | None = None  # steer to the guide point this far ahead (annotated baseline); None: the goal
     operator: OperatorConfig = OperatorConfig()  # when and how the safety operator steps in
 
 
@@ -57,6 +56,7 @@ class EpisodeInputs(NamedTuple):
     num_goals: jax.Array  # () int32, how many rows of goals are real
     reference: jax.Array  # (R, 2) the demonstrator's reference path through the goals (operator)
     guide: jax.Array  # (P, 2) path the carrot follows (annotated baseline; else the reference)
+    carrot_m: jax.Array  # () > 0: steer to the guide point this far ahead (annotated baseline); else to the goal
     key: jax.Array  # typed PRNG key
 
 
@@ -78,8 +78,8 @@ def pad_polyline(points: np.ndarray, length: int) -> np.ndarray:
     return np.concatenate([points, np.repeat(points[-1:], length - len(points), axis=0)])
 
 
-def episode_inputs(starts, goal_lists, references, keys, guides=None) -> EpisodeInputs:
-    """Stacks B episodes (host lists) into batched EpisodeInputs."""
+def episode_inputs(starts, goal_lists, references, keys, guides=None, carrot_m: float = 0.0) -> EpisodeInputs:
+    """Stacks B episodes (host lists) into batched EpisodeInputs (carrot_m: the same for all)."""
     guides = references if guides is None else guides
     g = max(len(x) for x in goal_lists)
     r = max(len(x) for x in references)
@@ -90,6 +90,7 @@ def episode_inputs(starts, goal_lists, references, keys, guides=None) -> Episode
         num_goals=jnp.asarray([len(x) for x in goal_lists], jnp.int32),
         reference=jnp.asarray(np.stack([pad_polyline(x, r) for x in references])),
         guide=jnp.asarray(np.stack([pad_polyline(x, p) for x in guides])),
+        carrot_m=jnp.full(len(starts), carrot_m, jnp.float32),
         key=jnp.stack(list(keys)),
     )
 
@@ -120,12 +121,11 @@ def run_episode(sim: env.Sim, world: World, planner, params, spec: EpisodeSpec, 
     def tick(carry, _):
         state, obs, pstate, op, goal_i, done = carry
         goal_world = inputs.goals[goal_i]
-        if spec.carrot_m is not None:
-            s, _ = project_to_reference(inputs.guide, obs.true_pose[:2])
-            goal_world = pose_on_reference(inputs.guide, s + spec.carrot_m)[:2]
-            # Near the end of the guide the carrot is the goal itself.
-            goal_world = jnp.where(jnp.linalg.norm(inputs.goals[goal_i] - obs.true_pose[:2]) < spec.carrot_m,
-                                   inputs.goals[goal_i], goal_world)
+        # The carrot (annotated baseline) is a dynamic choice, so all geometric planners share one compile.
+        s, _ = project_to_reference(inputs.guide, obs.true_pose[:2])
+        carrot = pose_on_reference(inputs.guide, s + inputs.carrot_m)[:2]
+        near_goal = jnp.linalg.norm(goal_world - obs.true_pose[:2]) < inputs.carrot_m
+        goal_world = jnp.where((inputs.carrot_m > 0) & ~near_goal, carrot, goal_world)
         goal_odom = base_to_world(obs.odom_pose, world_to_base(obs.true_pose, goal_world))
         pstate, command = planner.step(params, pstate, obs.frame, obs.odom_pose, obs.scan, goal_odom)
         command = jnp.where(done, 0.0, command)

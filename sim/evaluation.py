@@ -55,7 +55,7 @@ from vrlpap_jax.config import save_config
 from vrlpap_jax.errors import VrlpapError
 from vrlpap_jax.io.atomic import atomic_write_text
 from vrlpap_jax.planner import make_planner
-from vrlpap_jax.projection import TileSpec
+from vrlpap_jax.projection import TileSpec, tile_frame
 
 PLANNERS = ("vrlpap", "segmentation", "annotated_geometric", "pure_geometric")
 TABLE_METRICS = ("hausdorff_m", "hausdorff_max_m", "off_path_s", "interventions")
@@ -150,15 +150,54 @@ class Contender:
     planner: object
     params: object
     carrot_m: float | None = None
-    guides: dict | None = None  # task index -> guide route (annotated geometric)
+    calibration: dict | None = None  # cost statistics the planner's cost scale came from (`calibrated`)
 
 
-def contenders(config, camera, vrlpap_run, segmentation) -> dict[str, Contender]:
+def training_tiles(config, camera, demos, frames_per_demo: int = 10) -> np.ndarray:
+    """(N, S, S, 3) valid tile patches from a few frames of each demo (what the robot will see)."""
+    tile = jax.jit(lambda f: tile_frame(camera, f, config.tiles))
+    out = []
+    for demo in demos:
+        for i in np.linspace(0, demo.num_frames - 1, frames_per_demo).astype(int):
+            t = tile(jnp.asarray(demo.frame(i)))
+            out.append(np.asarray(t.patches)[np.asarray(t.validity) >= config.tiles.patch.min_validity])
+    return np.concatenate(out)
+
+
+def cost_statistics(cost_fn, params, patches: np.ndarray) -> dict:
+    """Spread of a cost model over typical ground (training tiles): {"offset": median, "scale": p90 - p10}."""
+    costs = np.asarray(jax.jit(cost_fn)(params, jnp.asarray(patches)))
+    p10, p50, p90 = np.percentile(costs, [10, 50, 90])
+    return {"offset": float(p50), "scale": float(max(p90 - p10, 1e-3))}
+
+
+def calibrated_cost_fn(cost_fn, uncertainty_cost: float):
+    """Puts a cost model on the planner's scale: relu((c - median) / spread + uncertainty_cost).
+
+    Learned costs have no natural unit (the ranking loss fixes only their order), so without this
+    the planner's weight_preference would mean something else for every training run. After it,
+    typical ground costs what unseen ground does, and one spread of the model's costs is one unit.
+    Params become {"model": ..., "offset": ..., "scale": ...}, so fine-tuned models share compiles.
+    """
+
+    def cost(p, patches):
+        return jax.nn.relu((cost_fn(p["model"], patches) - p["offset"]) / p["scale"] + uncertainty_cost)
+
+    return cost
+
+
+def contenders(config, camera, vrlpap_run, segmentation, tiles: np.ndarray) -> dict[str, Contender]:
+    """The four planners; the two with a terrain cost are calibrated on the same training tiles."""
     geometric = make_planner(config, None)
+
+    def with_cost(name, cost_fn, params):
+        stats = cost_statistics(cost_fn, params, tiles)
+        planner = make_planner(config, camera, calibrated_cost_fn(cost_fn, config.planner.uncertainty_cost))
+        return Contender(name, planner, {"model": params, **stats}, calibration=stats)
+
     out = {
-        "vrlpap": Contender("vrlpap", make_planner(config, camera, vrlpap_run.cost), vrlpap_run.params),
-        "segmentation": Contender("segmentation", make_planner(config, camera, segmentation["cost"]),
-                                  segmentation["params"]),
+        "vrlpap": with_cost("vrlpap", vrlpap_run.cost, vrlpap_run.params),
+        "segmentation": with_cost("segmentation", segmentation["cost"], segmentation["params"]),
         "annotated_geometric": Contender("annotated_geometric", geometric, None, carrot_m=config.eval.carrot_m),
         "pure_geometric": Contender("pure_geometric", geometric, None),
     }
@@ -168,7 +207,7 @@ def contenders(config, camera, vrlpap_run, segmentation) -> dict[str, Contender]
 def run_tasks(sim: env.Sim, world: World, contender: Contender, tasks: list[Task], trials: int, max_steps: int,
               operator: OperatorConfig, key: jax.Array) -> list[list[dict]]:
     """Every task x trial in one jitted vmap; returns summaries [task][trial]."""
-    spec = EpisodeSpec(max_steps=max_steps, carrot_m=contender.carrot_m, operator=operator)
+    spec = EpisodeSpec(max_steps=max_steps, operator=operator)
     guides = None
     if contender.carrot_m is not None:
         nodes, adjacency = navigation_graph(world)
@@ -180,10 +219,9 @@ def run_tasks(sim: env.Sim, world: World, contender: Contender, tasks: list[Task
             goals.append(t.goals)
             refs.append(t.reference)
             guide_list.append(t.reference if guides is None else guides[i])
-    inputs = episode_inputs(starts, goals, refs, jax.random.split(key, len(starts)), guide_list)
-    runner = jax.jit(jax.vmap(lambda w, p, i: run_episode(sim, w, contender.planner, p, spec, i),
-                              in_axes=(None, None, 0)))
-    logs = jax.device_get(runner(world, contender.params, inputs))
+    inputs = episode_inputs(starts, goals, refs, jax.random.split(key, len(starts)), guide_list,
+                            contender.carrot_m or 0.0)
+    logs = jax.device_get(episode_runner(sim, contender.planner, spec)(world, contender.params, inputs))
     out = []
     for i in range(len(tasks)):
         row = []
@@ -194,6 +232,19 @@ def run_tasks(sim: env.Sim, world: World, contender: Contender, tasks: list[Task
             row.append(s)
         out.append(row)
     return out
+
+
+_RUNNERS: dict = {}
+
+
+def episode_runner(sim: env.Sim, planner, spec: EpisodeSpec):
+    """One jitted batch runner per (sim, planner, spec): contenders that share a planner (all the
+    geometric ones; VRL-PAP before and after fine-tuning) share its compiles."""
+    key = (id(sim), id(planner), spec)
+    if key not in _RUNNERS:
+        _RUNNERS[key] = jax.jit(jax.vmap(lambda w, p, i: run_episode(sim, w, planner, p, spec, i),
+                                         in_axes=(None, None, 0)))
+    return _RUNNERS[key]
 
 
 def trial_metrics(summary: dict, task: Task, world: World, within_m: float) -> dict:
@@ -302,7 +353,8 @@ def run_evaluation(config, out_dir: str | os.PathLike) -> dict:
     t = time.time()
     segmentation = train_segmentation(config, demos, worlds, class_names, camera, seg_key)
     timings["segmentation_s"] = time.time() - t
-    planners = contenders(config, camera, vrlpap_run, segmentation)
+    planners = contenders(config, camera, vrlpap_run, segmentation, training_tiles(config, camera, demos))
+    log(f"cost calibration: {planners['vrlpap'].calibration} (VRL-PAP), {planners['segmentation'].calibration}")
     opts = world_options(dataclasses.replace(config.sim, world="campus"))
     steps = round(ev.trajectory_s * config.sim.camera_hz)
 
@@ -349,8 +401,10 @@ def run_evaluation(config, out_dir: str | os.PathLike) -> dict:
     augmented_run = load_run(out / "run_vrlpap_augmented")
     timings["fine_tune_s"] = time.time() - t
     novel_tasks = evaluation_tasks(novel_world, config, ev.adapt_trajectories, ev.world_seed + 2, ev.trajectory_s)
+    stats = cost_statistics(augmented_run.cost, augmented_run.params, training_tiles(config, camera, demos))
     adapt_planners = {"initial": planners["vrlpap"],
-                      "augmented": Contender("augmented", planners["vrlpap"].planner, augmented_run.params),
+                      "augmented": Contender("augmented", planners["vrlpap"].planner,
+                                             {"model": augmented_run.params, **stats}, calibration=stats),
                       "segmentation": planners["segmentation"]}
     adaptability, adapt_runs = {}, {}
     for name, contender in adapt_planners.items():
@@ -379,6 +433,8 @@ def run_evaluation(config, out_dir: str | os.PathLike) -> dict:
                "park": {k: {kk: vv for kk, vv in v.items() if kk != "trajectories"} for k, v in park_results.items()},
                "training": {"demos": len(demos), "driving_s": float(sum(d.duration_s for d in demos)),
                             "worlds": list(ev.train_worlds), "segmentation_labels": segmentation["label_counts"]},
+               "cost_calibration": {k: planners[k].calibration for k in ("vrlpap", "segmentation")}
+               | {"augmented": stats},
                "timings_s": timings, "devices": [str(d) for d in jax.devices()]}
     atomic_write_text(out / "results.json", json.dumps(results, indent=2, default=_json))
     log("writing the report and figures")

@@ -42,7 +42,7 @@ def register_bev(sub) -> None:
     p.add_argument("--y-range", type=float, nargs=2, default=(-2.0, 2.0), metavar=("RIGHT", "LEFT"),
                    help="lateral extent in metres, left positive (default -2.0 2.0)")
     p.add_argument("--grid", action="store_true", help="draw a metric grid and the patch tiles")
-    add_config_arguments(p)
+    add_config_arguments(p, default="full")  # the full-resolution camera unless told otherwise
     p.set_defaults(run=run_bev)
 
 
