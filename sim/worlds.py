@@ -793,44 +793,51 @@ def _obstacle_arrays(obstacles, K) -> dict:
 
 def sample_start_goal(world: World, seed: int, num: int, min_length_m: float = 8.0,
                       max_length_m: float | None = None, clearance_m: float = 0.6,
-                      min_detour_cost: float = 0.5, tries: int = 20000) -> np.ndarray:
+                      min_detour_cost: float = 0.3, tries: int = 20000) -> np.ndarray:
     """(num, 2, 2) start and goal xy pairs whose straight line is a tempting but bad shortcut.
 
-    Both ends lie on the world's cheapest terrain (cost <= the median cost of the classes
-    present... in practice sidewalks or trails), clear of obstacles by clearance_m; the straight
-    line between them is obstacle-free with that clearance (so it is a valid hypothesised path)
-    and its mean hidden cost per metre exceeds the ends' by at least min_detour_cost (it crosses
-    undesirable terrain). Host-side NumPy; deterministic under seed. Raises VrlpapError if fewer
-    than `num` pairs are found in `tries` attempts.
+    Both ends lie at cell centres of the world's cheapest terrain present (cost at most 1.6
+    times the cheapest class's: sidewalks in campus, trails in park), not unsafe, at least
+    clearance_m from every obstacle and 1 m inside the map; the straight line between them is
+    obstacle-free with that clearance (a valid hypothesised path) and its mean hidden cost per
+    metre exceeds the ends' mean by at least min_detour_cost (it crosses undesirable terrain).
+    Host-side; deterministic under seed. Raises VrlpapError if fewer than `num` pairs are found
+    in `tries` candidate pairs.
     """
     rng = np.random.default_rng([seed, 104729])
     x0, y0, x1, y1 = world_bounds(world)
     costs = np.asarray(world.class_costs)
-    present = np.unique(np.asarray(world.class_map))
-    cheap = float(np.min(costs[present]))
+    cm = np.asarray(world.class_map)
+    cheap = float(np.min(costs[np.unique(cm)]))
     max_len = max_length_m if max_length_m is not None else 0.7 * min(x1 - x0, y1 - y0)
     cost_fn = jax.jit(lambda xy: cost_at(world, xy))
     clear_fn = jax.jit(lambda xy: obstacle_distance(world, xy))
     unsafe_fn = jax.jit(lambda xy: is_unsafe_at(world, xy))
-    margin = 1.0
+
+    rows, cols = world.shape
+    r, c = np.mgrid[0:rows, 0:cols]
+    centres = (np.asarray(world.origin_m) + (np.stack([c, r], -1) + 0.5) * world.cell_m).astype(np.float32)
+    ok = np.asarray(cost_fn(jnp.asarray(centres))) <= 1.6 * cheap + 1e-6
+    ok &= ~np.asarray(unsafe_fn(jnp.asarray(centres)))
+    ok &= np.asarray(clear_fn(jnp.asarray(centres))) >= clearance_m
+    inner = ((centres[..., 0] > x0 + 1) & (centres[..., 0] < x1 - 1)
+             & (centres[..., 1] > y0 + 1) & (centres[..., 1] < y1 - 1))
+    candidates = centres[ok & inner]
+    if len(candidates) < 2:
+        raise VrlpapError(f"world {world.name!r}: no cheap, obstacle-free cells to start or end a demo on")
     batch = 512
     found = []
     t = np.linspace(0, 1, 64, dtype=np.float32)[None, :, None]
     for _ in range(max(1, tries // batch)):
-        a = rng.uniform([x0 + margin, y0 + margin], [x1 - margin, y1 - margin], (batch, 2)).astype(np.float32)
-        ang = rng.uniform(-np.pi, np.pi, batch)
-        length = rng.uniform(min_length_m, max_len, batch)
-        b = a + np.stack([np.cos(ang), np.sin(ang)], -1) * length[:, None]
-        b = b.astype(np.float32)
+        a = candidates[rng.integers(len(candidates), size=batch)]
+        b = candidates[rng.integers(len(candidates), size=batch)]
+        length = np.linalg.norm(b - a, axis=-1)
         line = a[:, None] + t * (b - a)[:, None]
         c_line = np.asarray(cost_fn(jnp.asarray(line)))
         clear = np.asarray(clear_fn(jnp.asarray(line)))
-        unsafe_end = np.asarray(unsafe_fn(jnp.asarray(np.stack([a, b], 1))))
-        ok = ((c_line[:, 0] <= cheap * 1.6 + 1e-6) & (c_line[:, -1] <= cheap * 1.6 + 1e-6)
-              & (c_line.mean(1) - 0.5 * (c_line[:, 0] + c_line[:, -1]) >= min_detour_cost)
-              & (clear.min(1) >= clearance_m) & ~unsafe_end.any(1)
-              & (b[:, 0] > x0 + margin) & (b[:, 0] < x1 - margin) & (b[:, 1] > y0 + margin) & (b[:, 1] < y1 - margin))
-        found.extend(np.stack([a[ok], b[ok]], 1))
+        good = ((length >= min_length_m) & (length <= max_len) & (clear.min(1) >= clearance_m)
+                & (c_line.mean(1) - 0.5 * (c_line[:, 0] + c_line[:, -1]) >= min_detour_cost))
+        found.extend(np.stack([a[good], b[good]], 1))
         if len(found) >= num:
             return np.asarray(found[:num], np.float32)
     raise VrlpapError(f"world {world.name!r} (seed {int(world.seed)}): found only {len(found)} of {num} start/goal "
