@@ -39,7 +39,7 @@ def main() -> None:
     parser.add_argument("--world", default="campus")
     parser.add_argument("--worlds", action="store_true", help="a different world per frame (stacked batch)")
     parser.add_argument("--aniso-taps", type=int, default=RenderSpec().aniso_taps)
-    parser.add_argument("--min-seconds", type=float, default=1.0, help="time each row for at least this long")
+    parser.add_argument("--min-seconds", type=float, default=0.3, help="time each row for at least this long")
     parser.add_argument("--out", default=None, help="write the rows as JSON here")
     args = parser.parse_args()
 
@@ -68,7 +68,7 @@ def main() -> None:
                 world = worlds[0]
                 axes = (None, None, 0, 0)
             fn = jax.jit(jax.vmap(lambda r, w, p, k: render_rays(r, w, p, k, spec), in_axes=axes))
-            t = time_call(fn, rays, world, poses[:batch], keys[:batch], repeats=3, min_seconds=args.min_seconds)
+            t = time_call(fn, rays, world, poses[:batch], keys[:batch], repeats=2, min_seconds=args.min_seconds)
             fps = batch / t["median_s"]
             rows.append({"size": f"{calibration.width}x{calibration.height}", "batch": batch,
                          "worlds": batch if args.worlds else 1, "ms_per_call": 1e3 * t["median_s"],
