@@ -1,0 +1,69 @@
+"""Closed-loop episodes: the MJX Jackal driven by the planner, with the safety operator."""
+
+import dataclasses
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from sim import env
+from sim.episode import EpisodeSpec, episode_inputs, episode_summary, run_episode
+from sim.operator import UNSAFE_TERRAIN, OperatorConfig
+from sim.worlds import make_world, obstacle_distance, terrain_at, world_bounds
+from vrlpap_jax.calibration import calibration_from_config
+from vrlpap_jax.config import load_config
+from vrlpap_jax.planner import make_planner
+
+
+@pytest.fixture(scope="module")
+def setup():
+    cfg = load_config("tiny")
+    sim = env.make_sim(dataclasses.replace(cfg.sim, lidar=cfg.planner.lidar), calibration_from_config(cfg.camera))
+    world = make_world("campus", seed=3, size_m=20.0, max_obstacles=16, texture_px=64)
+    planner = make_planner(cfg, None)  # geometric: drives straight for the goal across any terrain
+    spec = EpisodeSpec(max_steps=120, operator=OperatorConfig(stuck_s=6.0))
+    run = jax.jit(jax.vmap(lambda i: run_episode(sim, world, planner, None, spec, i)))
+    return world, run
+
+
+def open_stretch(world, length_m=4.0):
+    """A start pose facing +x with length_m of one safe class ahead and no obstacle within 1 m."""
+    x0, y0, x1, y1 = world_bounds(world)
+    safe = [world.class_names.index(c) for c in ("grass", "pavers", "concrete")]
+    for y in np.arange(y0 + 2, y1 - 2, 0.5):
+        for x in np.arange(x0 + 2, x1 - 2 - length_m, 0.5):
+            line = jnp.asarray(np.stack([np.linspace(x - 0.5, x + length_m, 20), np.full(20, y)], -1), jnp.float32)
+            cls = np.asarray(terrain_at(world, line))
+            if cls[0] in safe and np.all(cls == cls[0]) and float(obstacle_distance(world, line).min()) > 1.0:
+                return np.array([x, y, 0.0])
+    raise AssertionError("no open stretch in the test world")
+
+
+def flower_crossing(world):
+    """A start 2 m before the middle of a flower bed, facing it, and a goal 2 m past it."""
+    flowers = world.class_names.index("flowers")
+    rows, cols = np.nonzero(np.asarray(world.class_map) == flowers)
+    centre = np.asarray(world.origin_m) + (np.array([cols.mean(), rows.mean()]) + 0.5) * world.cell_m
+    return np.array([centre[0] - 2.5, centre[1], 0.0]), np.array([centre[0] + 2.5, centre[1]])
+
+
+def test_reaches_a_goal_on_open_ground_and_intervenes_on_unsafe_terrain(setup):
+    world, run = setup
+    start_ok = open_stretch(world)
+    goal_ok = start_ok[:2] + [3.0, 0.0]
+    start_bad, goal_bad = flower_crossing(world)
+    refs = [np.stack([start_ok[:2], goal_ok]), np.stack([start_bad[:2], goal_bad])]
+    inputs = episode_inputs([start_ok, start_bad], [goal_ok[None], goal_bad[None]], refs,
+                            jax.random.split(jax.random.key(0), 2))
+    log = jax.device_get(run(inputs))
+    ok = episode_summary(jax.tree.map(lambda x: x[0], log))
+    assert ok["reached"] and ok["interventions"] == 0
+    assert np.linalg.norm(ok["trajectory"][-1] - goal_ok) < 0.8
+    bad = jax.tree.map(lambda x: x[1], log)
+    assert UNSAFE_TERRAIN in np.asarray(bad.intervention)
+    # After the intervention the robot continues from the reference, 1 m past its progress.
+    first = int(np.argmax(np.asarray(bad.intervention) == UNSAFE_TERRAIN))
+    after = np.asarray(bad.pose)[first + 1, :2]
+    assert np.linalg.norm(after - start_bad[:2]) > 1.0
+    assert np.all(np.isfinite(np.asarray(log.pose)))
