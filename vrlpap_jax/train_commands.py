@@ -42,7 +42,8 @@ def register_cost(sub) -> None:
     p = sub.add_parser("cost", help="score a folder of top-down ground patch photos with a trained model",
                        description="Resizes every image in --images to the model's patch size and writes "
                                    '{"file name": cost} as JSON.')
-    p.add_argument("--run", dest="run_dir", type=Path, required=True, help="training run directory (from vrlpap train)")
+    p.add_argument("--run", dest="run_dir", metavar="RUN", type=Path, required=True,
+                   help="training run directory (from vrlpap train)")
     p.add_argument("--images", type=Path, required=True, help="folder of top-down patch photos (PNG/JPEG)")
     p.add_argument("--out", type=Path, required=True, help="output JSON file")
     p.add_argument("--batch-size", type=int, default=256, help="patches per forward pass (default 256)")
