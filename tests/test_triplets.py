@@ -243,3 +243,12 @@ def test_validity_is_invariant_to_a_rigid_motion_of_the_world(world_and_demos, x
     after = pair_validity(cal.camera(), _se2(cams, motion), _se2(ground, motion), SPEC, chunk=32)
     # A sample exactly on the image border may flip under float32 rounding: allow one sample.
     np.testing.assert_allclose(after, before, atol=1.0 / SPEC.size_px**2 + 1e-6)
+
+
+def test_frame_scale_resizes_frames_and_calibration_together(world_and_demos):
+    cal, _, detour, _ = world_and_demos
+    dataset = build_dataset([detour], SPEC, CONFIG, frame_scale=0.5)
+    assert dataset.frames.shape[1:] == (45, 80, 3)
+    assert (dataset.calibrations[0].width, dataset.calibrations[0].height) == (80, 45)
+    np.testing.assert_allclose(dataset.calibrations[0].K[0, 0], 0.5 * cal.K[0, 0])
+    assert dataset.triplets.size > 0
