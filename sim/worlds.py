@@ -146,14 +146,36 @@ def cell_index(world: World, xy_world: jax.Array) -> tuple[jax.Array, jax.Array]
 
 
 def terrain_at(world: World, xy_world: jax.Array) -> jax.Array:
-    """Dominant terrain class id (...,) int32 at world points (..., 2) (edge cells outside)."""
-    r, c = cell_index(world, xy_world)
-    return world.class_map[r, c]
+    """Terrain class id (...,) int32 at world points (..., 2) (`blend_at`'s dominant class)."""
+    return blend_at(world, xy_world)[0]
 
 
 def blend_at(world: World, xy_world: jax.Array) -> tuple[jax.Array, jax.Array, jax.Array]:
-    """(class, blend_class, blend_weight) at world points (..., 2)."""
-    r, c = cell_index(world, xy_world)
+    """(class, blend_class, blend_weight) at world points (..., 2).
+
+    Class boundaries are smooth rather than stepped along the cell grid: of the four cells
+    around the point (by cell centre), each class scores the bilinear weights of its cells and
+    the best-scoring class wins (ties: the lower cell index); its nearest such cell gives the
+    hybrid blend. A cell's centre always reads its own cell; a straight boundary between cells
+    stays where it is, corners round off and single-cell specks shrink to a curved diamond
+    ((1 - |dx|)(1 - |dy|) > 1/2 in cell units). Points off the map read the edge cells.
+    """
+    rows, cols = world.shape
+    uv = (xy_world - world.origin_m) / world.cell_m - 0.5
+    u0f, v0f = jnp.floor(uv[..., 0]), jnp.floor(uv[..., 1])
+    fu, fv = jnp.clip(uv[..., 0] - u0f, 0.0, 1.0), jnp.clip(uv[..., 1] - v0f, 0.0, 1.0)
+    u0, v0 = u0f.astype(jnp.int32), v0f.astype(jnp.int32)
+    cs = [jnp.clip(u0, 0, cols - 1), jnp.clip(u0 + 1, 0, cols - 1)]
+    rs = [jnp.clip(v0, 0, rows - 1), jnp.clip(v0 + 1, 0, rows - 1)]
+    cells = [(rs[0], cs[0]), (rs[0], cs[1]), (rs[1], cs[0]), (rs[1], cs[1])]
+    weights = [(1 - fu) * (1 - fv), fu * (1 - fv), (1 - fu) * fv, fu * fv]
+    classes = [world.class_map[r, c] for r, c in cells]
+    scores = [sum(jnp.where(classes[i] == classes[j], weights[i], 0.0) for i in range(4)) for j in range(4)]
+    # Among the winning class's cells, the one with the largest weight (nearest) gives the blend.
+    keys = jnp.stack([scores[j] + 1e-3 * weights[j] for j in range(4)], -1)
+    best = jnp.argmax(keys, axis=-1)
+    r = jnp.choose(best, [c[0] for c in cells], mode="clip")
+    c = jnp.choose(best, [c[1] for c in cells], mode="clip")
     return world.class_map[r, c], world.blend_class[r, c], world.blend_weight[r, c]
 
 

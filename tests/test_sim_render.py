@@ -99,7 +99,7 @@ def cv2_project(calibration, points_base):
 # --------------------------------------------------------------------------- geometry
 
 
-@pytest.mark.parametrize("marker_base", [(1.5, 0.3), (2.4, -1.0), (1.0, 0.55), (3.2, 1.2)])
+@pytest.mark.parametrize("marker_base", [(1.5, 0.3), (2.1, -0.9), (1.0, 0.55), (1.3, -0.6)])
 def test_marker_lands_on_projected_pixel(base_world, render, camera, calibration, marker_base):
     cell = base_world.cell_m
     centre_world = base_to_world_np(POSE, np.asarray(marker_base))
@@ -111,6 +111,7 @@ def test_marker_lands_on_projected_pixel(base_world, render, camera, calibration
     image = np.asarray(render(world, jnp.asarray(POSE)))
     background = np.asarray(render(flat_world(base_world, class_map=np.zeros_like(cm)), jnp.asarray(POSE)))
     weight = np.abs(image - background).sum(-1)  # the marker's own light, nothing else
+    assert np.sum(weight > 0.5 * weight.max()) >= 3, "the marker should cover a few pixels"
     v, u = np.mgrid[0:image.shape[0], 0:image.shape[1]]
     centroid = np.array([np.sum(u * weight), np.sum(v * weight)]) / np.sum(weight)
     c, s = np.cos(-POSE[2]), np.sin(-POSE[2])
@@ -121,11 +122,12 @@ def test_marker_lands_on_projected_pixel(base_world, render, camera, calibration
     if np.sum(weight > 0.5 * weight.max()) >= 12:  # smaller blobs: the pixel test below only
         np.testing.assert_allclose(centroid, np.asarray(uv), atol=MARKER_TOL_PX)
         np.testing.assert_allclose(centroid, cv2_project(calibration, [[*centre_base, 0.0]])[0], atol=MARKER_TOL_PX)
-    # Pixel by pixel: a pixel centre clearly inside the projected cell outline is the marker,
-    # one clearly outside is not (the outline: 400 points on the cell's edges, projected).
-    t = np.linspace(-0.5, 0.5, 100, endpoint=False)
-    edge = np.concatenate([np.stack([t, np.full_like(t, -0.5)], -1), np.stack([np.full_like(t, 0.5), t], -1),
-                           np.stack([-t, np.full_like(t, 0.5)], -1), np.stack([np.full_like(t, -0.5), -t], -1)])
+    # Pixel by pixel: a pixel centre clearly inside the projected marker outline is the marker,
+    # one clearly outside is not. A lone cell reads as the curved diamond (1 - |dx|)(1 - |dy|)
+    # > 1/2 in cell units (sim.worlds.blend_at); its outline, 400 points, projected.
+    dx = np.linspace(-0.5, 0.5, 200)
+    dy = 1 - 0.5 / (1 - np.abs(dx))
+    edge = np.concatenate([np.stack([dx, dy], -1), np.stack([dx[::-1], -dy[::-1]], -1)])
     outline_world = centre_world + edge * cell
     d = outline_world - POSE[:2]
     outline_base = np.stack([c * d[:, 0] - s * d[:, 1], s * d[:, 0] + c * d[:, 1]], -1)

@@ -138,18 +138,59 @@ def test_trees_shade_the_ground(campus):
 # --------------------------------------------------------------------------- lookups vs NumPy
 
 
+def numpy_lookup(world, p):
+    """Reference for `blend_at` at one point: the four surrounding cells (by centre) vote with
+    their bilinear weights; the winning class's nearest cell answers."""
+    rows, cols = world.shape
+    u, v = (np.asarray(p, float) - np.asarray(world.origin_m)) / world.cell_m - 0.5
+    u0, v0 = int(np.floor(u)), int(np.floor(v))
+    fu, fv = min(max(u - u0, 0.0), 1.0), min(max(v - v0, 0.0), 1.0)
+    cm = np.asarray(world.class_map)
+    votes, nearest = {}, {}
+    for dc, dr, w in ((0, 0, (1 - fu) * (1 - fv)), (1, 0, fu * (1 - fv)), (0, 1, (1 - fu) * fv), (1, 1, fu * fv)):
+        r, c = min(max(v0 + dr, 0), rows - 1), min(max(u0 + dc, 0), cols - 1)
+        k = int(cm[r, c])
+        votes[k] = votes.get(k, 0.0) + w
+        if k not in nearest or w > nearest[k][0]:
+            nearest[k] = (w, r, c)
+    winner = max(votes, key=lambda k: votes[k])
+    _, r, c = nearest[winner]
+    return r, c, sorted(votes.values())[-2:] if len(votes) > 1 else [0.0, 1.0]
+
+
 @settings(max_examples=30, deadline=None)
 @given(st.lists(st.tuples(st.floats(-5, 45), st.floats(-5, 45)), min_size=1, max_size=20))
 def test_terrain_and_cost_lookup_match_numpy(campus, points):
     xy = np.asarray(points, np.float32)
-    rows, cols = campus.shape
-    col = np.clip(np.floor((xy[:, 0] - np.asarray(campus.origin_m)[0]) / campus.cell_m), 0, cols - 1).astype(int)
-    row = np.clip(np.floor((xy[:, 1] - np.asarray(campus.origin_m)[1]) / campus.cell_m), 0, rows - 1).astype(int)
     cm, bc, bw = (np.asarray(x) for x in (campus.class_map, campus.blend_class, campus.blend_weight))
     costs = np.asarray(campus.class_costs, np.float64)
-    np.testing.assert_array_equal(np.asarray(wl.terrain_at(campus, jnp.asarray(xy))), cm[row, col])
-    expected = (1 - bw[row, col]) * costs[cm[row, col]] + bw[row, col] * costs[bc[row, col]]
-    np.testing.assert_allclose(np.asarray(wl.cost_at(campus, jnp.asarray(xy))), expected, atol=COST_TOL)
+    got_class = np.asarray(wl.terrain_at(campus, jnp.asarray(xy)))
+    got_cost = np.asarray(wl.cost_at(campus, jnp.asarray(xy)))
+    for i, p in enumerate(xy):
+        r, c, (second, first) = numpy_lookup(campus, p)
+        if first - second < 1e-3:
+            continue  # a near-tie between two classes may go either way
+        assert got_class[i] == cm[r, c]
+        expected = (1 - bw[r, c]) * costs[cm[r, c]] + bw[r, c] * costs[bc[r, c]]
+        assert got_cost[i] == pytest.approx(expected, abs=COST_TOL)
+
+
+def test_class_boundaries_are_smooth_not_stepped(campus):
+    """Along a diagonal class edge the nearest-cell rule makes 10 cm steps; the vote does not:
+    a straight boundary between two cells stays put, and a lone cell shrinks to a diamond."""
+    lone = campus.replace(class_map=jnp.zeros_like(campus.class_map).at[50, 50].set(1))
+    c = (np.array([50, 50]) + 0.5) * campus.cell_m
+    d = np.linspace(-0.49, 0.49, 15) * campus.cell_m
+    grid = np.stack(np.meshgrid(d, d), -1).reshape(-1, 2)
+    got = np.asarray(wl.terrain_at(lone, jnp.asarray(c + grid, jnp.float32)))
+    q = np.abs(grid) / campus.cell_m
+    inside = (1 - q[:, 0]) * (1 - q[:, 1]) > 0.5 + 1e-3
+    outside = (1 - q[:, 0]) * (1 - q[:, 1]) < 0.5 - 1e-3
+    assert np.all(got[inside] == 1) and np.all(got[outside] == 0)
+    half = campus.replace(class_map=jnp.zeros_like(campus.class_map).at[:, 50:].set(1))
+    x_edge = 50 * campus.cell_m
+    xs = jnp.asarray([[x_edge - 0.003, 3.33], [x_edge + 0.003, 3.33]], jnp.float32)
+    np.testing.assert_array_equal(np.asarray(wl.terrain_at(half, xs)), [0, 1])
 
 
 def test_cell_centres_read_their_cell(park):
