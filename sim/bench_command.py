@@ -41,6 +41,7 @@ def register_bench(sub) -> None:
     p.add_argument("--out", type=Path, default=Path("bench/out/bench.json"), help="combined JSON (default %(default)s)")
     p.add_argument("--only", nargs="+", choices=sorted(BENCHMARKS), help="run only these benchmarks")
     p.add_argument("--gpu-sizes", action="store_true", help="use the GPU sizes even on a CPU")
+    p.add_argument("--timeout-s", type=float, default=1800.0, help="give up on one benchmark after this long")
     p.set_defaults(run=run_bench)
 
 
@@ -64,7 +65,11 @@ def run_bench(args: argparse.Namespace) -> int:
             command = [sys.executable, str(path), *(gpu_args if on_gpu else cpu_args), "--out", str(out)]
             print(f"== {name}: {' '.join(command[1:])}", flush=True)
             t = time.time()
-            done = subprocess.run(command, env=env)
+            try:
+                done = subprocess.run(command, env=env, timeout=args.timeout_s)
+            except subprocess.TimeoutExpired:
+                failures[name] = f"timed out after {args.timeout_s:g} s"
+                continue
             if done.returncode != 0 or not out.is_file():
                 failures[name] = f"exit code {done.returncode}"
                 continue
