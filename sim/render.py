@@ -368,49 +368,39 @@ def _obstacle_hits(world: World, origin: jax.Array, dirs: jax.Array, heading: ja
     The image is cut into vertical strips of `columns` columns; each strip tests only the few
     obstacles that can appear in it (`visible_obstacles`), nearest first.
     """
-    sun = world.sun_dir
-    canopy_rgb = jnp.asarray(spec.canopy_rgb, jnp.float32)
     H, W = dirs.shape[:2]
     S = W // columns
     strip_dirs = dirs.reshape(H, S, columns, 3).transpose(1, 0, 2, 3)  # (S, H, columns, 3)
     K = world.max_obstacles
 
-    def shade(rgb, n, z):
-        # Lambert from the sun plus ambient; darker near the ground (ambient occlusion).
-        lit = spec.ambient + (1 - spec.ambient) * jnp.maximum(jnp.sum(n * sun, -1), 0.0)
-        occlusion = 0.7 + 0.3 * jnp.clip(z / 0.4, 0.0, 1.0)
-        return rgb * (lit * occlusion)[..., None]
-
-    def keep_nearest(carry, t, rgb):
-        best_t, best_rgb = carry
+    # The scans keep only the nearest hit's distance, normal and what it was (slot k, or K + k
+    # for slot k's canopy); shading happens once at the end, not per candidate.
+    def keep_nearest(carry, t, n, code):
+        best_t, best_n, best_code = carry
         closer = t < best_t
-        return jnp.where(closer, t, best_t), jnp.where(closer[..., None], rgb, best_rgb)
+        return (jnp.where(closer, t, best_t), jnp.where(closer[..., None], n, best_n),
+                jnp.where(closer, code, best_code))
 
     def one_strip(d, cyl_slots, cyl_ok, box_slots, box_ok):
         def cylinder(carry, p):
             ok, k = p
-            xy, radius, height = world.obstacle_xy[k], world.obstacle_size[k, 0], world.obstacle_height[k]
-            t, n = _ray_cylinder(origin, d, xy, radius, height)
-            t = jnp.where(ok, t, jnp.inf)
-            colour = shade(world.obstacle_rgb[k], n, origin[2] + jnp.where(jnp.isfinite(t), t, 0.0) * d[..., 2])
+            xy = world.obstacle_xy[k]
+            t, n = _ray_cylinder(origin, d, xy, world.obstacle_size[k, 0], world.obstacle_height[k])
+            carry = keep_nearest(carry, jnp.where(ok, t, jnp.inf), n, k)
             if spec.canopies:
                 c_radius = world.canopy_radius[k]
                 t_can, n_can = _ray_spheroid(origin, d, xy, c_radius, world.canopy_z[k])
-                t_can = jnp.where(ok & (c_radius > 0), t_can, jnp.inf)
-                lit = spec.ambient + (1 - spec.ambient) * jnp.maximum(jnp.sum(n_can * sun, -1), 0.0)
-                colour = jnp.where((t_can < t)[..., None], canopy_rgb * lit[..., None], colour)
-                t = jnp.minimum(t, t_can)
-            return keep_nearest(carry, t, colour), None
+                carry = keep_nearest(carry, jnp.where(ok & (c_radius > 0), t_can, jnp.inf), n_can, K + k)
+            return carry, None
 
         def box(carry, p):
             ok, k = p
             t, n = _ray_box(origin, d, world.obstacle_xy[k], world.obstacle_size[k], world.obstacle_yaw[k],
                             world.obstacle_height[k])
-            t = jnp.where(ok, t, jnp.inf)
-            colour = shade(world.obstacle_rgb[k], n, origin[2] + jnp.where(jnp.isfinite(t), t, 0.0) * d[..., 2])
-            return keep_nearest(carry, t, colour), None
+            return keep_nearest(carry, jnp.where(ok, t, jnp.inf), n, k), None
 
-        carry = (jnp.full(d.shape[:-1], jnp.inf, jnp.float32), jnp.zeros(d.shape, jnp.float32))
+        carry = (jnp.full(d.shape[:-1], jnp.inf, jnp.float32), jnp.zeros(d.shape, jnp.float32),
+                 jnp.zeros(d.shape[:-1], jnp.int32))
         if cyl_slots is not None:
             carry, _ = jax.lax.scan(cylinder, carry, (cyl_ok, cyl_slots))
         if box_slots is not None:
@@ -425,8 +415,19 @@ def _obstacle_hits(world: World, origin: jax.Array, dirs: jax.Array, heading: ja
     cyl_slots, cyl_ok = select(CYLINDER, spec.max_visible_cylinders)
     box_slots, box_ok = select(BOX, spec.max_visible_boxes)
     in_axes = (0, *(None if a is None else 0 for a in (cyl_slots, cyl_ok, box_slots, box_ok)))
-    t, rgb = jax.vmap(one_strip, in_axes=in_axes)(strip_dirs, cyl_slots, cyl_ok, box_slots, box_ok)
-    return t.transpose(1, 0, 2).reshape(H, W), rgb.transpose(1, 0, 2, 3).reshape(H, W, 3)
+    t, n, code = jax.vmap(one_strip, in_axes=in_axes)(strip_dirs, cyl_slots, cyl_ok, box_slots, box_ok)
+    t = t.transpose(1, 0, 2).reshape(H, W)
+    n = n.transpose(1, 0, 2, 3).reshape(H, W, 3)
+    code = code.transpose(1, 0, 2).reshape(H, W)
+
+    # Lambert from the sun plus ambient; trunks and boxes darker near the ground (occlusion).
+    lit = spec.ambient + (1 - spec.ambient) * jnp.maximum(jnp.sum(n * world.sun_dir, -1), 0.0)
+    z = origin[2] + jnp.where(jnp.isfinite(t), t, 0.0) * dirs[..., 2]
+    is_canopy = code >= K
+    occlusion = jnp.where(is_canopy, 1.0, 0.7 + 0.3 * jnp.clip(z / 0.4, 0.0, 1.0))
+    base = jnp.where(is_canopy[..., None], jnp.asarray(spec.canopy_rgb, jnp.float32),
+                     world.obstacle_rgb[jnp.where(is_canopy, code - K, code)])
+    return t, base * (lit * occlusion)[..., None]
 
 
 def _ray_cylinder(o, d, centre, radius, height):
@@ -465,22 +466,29 @@ def _ray_box(o, d, centre, half, yaw, height):
     """
     c, s = jnp.cos(yaw), jnp.sin(yaw)
     px, py = o[0] - centre[0], o[1] - centre[1]
-    lo = jnp.stack([c * px + s * py, -s * px + c * py, o[2]])
-    ld = jnp.stack([c * d[..., 0] + s * d[..., 1], -s * d[..., 0] + c * d[..., 1], d[..., 2]], -1)
-    inv = 1.0 / jnp.where(jnp.abs(ld) > 1e-9, ld, jnp.where(ld >= 0, 1e-9, -1e-9))
-    box_lo = jnp.stack([-half[0], -half[1], 0.0])
-    box_hi = jnp.stack([half[0], half[1], height])
-    t0 = (box_lo - lo) * inv
-    t1 = (box_hi - lo) * inv
-    t_near_axes = jnp.minimum(t0, t1)
-    t_far = jnp.min(jnp.maximum(t0, t1), -1)
-    t_near = jnp.max(t_near_axes, -1)
+    lox, loy = c * px + s * py, -s * px + c * py
+    ldx = c * d[..., 0] + s * d[..., 1]
+    ldy = -s * d[..., 0] + c * d[..., 1]
+    ldz = d[..., 2]
+
+    def slab(lo, ld, a, b):
+        inv = 1.0 / jnp.where(jnp.abs(ld) > 1e-9, ld, jnp.where(ld >= 0, 1e-9, -1e-9))
+        t0, t1 = (a - lo) * inv, (b - lo) * inv
+        return jnp.minimum(t0, t1), jnp.maximum(t0, t1)
+
+    nx, fx = slab(lox, ldx, -half[0], half[0])
+    ny, fy = slab(loy, ldy, -half[1], half[1])
+    nz, fz = slab(o[2], ldz, 0.0, height)
+    t_near = jnp.maximum(jnp.maximum(nx, ny), nz)
+    t_far = jnp.minimum(jnp.minimum(fx, fy), fz)
     hit = (t_near <= t_far) & (t_near > MIN_HIT_M)
-    axis = jnp.argmax(t_near_axes, -1)
-    sign = -jnp.sign(jnp.take_along_axis(ld, axis[..., None], -1)[..., 0])
-    n_local = jax.nn.one_hot(axis, 3, dtype=jnp.float32) * sign[..., None]
-    n = jnp.stack([c * n_local[..., 0] - s * n_local[..., 1], s * n_local[..., 0] + c * n_local[..., 1],
-                   n_local[..., 2]], -1)
+    # The face hit last among the three entering slabs; its normal faces the ray.
+    on_x = nx >= jnp.maximum(ny, nz)
+    on_y = ~on_x & (ny >= nz)
+    sx = jnp.where(on_x, -jnp.sign(ldx), 0.0)
+    sy = jnp.where(on_y, -jnp.sign(ldy), 0.0)
+    sz = jnp.where(on_x | on_y, 0.0, -jnp.sign(ldz))
+    n = jnp.stack([c * sx - s * sy, s * sx + c * sy, sz], -1)
     return jnp.where(hit, t_near, jnp.inf), n
 
 
