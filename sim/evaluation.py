@@ -150,7 +150,7 @@ class Contender:
     planner: object
     params: object
     carrot_m: float | None = None
-    calibration: dict | None = None  # cost statistics the planner's cost scale came from (`calibrated`)
+    calibration: dict | None = None  # cost statistics behind the planner's cost scale (`cost_statistics`)
 
 
 def training_tiles(config, camera, demos, frames_per_demo: int = 10) -> np.ndarray:

@@ -1,0 +1,48 @@
+"""The main job end to end at CI size: demos -> training -> four planners closed loop -> report."""
+
+import json
+
+import pytest
+
+from sim.evaluation import PLANNERS, run_evaluation
+from vrlpap_jax.config import load_config
+
+OVERRIDES = ["eval.trajectories=2", "eval.trials=1", "eval.trajectory_s=15.0", "eval.extended_s=30.0",
+             "eval.adapt_steps=20", "train.vis_steps=150", "train.cost_steps=100"]
+
+
+@pytest.fixture(scope="module")
+def report(tmp_path_factory):
+    out = tmp_path_factory.mktemp("report")
+    results = run_evaluation(load_config("tiny", OVERRIDES), out)
+    return out, results
+
+
+def test_results_follow_the_schema(report):
+    out, results = report
+    on_disk = json.loads((out / "results.json").read_text())
+    assert on_disk["table"] == json.loads(json.dumps(results["table"]))
+    rows = on_disk["table"]
+    assert {r["planner"] for r in rows} == set(PLANNERS)
+    assert {r["trajectory"] for r in rows} == {1, 2}
+    for r in rows:
+        assert r["hausdorff_m"] >= r["hausdorff_max_m"] >= 0  # sum of two directed distances >= their max
+        assert r["off_path_s"] >= 0 and r["interventions"] >= 0
+    for name in ("initial", "augmented", "segmentation"):
+        assert {"hausdorff_m", "hausdorff_max_m", "off_path_s", "interventions", "novel_s"} <= set(
+            on_disk["adaptability"][name])
+    assert on_disk["adaptability"]["fine_tune"]["driving_s"] <= 60.0
+    ext = on_disk["extended"]
+    assert ext["goals"] == 4 and 0 <= ext["within_1m_fraction"] <= 1 and ext["length_m"] > 0
+    assert set(on_disk["park"]) == {"vrlpap", "pure_geometric"}
+
+
+def test_report_and_figures_are_written(report):
+    out, _ = report
+    text = (out / "report.md").read_text()
+    assert "Table 1" in text and "Kendall" in text and "Extended deployment" in text
+    for name in ("campus_trajectories.png", "campus_costmap.png", "park_cdf.png", "adaptability.png",
+                 "extended.png", "class_costs.png"):
+        assert (out / name).stat().st_size > 10_000, name
+        assert f"({name})" in text
+    assert (out / "config.json").is_file() and (out / "run_vrlpap" / "run.json").is_file()
