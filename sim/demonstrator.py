@@ -171,26 +171,38 @@ def path_cost(grid: CostGrid, points: np.ndarray, step_m: float = 0.02) -> float
     return float(np.sum(grid.cost_at(mid) * seg))
 
 
-def _smooth(points: np.ndarray, grid: CostGrid, window_m: float = 0.6) -> np.ndarray:
-    """Moving average of the grid path (removes the 45-degree staircase), ends pinned; falls back to
-    the raw path wherever the average would enter a forbidden cell."""
-    dense = resample_polyline(points, 0.5 * grid.cell_m)
-    k = max(1, int(round(window_m / (0.5 * grid.cell_m))))
-    if len(dense) <= 2 * k + 1:
-        return dense
-    pad = np.concatenate([np.repeat(dense[:1], k, 0), dense, np.repeat(dense[-1:], k, 0)])
-    kernel = np.ones(2 * k + 1) / (2 * k + 1)
-    smooth = np.stack([np.convolve(pad[:, i], kernel, mode="valid") for i in range(2)], -1)
-    bad = grid.forbidden_at(smooth)
-    smooth[bad] = dense[bad]
-    smooth[0], smooth[-1] = dense[0], dense[-1]
-    return smooth
+def _shortcut(points: np.ndarray, grid: CostGrid, max_skip: int = 80, step_m: float | None = None) -> np.ndarray:
+    """String pulling: replaces stretches of the grid path by straight segments wherever the segment
+    crosses no forbidden cell and costs no more than the stretch it replaces (so the route keeps
+    to the same terrain but loses the 8-connected grid's 45-degree staircase)."""
+    step_m = 0.5 * grid.cell_m if step_m is None else step_m
+    seg = np.linalg.norm(np.diff(points, axis=0), axis=1)
+    cell_cost = grid.cost_at(0.5 * (points[1:] + points[:-1])) * seg
+    along = np.concatenate([[0.0], np.cumsum(cell_cost)])  # path cost from the start to each point
+    out = [points[0]]
+    i, n = 0, len(points) - 1
+    while i < n:
+        j_best = i + 1
+        for j in range(min(n, i + max_skip), i + 1, -1):
+            length = float(np.linalg.norm(points[j] - points[i]))
+            k = max(2, int(np.ceil(length / step_m)) + 1)
+            line = points[i] + np.linspace(0.0, 1.0, k)[:, None] * (points[j] - points[i])
+            if grid.forbidden_at(line).any():
+                continue
+            mid = 0.5 * (line[1:] + line[:-1])
+            if np.sum(grid.cost_at(mid)) * length / (k - 1) <= (along[j] - along[i]) * (1 + 1e-9):
+                j_best = j
+                break
+        out.append(points[j_best])
+        i = j_best
+    return np.asarray(out)
 
 
 def plan_route(grid: CostGrid, start_xy, goal_xy, spacing_m: float = 0.1,
                graph: scipy.sparse.csr_matrix | None = None) -> PlannedRoute | None:
     """Cheapest route from start to goal under the hidden costs, or None if the goal is unreachable
-    (or either end is forbidden). Dijkstra on the 8-connected grid, then smoothed and resampled."""
+    (or either end is forbidden). Dijkstra on the 8-connected grid, then string-pulled
+    (`_shortcut`: never costlier, never through forbidden cells) and resampled every spacing_m."""
     start_xy, goal_xy = np.asarray(start_xy, float), np.asarray(goal_xy, float)
     if grid.forbidden_at(start_xy) or grid.forbidden_at(goal_xy):
         return None
@@ -208,7 +220,7 @@ def plan_route(grid: CostGrid, start_xy, goal_xy, spacing_m: float = 0.1,
     cells = grid.origin_m + (np.stack([c, r], -1) + 0.5) * grid.cell_m
     raw = np.concatenate([start_xy[None], cells[1:-1], goal_xy[None]]) if len(cells) > 2 else np.stack(
         [start_xy, goal_xy])
-    points = resample_polyline(_smooth(raw, grid), spacing_m)
+    points = resample_polyline(_shortcut(raw, grid), spacing_m)
     return PlannedRoute(points=points, cost=path_cost(grid, points), length_m=polyline_length(points))
 
 

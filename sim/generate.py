@@ -252,19 +252,29 @@ class BatchRunner:
         self.sim_static = env.make_sim(sim, self.calibration)
         self.mesh = device_mesh()
         self.max_points = max_route_points(sim)
-        chunk = sim.frames_per_chunk
-        driver_config = sim.demonstrator
+        # Every output has the robot axis first: keep it split over the devices, so that the carry
+        # fed back in has the same sharding every chunk (otherwise each new sharding recompiles).
+        self._batch_sharding = NamedSharding(self.mesh, PartitionSpec("batch"))
+        self._compiled: dict[bool, tuple] = {}  # shared textures? -> (init, chunk) jitted functions
 
-        def chunk_fn(model, worlds, routes, carry, keys, model_axes, world_axes):
-            return rollout_chunk(self.sim_static, driver_config, chunk, model, model_axes.tree, worlds,
-                                 world_axes.tree, routes, carry, keys)
+    def _functions(self, model_axes, world_axes, shared_textures: bool):
+        """The jitted init and chunk functions for this world-axes layout (built once per layout)."""
+        if shared_textures not in self._compiled:
+            sim_static, driver_config = self.sim_static, self.config.sim.demonstrator
+            chunk = self.config.sim.frames_per_chunk
 
-        def init_fn(worlds, routes, poses, keys, world_axes):
-            return jax.vmap(lambda w, r, p, k: init_carry(self.sim_static, w, r, p, k, driver_config),
-                            in_axes=(world_axes.tree, 0, 0, 0))(worlds, routes, poses, keys)
+            def chunk_fn(model, worlds, routes, carry, keys):
+                return rollout_chunk(sim_static, driver_config, chunk, model, model_axes, worlds, world_axes,
+                                     routes, carry, keys)
 
-        self._chunk = jax.jit(chunk_fn, static_argnums=(5, 6), donate_argnums=(3,))
-        self._init = jax.jit(init_fn, static_argnums=(4,))
+            def init_fn(worlds, routes, poses, keys):
+                return jax.vmap(lambda w, r, p, k: init_carry(sim_static, w, r, p, k, driver_config),
+                                in_axes=(world_axes, 0, 0, 0))(worlds, routes, poses, keys)
+
+            batch = self._batch_sharding
+            self._compiled[shared_textures] = (jax.jit(init_fn, out_shardings=batch),
+                                               jax.jit(chunk_fn, donate_argnums=(3,), out_shardings=batch))
+        return self._compiled[shared_textures]
 
     def run(self, worlds: Sequence[World], tasks: Sequence[DemoTask], seed: int,
             on_chunk: Callable[[int, FrameOutputs, Carry], None]) -> tuple[Carry, int]:
@@ -275,7 +285,8 @@ class BatchRunner:
         B = self.batch_size
         idx = [t.world_index for t in tasks] + [tasks[-1].world_index] * (B - len(tasks))
         robot_tasks = list(tasks) + [tasks[-1]] * (B - len(tasks))
-        robot_worlds = stack_worlds([worlds[i] for i in idx], share_textures=_same_textures(worlds))
+        shared = _same_textures(worlds)
+        robot_worlds = stack_worlds([worlds[i] for i in idx], share_textures=shared)
         world_axes = world_in_axes(robot_worlds)
         routes = jax.tree.map(lambda *xs: jnp.stack(xs), *[pad_route(t.episode.route.points, self.max_points)
                                                             for t in robot_tasks])
@@ -284,21 +295,20 @@ class BatchRunner:
         keys = jnp.stack([jax.random.fold_in(jax.random.fold_in(root, t.world_seed), t.episode_index)
                           for t in robot_tasks])
         model, model_axes = env.batched_model(self.sim_static.robot, robot_worlds, poses[:, :2])
-        model_axes_static = _Hashable(model_axes)
-        world_axes_static = _Hashable(world_axes)
+        init_fn, chunk_fn = self._functions(model_axes, world_axes, shared)
         model = _shard(model, model_axes, self.mesh)
         robot_worlds = _shard(robot_worlds, world_axes, self.mesh)
         batch_axes = lambda t: jax.tree.map(lambda _: 0, t)  # noqa: E731
         routes, poses = _shard(routes, batch_axes(routes), self.mesh), _shard(poses, 0, self.mesh)
         keys = _shard(keys, 0, self.mesh)
         init_keys, run_keys = jax.vmap(jax.random.split, out_axes=1)(keys)
-        carry = self._init(robot_worlds, routes, poses, init_keys, world_axes_static)
+        carry = init_fn(robot_worlds, routes, poses, init_keys)
         total = frames_per_episode(sim)
         chunk = sim.frames_per_chunk
         for first in range(0, total, chunk):
             frame_keys = jax.vmap(lambda k, f=first: jax.random.split(jax.random.fold_in(k, f), chunk))(run_keys)
-            carry, out = self._chunk(model, robot_worlds, routes, carry, frame_keys, model_axes_static,
-                                     world_axes_static)
+            frame_keys = jax.device_put(frame_keys, self._batch_sharding)
+            carry, out = chunk_fn(model, robot_worlds, routes, carry, frame_keys)
             count = min(chunk, total - first)
             host = jax.tree.map(lambda x, c=count: np.asarray(x[:, :c]), out)
             on_chunk(first, host, carry)
@@ -317,21 +327,6 @@ def batch_runner(config, batch_size: int) -> BatchRunner:
     """The compiled simulation for this sim/camera config and batch size, reused within a process
     (a second run with the same settings does not compile again)."""
     return _cached_runner(config.sim, config.camera, batch_size, tuple(jax.devices()))
-
-
-class _Hashable:
-    """Wraps a pytree of in_axes so that jit can take it as a static argument (by identity of structure)."""
-
-    def __init__(self, tree):
-        self.tree = tree
-        leaves, self._treedef = jax.tree.flatten(tree, is_leaf=lambda x: x is None)
-        self._key = (str(self._treedef), tuple(leaves))
-
-    def __hash__(self):
-        return hash(self._key)
-
-    def __eq__(self, other):
-        return isinstance(other, _Hashable) and self._key == other._key
 
 
 def _same_textures(worlds: Sequence[World]) -> bool:
