@@ -579,11 +579,12 @@ def _campus_layout(rng, grid, class_names, novel) -> _Terrain:
 
     weight = np.zeros(cls.shape, np.float32)
     blend = cls.copy()
+    novel_rng = np.random.default_rng(rng.integers(1 << 32))  # drawn either way: same layout with or without
     if novel:
         # Novel terrain over the shortcut: the desire path's corner block, off the sidewalks.
         mid = 0.5 * (np.asarray(a) + np.asarray(b))
         half = 0.5 * np.hypot(a[0] - b[0], a[1] - b[1])
-        inside = _ellipse(grid, mid, (half + 1.0, rng.uniform(2.0, 3.0)), np.arctan2(b[1] - a[1], b[0] - a[0]))
+        inside = _ellipse(grid, mid, (half + 1.0, novel_rng.uniform(2.0, 3.0)), np.arctan2(b[1] - a[1], b[0] - a[0]))
         cls[(inside + 0.1 * wobble < 1) & ~sidewalk & np.isin(cls, _ids(class_names, "grass", "dirt"))] = cid["novel"]
         blend = cls.copy()
         obstacles = [o for o in obstacles if _cell_class(grid, cls, o.xy) != cid["novel"]]
@@ -662,21 +663,8 @@ def _park_layout(rng, grid, class_names, novel) -> _Terrain:
     second = np.where(mud_share > 0, cid["dirt"], other)
     share = np.where(mud_share > 0, mud_share, dirt_share)
 
-    if novel:
-        # Novel terrain across a trail near the middle of the park: the natural shortcut.
-        line = polylines[0]
-        centre = line[np.argmin(np.hypot(line[:, 0] - L / 2, line[:, 1] - L / 2))]
-        e = _ellipse(grid, centre, rng.uniform(3.0, 4.0, 2), rng.uniform(0, np.pi)) \
-            + 0.08 * _grid_noise(rng, grid, 1.0)
-        novel_share = np.clip((1.0 - e) / 0.15, 0, 1)
-        dirt = np.where(novel_share > 0, cid["novel"], dirt)
-        second = np.where(novel_share > 0, np.where(dirt_share > 0.5, cid["dirt"], other), second)
-        share = np.where(novel_share > 0, novel_share, share)
-
-    cls = np.where(share >= 0.5, dirt, second).astype(np.int32)
-    blend = np.where(share >= 0.5, second, dirt).astype(np.int32)
-    weight = np.where(share >= 0.5, 1 - share, share).astype(np.float32)
-    blend = np.where(weight > 0, blend, cls).astype(np.int32)
+    novel_rng = np.random.default_rng(rng.integers(1 << 32))  # drawn either way: same layout with or without
+    cls, blend, weight = _mix(dirt, second, share)
 
     obstacles: list[_Obstacle] = []
     off_trail = (share < 0.01)
@@ -709,7 +697,27 @@ def _park_layout(rng, grid, class_names, novel) -> _Terrain:
             return _Obstacle(CYLINDER, tuple(r.uniform(2, L - 2, 2)), (rad, rad), 0.0, float(r.uniform(0.4, 0.8)),
                              tuple(r.uniform([105, 100, 95], [140, 135, 130])))
         _place(rng, grid, cls_for_place, soft, obstacles, boulder, 30)
+    if novel:
+        # Novel terrain across a trail near the middle of the park: the natural shortcut.
+        line = polylines[0]
+        centre = line[np.argmin(np.hypot(line[:, 0] - L / 2, line[:, 1] - L / 2))]
+        e = _ellipse(grid, centre, novel_rng.uniform(3.0, 4.0, 2), novel_rng.uniform(0, np.pi)) \
+            + 0.08 * _grid_noise(novel_rng, grid, 1.0)
+        novel_share = np.clip((1.0 - e) / 0.15, 0, 1)
+        dirt = np.where(novel_share > 0, cid["novel"], dirt)
+        second = np.where(novel_share > 0, np.where(dirt_share > 0.5, cid["dirt"], other), second)
+        share = np.where(novel_share > 0, novel_share, share)
+        cls, blend, weight = _mix(dirt, second, share)
+        obstacles = [o for o in obstacles if _cell_class(grid, cls, o.xy) != cid["novel"]]
     return _Terrain(cls, blend, weight, obstacles)
+
+
+def _mix(first, second, share):
+    """Class map, blend class and blend weight from two class layers and the first's share."""
+    cls = np.where(share >= 0.5, first, second).astype(np.int32)
+    blend = np.where(share >= 0.5, second, first).astype(np.int32)
+    weight = np.where(share >= 0.5, 1 - share, share).astype(np.float32)
+    return cls, np.where(weight > 0, blend, cls).astype(np.int32), weight
 
 
 def _boundary_point(rng, L, edge):

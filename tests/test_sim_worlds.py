@@ -61,6 +61,19 @@ def test_class_names_are_the_interface(worlds):
         assert present(worlds["park"], c)
 
 
+@pytest.mark.parametrize("base", ["campus", "park"])
+def test_novel_variant_is_the_base_world_plus_novel_terrain(base):
+    a, b = wl.make_world(base, seed=4, texture_px=16), wl.make_world(f"{base}-novel", seed=4, texture_px=16)
+    cm_a, cm_b = np.asarray(a.class_map), np.asarray(b.class_map)
+    novel = cm_b == b.class_id("novel")
+    assert novel.sum() > 1000
+    np.testing.assert_array_equal(cm_a[~novel], cm_b[~novel])
+    np.testing.assert_array_equal(np.asarray(a.sun_dir), np.asarray(b.sun_dir))
+    kept = {tuple(np.round(xy, 4)) for xy in np.asarray(b.obstacle_xy)[np.asarray(b.obstacle_kind) != wl.EMPTY]}
+    base_xy = {tuple(np.round(xy, 4)) for xy in np.asarray(a.obstacle_xy)[np.asarray(a.obstacle_kind) != wl.EMPTY]}
+    assert kept <= base_xy and len(kept) >= len(base_xy) - 5
+
+
 @pytest.mark.parametrize("seed", [0, 1, 5])
 def test_every_campus_seed_has_all_sidewalk_materials_and_novel(seed):
     w = wl.make_world("campus-novel", seed=seed, texture_px=16)
