@@ -17,6 +17,7 @@ from sim.worlds import (
     blend_at,
     cost_at,
     is_unsafe_at,
+    legend_image,
     make_world,
     obstacle_distance,
     sample_start_goal,
@@ -27,6 +28,7 @@ from sim.worlds import (
     world_class_names,
     world_image,
     world_in_axes,
+    world_to_image_px,
 )
 
 __all__ = [
@@ -42,6 +44,7 @@ __all__ = [
     "camera_rays",
     "cost_at",
     "is_unsafe_at",
+    "legend_image",
     "lidar_scan",
     "make_world",
     "obstacle_distance",
@@ -59,4 +62,5 @@ __all__ = [
     "world_class_names",
     "world_image",
     "world_in_axes",
+    "world_to_image_px",
 ]
