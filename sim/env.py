@@ -1,21 +1,30 @@
 """The Jackal in a world, Playground style: pure functions over explicit state.
 
-Physics (MJX, `impl="jax"`):
-    model, ids = sim.jackal.load_model(num_obstacles)        # host, once
-    robot = Robot.create(model, ids, physics_hz=100, control_hz=10)
-    mx = world_model(robot, obstacles, friction_mu)         # this world's obstacles in the geom slots
-    mxs, in_axes = batched_model(robot, obstacles_batch, friction_batch)   # N worlds, for jax.vmap
-    data = reset_data(robot, mx, pose)                        # robot standing at (x, y, theta)
-    data = control_step(robot, mx, data, wheel_speeds(v, omega), mu, rolling_resistance)
+Closed loop (for planners and evaluation; everything jit- and vmap-ready):
 
-Closed loop for planners and evaluation (world, sensors and odometry included):
-    sim = make_sim(config, world)                # host: static settings + this world's model
-    state = reset(sim, pose, key)                # State: MJX data, true pose, odometry, key
-    state, obs = step(sim, state, (v, omega))    # one control period (1 / camera_hz s)
-    obs.true_pose, obs.odom_pose, obs.frame, obs.scan
+    from sim import env
+    sim = env.make_sim(config.sim, calibration)        # host, once: robot, camera rays, sensor specs
+    state, obs = env.reset(sim, world, pose, key)      # robot at rest at pose (x, y, theta) in world
+    state, obs = env.step(sim, world, state, command)  # hold (v m/s, omega rad/s) for 1 / camera_hz s
+    obs.true_pose (3,), obs.odom_pose (3,), obs.velocity (2,), obs.frame (H, W, 3) uint8,
+    obs.scan (num_beams,) metres, obs.terrain () class id, obs.time_s ()
 
-`reset` and `step` are pure and jit-ready (`jax.jit(step)` with `sim` closed over or passed as an
-argument: `Sim` is a pytree whose static settings are static fields).
+    step = jax.jit(env.step)            # Sim is a pytree (static settings are static fields)
+    batched = jax.vmap(env.step, in_axes=(None, world_in_axes(worlds), 0, 0))   # many robots
+
+`step` = `advance` (physics and odometry) then `sense` (camera, lidar); call them separately to
+skip rendering. The odometry pose starts at the true pose and drifts (sim.odometry); the true
+pose, velocity and terrain are ground truth for evaluation. `obs.frame` is what the robot's
+camera sees (sim.render, the calibration's lens distortion applied).
+
+Physics (MJX, `impl="jax"`, 100 Hz by default): the robot is `sim/jackal/jackal.xml`, a 17 kg
+skid-steer on four sphere wheels driven by velocity motors (left pair, right pair). A command
+(v, omega) becomes wheel speeds through `wheel_speeds` (skid-steer kinematics with a slip factor,
+speed capped at 2 m/s, the curvature kept when a wheel saturates); the motor controller ramps
+the wheels at <= 4 m/s^2. Each control period the obstacles nearest the robot fill the model's
+geom slots and the terrain under it sets the wheel friction and the rolling resistance
+(`world_model`, `terrain_physics`): mud slips, grass drags. `batched_model` gives N worlds'
+models as one MJX model plus its in_axes for jax.vmap (the MuJoCo Playground pattern).
 """
 
 from __future__ import annotations

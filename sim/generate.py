@@ -277,10 +277,13 @@ class BatchRunner:
         return self._compiled[shared_textures]
 
     def run(self, worlds: Sequence[World], tasks: Sequence[DemoTask], seed: int,
-            on_chunk: Callable[[int, FrameOutputs, Carry], None]) -> tuple[Carry, int]:
-        """Simulates one batch; calls on_chunk(first_frame, outputs (host NumPy), carry) per chunk.
-        Returns the final carry and the frames simulated per robot (fewer than the episode's when
-        every demo reached its goal early)."""
+            on_chunk: Callable[[int, FrameOutputs, Carry], None], fetch: bool = True,
+            stop_when_done: bool = True, num_frames: int | None = None) -> tuple[Carry, int]:
+        """Simulates one batch; calls on_chunk(first_frame, outputs, carry) per chunk, the outputs
+        as host NumPy (fetch) or left in device memory (not fetch: e.g. to time the simulation
+        alone). Returns the final carry and the frames simulated per robot (fewer than the
+        episode's when stop_when_done and every demo reached its goal early). num_frames: frames
+        per robot (default: the episode's)."""
         sim = self.config.sim
         B = self.batch_size
         idx = [t.world_index for t in tasks] + [tasks[-1].world_index] * (B - len(tasks))
@@ -303,16 +306,15 @@ class BatchRunner:
         keys = _shard(keys, 0, self.mesh)
         init_keys, run_keys = jax.vmap(jax.random.split, out_axes=1)(keys)
         carry = init_fn(robot_worlds, routes, poses, init_keys)
-        total = frames_per_episode(sim)
+        total = frames_per_episode(sim) if num_frames is None else int(num_frames)
         chunk = sim.frames_per_chunk
         for first in range(0, total, chunk):
             frame_keys = jax.vmap(lambda k, f=first: jax.random.split(jax.random.fold_in(k, f), chunk))(run_keys)
             frame_keys = jax.device_put(frame_keys, self._batch_sharding)
             carry, out = chunk_fn(model, robot_worlds, routes, carry, frame_keys)
             count = min(chunk, total - first)
-            host = jax.tree.map(lambda x, c=count: np.asarray(x[:, :c]), out)
-            on_chunk(first, host, carry)
-            if np.all(np.asarray(carry.done_frame)[:len(tasks)] >= 0):
+            on_chunk(first, jax.tree.map(lambda x, c=count: np.asarray(x[:, :c]), out) if fetch else out, carry)
+            if stop_when_done and np.all(np.asarray(carry.done_frame)[:len(tasks)] >= 0):
                 return carry, first + count  # every demo of the batch has reached its goal
         return carry, total
 
@@ -531,8 +533,10 @@ def generate_to_disk(plan: Plan, out_dir: str | os.PathLike, progress: bool = Tr
                           ground_truth=_ground_truth(task, world, arrays, keep, reached),
                           encoded_frames=_StagedFrames(folder, keep, ext), overwrite=overwrite)
         if sim.pictures:
+            shown = _picture_frames(keep)
             demo_picture(path, world, arrays["true_pose"][:keep], task.episode,
-                         [np.asarray(_read_staged(folder, i, ext)) for i in _picture_frames(keep)])
+                         [np.asarray(_read_staged(folder, i, ext)) for i in shown],
+                         [float(arrays["time_s"][i]) for i in shown])
         shutil.rmtree(folder, ignore_errors=True)
         paths[task.index] = path
 

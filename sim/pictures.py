@@ -37,8 +37,9 @@ def demo_figure(world: World, true_poses: np.ndarray, episode: Episode, frames: 
         return world_to_image_px(world, xy, PX_PER_M) - a
 
     n = len(frames)
-    fig = plt.figure(figsize=(12, 6), dpi=100)
-    grid = fig.add_gridspec(max(2, (n + 1) // 2), 3, width_ratios=[2, 1, 1])
+    frame_rows = max(1, (n + 1) // 2)
+    fig = plt.figure(figsize=(13, 6.5), dpi=100)
+    grid = fig.add_gridspec(frame_rows + 1, 3, width_ratios=[2, 1, 1], height_ratios=[1] * frame_rows + [1.2])
     ax = fig.add_subplot(grid[:, 0])
     ax.imshow(crop)
     for xy, style, label in ((np.stack([episode.start_xy, episode.goal_xy]), "r--", "straight line (avoided)"),
@@ -49,7 +50,7 @@ def demo_figure(world: World, true_poses: np.ndarray, episode: Episode, frames: 
     for xy, marker, label in ((episode.start_xy, "go", "start"), (episode.goal_xy, "r*", "goal")):
         p = px(xy)
         ax.plot(p[0], p[1], marker, ms=12, mec="k", label=label)
-    ax.legend(loc="lower left", fontsize=8, framealpha=0.8)
+    ax.legend(loc="upper right", fontsize=8, framealpha=0.8)
     ax.set_title(title or f"{world.name}: route cost {episode.route.cost:.2f} vs straight {episode.straight_cost:.2f}",
                  fontsize=10)
     ax.set_xticks([])
@@ -61,8 +62,10 @@ def demo_figure(world: World, true_poses: np.ndarray, episode: Episode, frames: 
         f.set_yticks([])
         if i < len(frame_times_s):
             f.set_title(f"t = {frame_times_s[i]:.1f} s", fontsize=9)
-    legend = legend_image(world)
-    fig.figimage(legend, xo=5, yo=5, alpha=0.9, zorder=5)
+    classes = fig.add_subplot(grid[frame_rows, 1:])
+    classes.imshow(legend_image(world))
+    classes.set_title("terrain classes and hidden costs per metre", fontsize=9)
+    classes.axis("off")
     fig.tight_layout()
     return fig
 

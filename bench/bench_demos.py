@@ -1,0 +1,157 @@
+"""Demo generation throughput: simulated seconds per wall second.
+
+Physics at 100 Hz (MJX), camera frames at 10 Hz rendered at 640x360 and 1280x720 (image scales
+0.5 and 1.0 of the built-in Jackal camera), lidar and odometry every frame, for 1..N robots (one
+episode per robot, sharded over the local devices). Two rates per setting:
+  - memory: frames produced in device memory (the chunked scan alone, outputs not fetched);
+  - disk: the full path of `vrlpap demos` after planning: fetch, PNG encoding by a thread pool,
+    `write_demo` with ground truth (pictures off; demos end when their goal is reached).
+Compile time is reported separately (the first call); the rates are of a second, warm run.
+
+World generation and route planning are host work done once per world and are not timed:
+robots cycle over `--distinct-worlds` worlds (each with its own planned episodes, each robot its
+own noise), so 4096 robots do not need 4096 generated worlds.
+
+    python bench/bench_demos.py                                  # CPU default: short, 1 and 4 robots
+    python bench/bench_demos.py --worlds 1 64 512 4096 --seconds 20 --out bench/demos_gpu.json
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import math
+import platform
+import shutil
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+import jax
+
+from sim.demonstrator import choose_episodes, cost_grid
+from sim.generate import DemoTask, Plan, batch_runner, generate_to_disk, padded_batch, world_options
+from sim.worlds import make_world
+from vrlpap_jax.calibration import calibration_from_config
+from vrlpap_jax.config import load_config
+
+
+def make_plan(config, robots: int, distinct_worlds: int, episodes_per_world: int, seed: int = 0) -> Plan:
+    """One batch of `robots` tasks cycling over distinct worlds and their planned episodes."""
+    sim = config.sim
+    options = world_options(sim)
+    worlds, episodes = [], []
+    for w in range(min(distinct_worlds, robots)):
+        world = make_world(sim.world, seed * 1000 + w, **options)
+        worlds.append(world)
+        episodes.append(choose_episodes(world, seed * 1000 + w, min(episodes_per_world, robots), sim.demonstrator,
+                                        sim.episode_s, cost_grid(world, sim.demonstrator)))
+    tasks = []
+    for i in range(robots):
+        w = i % len(worlds)
+        k = i // len(worlds)
+        tasks.append(DemoTask(index=i, world_index=w, world_seed=seed * 1000 + w, episode_index=k,
+                              episode=episodes[w][k % len(episodes[w])]))
+    return Plan(config=config, seed=seed, calibration=calibration_from_config(config.camera),
+                batches=((tuple(worlds), tuple(tasks)),))
+
+
+def time_memory(plan: Plan, num_frames: int) -> tuple[float, float]:
+    """(first-call seconds incl. compile, warm seconds) of simulating the batch in device memory."""
+    worlds, tasks = plan.batches[0]
+    runner = batch_runner(plan.config, padded_batch(len(tasks)))
+    last = []
+
+    def keep(first, out, carry):
+        last[:] = [out]
+
+    times = []
+    for _ in range(2):
+        start = time.perf_counter()
+        carry, _ = runner.run(worlds, tasks, plan.seed, keep, fetch=False, stop_when_done=False,
+                              num_frames=num_frames)
+        jax.block_until_ready((carry, last))
+        times.append(time.perf_counter() - start)
+    return times[0], times[1]
+
+
+def time_disk(plan: Plan) -> tuple[float, float]:
+    """(wall seconds, simulated seconds written) of generate_to_disk (warm: compiled already)."""
+    from vrlpap_jax.io.demo import load_demo
+
+    out = Path(tempfile.mkdtemp(prefix="bench_demos_"))
+    try:
+        start = time.perf_counter()
+        paths = generate_to_disk(plan, out, progress=False)
+        wall = time.perf_counter() - start
+        simulated = sum(load_demo(p).duration_s + 1.0 / plan.config.sim.camera_hz for p in paths)
+        return wall, simulated
+    finally:
+        shutil.rmtree(out, ignore_errors=True)
+
+
+def main(argv=None) -> int:
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--worlds", type=int, nargs="+", default=[1, 4], help="robots (world x episode) per batch")
+    p.add_argument("--scales", type=float, nargs="+", default=[0.5, 1.0],
+                   help="image scales of the 1280x720 camera (0.5: 640x360)")
+    p.add_argument("--seconds", type=float, default=4.0, help="simulated seconds per robot (in-memory rate)")
+    p.add_argument("--episode", type=float, default=15.0,
+                   help="episode length the routes are planned for (the disk run writes whole demos)")
+    p.add_argument("--world", default="campus", help="world kind")
+    p.add_argument("--world-size", type=float, default=20.0, help="world side in metres (planning cost only)")
+    p.add_argument("--distinct-worlds", type=int, default=4, help="worlds generated; robots cycle over them")
+    p.add_argument("--episodes-per-world", type=int, default=2, help="planned episodes per distinct world")
+    p.add_argument("--no-disk", action="store_true", help="skip the disk-write measurement")
+    p.add_argument("--out", type=Path, help="write the results as JSON here")
+    args = p.parse_args(argv)
+
+    base = load_config("default")
+    rows = []
+    print(f"devices: {len(jax.devices())} x {jax.devices()[0].device_kind} ({jax.devices()[0].platform}); "
+          f"physics 100 Hz, camera 10 Hz, {args.seconds:g} s per robot in memory, {args.episode:g} s demos to disk",
+          flush=True)
+    header = f"{'image':>10} {'robots':>6} {'compile s':>9} {'memory sim-s/s':>15} {'disk sim-s/s':>13} " \
+             f"{'x real time/robot':>17}"
+    print(header)
+    for scale in args.scales:
+        for robots in args.worlds:
+            frames = round(args.seconds * 10)
+            sim = dataclasses.replace(base.sim, world=args.world, world_size_m=args.world_size, episode_s=args.episode,
+                                      num_worlds=robots, episodes_per_world=1, pictures=False,
+                                      frames_per_chunk=min(20, frames), max_obstacles=32,
+                                      demonstrator=dataclasses.replace(base.sim.demonstrator, min_straight_m=3.0))
+            config = dataclasses.replace(base, camera=dataclasses.replace(base.camera, image_scale=scale), sim=sim)
+            plan = make_plan(config, robots, args.distinct_worlds, args.episodes_per_world)
+            first, warm = time_memory(plan, frames)
+            simulated = robots * math.ceil(frames / sim.frames_per_chunk) * sim.frames_per_chunk / 10.0
+            memory_rate = simulated / warm
+            disk_rate = None
+            if not args.no_disk:
+                wall, written = time_disk(plan)
+                disk_rate = written / wall
+            cal = plan.calibration
+            row = {"width": cal.width, "height": cal.height, "robots": robots, "devices": len(jax.devices()),
+                   "compile_and_first_run_s": round(first, 2), "memory_sim_s_per_s": round(memory_rate, 3),
+                   "disk_sim_s_per_s": None if disk_rate is None else round(disk_rate, 3),
+                   "memory_seconds_per_robot": args.seconds,
+                   "episode_s": args.episode, "physics_hz": sim.physics_hz, "camera_hz": sim.camera_hz}
+            rows.append(row)
+            disk = "-" if disk_rate is None else f"{disk_rate:.2f}"
+            print(f"{cal.width:>5}x{cal.height:<4} {robots:>6} {first:>9.1f} {memory_rate:>15.2f} {disk:>13} "
+                  f"{memory_rate / robots:>17.2f}", flush=True)
+    doc = {"benchmark": "demo generation", "machine": platform.node(), "platform": jax.devices()[0].platform,
+           "device_kind": jax.devices()[0].device_kind, "jax": jax.__version__, "rows": rows}
+    if args.out:
+        args.out.parent.mkdir(parents=True, exist_ok=True)
+        args.out.write_text(json.dumps(doc, indent=2))
+        print(f"wrote {args.out}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
