@@ -42,9 +42,9 @@ def periodic_noise(rng: np.random.Generator, size: int, scale_px: float) -> np.n
     Low-pass filtered white noise in the Fourier domain, so it tiles seamlessly.
     """
     white = rng.normal(size=(size, size))
-    f = np.fft.fftfreq(size)
-    r2 = f[:, None] ** 2 + f[None, :] ** 2
-    smooth = np.real(np.fft.ifft2(np.fft.fft2(white) * np.exp(-r2 * (np.pi * scale_px) ** 2)))
+    fy, fx = np.fft.fftfreq(size), np.fft.rfftfreq(size)
+    r2 = fy[:, None] ** 2 + fx[None, :] ** 2
+    smooth = np.fft.irfft2(np.fft.rfft2(white) * np.exp(-r2 * (np.pi * scale_px) ** 2), s=(size, size))
     smooth -= smooth.mean()
     return smooth / max(smooth.std(), 1e-12)
 

@@ -756,26 +756,21 @@ def _shadow_map(grid, obstacles, sun, rng, heights=12) -> np.ndarray:
     """
     k = 2
     n = grid.n * k
-    shade = np.zeros((n, n), np.float32)
     scale = k / grid.cell_m  # cells of the fine raster per metre
     shift = -np.asarray(sun[:2]) / sun[2]
+    solid = np.zeros((n, n), np.uint8)  # union of the solid objects' shadows
+    leaves = np.zeros((n, n), np.uint8)  # union of the canopies' shadows
     for o in obstacles:
-        fine = np.zeros((n, n), np.uint8)
-        canopy = np.zeros((n, n), np.uint8) if o.canopy_radius > 0 else None
         for z in np.linspace(0.0, o.height, heights):
-            _draw_footprint(fine, o, np.asarray(o.xy) + z * shift, scale, o.size)
-        if canopy is not None:
-            for z in np.linspace(*o.canopy_z, heights):
-                r = o.canopy_radius * np.sqrt(max(0.0, 1 - ((2 * z - sum(o.canopy_z)) / (o.canopy_z[1] - o.canopy_z[0]))
-                                                  ** 2))
-                centre = np.asarray(o.xy) + z * shift
-                cv2.circle(canopy, _px(centre, scale), max(1, round(r * scale)), 1, -1)
-        shade = np.maximum(shade, fine.astype(np.float32))
-        if canopy is not None:
-            shade = np.maximum(shade, 0.8 * canopy)
-    # Dappled light through leaves.
-    dapple = 0.15 * np.clip(tex.periodic_noise(rng, n, 3.0), -1, 1)
-    shade = np.clip(np.where((shade > 0) & (shade < 1), shade + dapple, shade), 0.0, 1.0)
+            _draw_footprint(solid, o, np.asarray(o.xy) + z * shift, scale, o.size)
+        if o.canopy_radius > 0:
+            bottom, top = o.canopy_z
+            for z in np.linspace(bottom, top, heights):
+                r = o.canopy_radius * np.sqrt(max(0.0, 1 - ((2 * z - bottom - top) / (top - bottom)) ** 2))
+                cv2.circle(leaves, _px(np.asarray(o.xy) + z * shift, scale), max(1, round(r * scale)), 1, -1)
+    # Canopies let some light through, dappled.
+    dapple = np.kron(0.15 * np.clip(tex.periodic_noise(rng, grid.n, 1.5), -1, 1), np.ones((k, k)))
+    shade = np.maximum(solid.astype(np.float32), np.where(leaves > 0, np.clip(0.8 + dapple, 0.0, 1.0), 0.0))
     return shade.reshape(grid.n, k, grid.n, k).mean(axis=(1, 3))
 
 
