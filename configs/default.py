@@ -27,7 +27,7 @@ def get_config() -> Config:
         camera=CameraConfig(image_scale=0.25),
         tiles=TileSpec(x_range_m=(0.6, 4.2), y_range_m=(-2.0, 2.0), patch=PatchSpec(size_px=20, resolution_m=0.02)),
         model=ModelConfig(conv_features=(16, 32), dense_features=(128, 128)),
-        planner=PlannerConfig(samples_per_arc=40, weight_preference=4.0),
+        planner=PlannerConfig(samples_per_arc=40, weight_preference=8.0),
         train=TrainConfig(batch_size=256, vis_steps=1500, cost_steps=800, progress=False),
         sim=SimConfig(episode_s=40.0, num_worlds=4, texture_px=128),
         eval=EvalConfig(train_demos=8, trajectories=4, trials=2, trajectory_s=60.0, park_trajectories=2,

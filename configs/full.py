@@ -16,7 +16,7 @@ from vrlpap_jax.training import TrainConfig
 def get_config() -> Config:
     return dataclasses.replace(
         Config(),
-        planner=PlannerConfig(weight_preference=4.0),
+        planner=PlannerConfig(weight_preference=8.0),
         train=TrainConfig(batch_size=4096, vis_steps=4000, cost_steps=2000, progress=False),
         sim=SimConfig(episode_s=60.0, num_worlds=16),
         eval=EvalConfig(train_demos=32, trajectories=4, trials=5, trajectory_s=90.0, park_trajectories=4,
