@@ -60,8 +60,10 @@ def make_plan(config, robots: int, distinct_worlds: int, episodes_per_world: int
                 batches=((tuple(worlds), tuple(tasks)),))
 
 
-def time_memory(plan: Plan, num_frames: int) -> tuple[float, float]:
-    """(first-call seconds incl. compile, warm seconds) of simulating the batch in device memory."""
+def time_memory(plan: Plan, num_frames: int) -> tuple[float, float, float]:
+    """(first-call seconds incl. compile, warm wall seconds, warm CPU seconds of this process) of
+    simulating the batch in device memory. CPU time matters on shared cores: wall time there
+    depends on what else runs."""
     worlds, tasks = plan.batches[0]
     runner = batch_runner(plan.config, padded_batch(len(tasks)))
     last = []
@@ -71,12 +73,12 @@ def time_memory(plan: Plan, num_frames: int) -> tuple[float, float]:
 
     times = []
     for _ in range(2):
-        start = time.perf_counter()
+        start, cpu = time.perf_counter(), time.process_time()
         carry, _ = runner.run(worlds, tasks, plan.seed, keep, fetch=False, stop_when_done=False,
                               num_frames=num_frames)
         jax.block_until_ready((carry, last))
-        times.append(time.perf_counter() - start)
-    return times[0], times[1]
+        times.append((time.perf_counter() - start, time.process_time() - cpu))
+    return times[0][0], times[1][0], times[1][1]
 
 
 def time_disk(plan: Plan) -> tuple[float, float]:
@@ -107,6 +109,8 @@ def main(argv=None) -> int:
     p.add_argument("--distinct-worlds", type=int, default=4, help="worlds generated; robots cycle over them")
     p.add_argument("--episodes-per-world", type=int, default=2, help="planned episodes per distinct world")
     p.add_argument("--no-disk", action="store_true", help="skip the disk-write measurement")
+    p.add_argument("--chunk-gb", type=float, default=8.0,
+                   help="cap on one chunk's frames in device memory (sets frames per chunk; default 8 GB)")
     p.add_argument("--out", type=Path, help="write the results as JSON here")
     args = p.parse_args(argv)
 
@@ -115,19 +119,21 @@ def main(argv=None) -> int:
     print(f"devices: {len(jax.devices())} x {jax.devices()[0].device_kind} ({jax.devices()[0].platform}); "
           f"physics 100 Hz, camera 10 Hz, {args.seconds:g} s per robot in memory, {args.episode:g} s demos to disk",
           flush=True)
-    header = f"{'image':>10} {'robots':>6} {'compile s':>9} {'memory sim-s/s':>15} {'disk sim-s/s':>13} " \
-             f"{'x real time/robot':>17}"
+    header = f"{'image':>10} {'robots':>6} {'compile s':>9} {'memory sim-s/s':>15} {'sim-s/CPU-s':>12} " \
+             f"{'disk sim-s/s':>13} {'x real time/robot':>17}"
     print(header)
     for scale in args.scales:
         for robots in args.worlds:
             frames = round(args.seconds * 10)
+            width, height = round(1280 * scale), round(720 * scale)
+            chunk = max(1, min(20, frames, int(args.chunk_gb * 1e9 // (robots * width * height * 3))))
             sim = dataclasses.replace(base.sim, world=args.world, world_size_m=args.world_size, episode_s=args.episode,
                                       num_worlds=robots, episodes_per_world=1, pictures=False,
-                                      frames_per_chunk=min(20, frames), max_obstacles=32,
+                                      frames_per_chunk=chunk, max_obstacles=32,
                                       demonstrator=dataclasses.replace(base.sim.demonstrator, min_straight_m=3.0))
             config = dataclasses.replace(base, camera=dataclasses.replace(base.camera, image_scale=scale), sim=sim)
             plan = make_plan(config, robots, args.distinct_worlds, args.episodes_per_world)
-            first, warm = time_memory(plan, frames)
+            first, warm, cpu = time_memory(plan, frames)
             simulated = robots * math.ceil(frames / sim.frames_per_chunk) * sim.frames_per_chunk / 10.0
             memory_rate = simulated / warm
             disk_rate = None
@@ -137,12 +143,14 @@ def main(argv=None) -> int:
             cal = plan.calibration
             row = {"width": cal.width, "height": cal.height, "robots": robots, "devices": len(jax.devices()),
                    "compile_and_first_run_s": round(first, 2), "memory_sim_s_per_s": round(memory_rate, 3),
+                   "memory_sim_s_per_cpu_s": round(simulated / cpu, 3),
                    "disk_sim_s_per_s": None if disk_rate is None else round(disk_rate, 3),
                    "memory_seconds_per_robot": args.seconds,
                    "episode_s": args.episode, "physics_hz": sim.physics_hz, "camera_hz": sim.camera_hz}
             rows.append(row)
             disk = "-" if disk_rate is None else f"{disk_rate:.2f}"
-            print(f"{cal.width:>5}x{cal.height:<4} {robots:>6} {first:>9.1f} {memory_rate:>15.2f} {disk:>13} "
+            print(f"{cal.width:>5}x{cal.height:<4} {robots:>6} {first:>9.1f} {memory_rate:>15.2f} "
+                  f"{simulated / cpu:>12.2f} {disk:>13} "
                   f"{memory_rate / robots:>17.2f}", flush=True)
     doc = {"benchmark": "demo generation", "machine": platform.node(), "platform": jax.devices()[0].platform,
            "device_kind": jax.devices()[0].device_kind, "jax": jax.__version__, "rows": rows}
