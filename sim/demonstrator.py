@@ -125,7 +125,7 @@ class PlannedRoute:
     length_m: float
 
 
-def _grid_graph(grid: CostGrid) -> scipy.sparse.csr_matrix:
+def grid_graph(grid: CostGrid) -> scipy.sparse.csr_matrix:
     """8-connected graph over allowed cells; edge weight = length * mean cost of its two cells."""
     rows, cols = grid.shape
     allowed = ~grid.forbidden
@@ -206,7 +206,7 @@ def plan_route(grid: CostGrid, start_xy, goal_xy, spacing_m: float = 0.1,
     start_xy, goal_xy = np.asarray(start_xy, float), np.asarray(goal_xy, float)
     if grid.forbidden_at(start_xy) or grid.forbidden_at(goal_xy):
         return None
-    graph = _grid_graph(grid) if graph is None else graph
+    graph = grid_graph(grid) if graph is None else graph
     rows, cols = grid.shape
     s = int(np.ravel_multi_index(grid.cell_of(start_xy), (rows, cols)))
     g = int(np.ravel_multi_index(grid.cell_of(goal_xy), (rows, cols)))
@@ -265,7 +265,7 @@ def choose_episodes(world: World, seed: int, num: int, config: DemonstratorConfi
     VrlpapError when too few pass.
     """
     grid = cost_grid(world, config) if grid is None else grid
-    graph = _grid_graph(grid)
+    graph = grid_graph(grid)
     max_route_m = config.max_route_fraction * episode_s * config.cruise_speed_mps
     x0, y0, x1, y1 = world_bounds(world)
     max_straight = min(max_route_m / 1.15, 0.9 * np.hypot(x1 - x0, y1 - y0))

@@ -44,7 +44,7 @@ from sim.baselines import (
     segmentation_cost_fn,
     train_classifier,
 )
-from sim.demonstrator import Episode, _grid_graph, choose_episodes, cost_grid, plan_route
+from sim.demonstrator import Episode, choose_episodes, cost_grid, grid_graph, plan_route
 from sim.episode import EpisodeSpec, episode_inputs, episode_summary, run_episode
 from sim.generate import generate_in_memory, plan_demos, world_options
 from sim.metrics import avoided_classes, distance_cdf, hausdorff, off_path_seconds, path_length_m, within_fraction
@@ -118,7 +118,7 @@ def extended_task(world: World, config, num_goals: int) -> Task:
     """A long run: start near one corner, then goals near the corners in a zig-zag order
     (diagonal, side, diagonal, ...), each reached along the demonstrator's route."""
     grid = cost_grid(world, config.sim.demonstrator)
-    graph = _grid_graph(grid)
+    graph = grid_graph(grid)
     x0, y0 = np.asarray(world.origin_m)
     rows, cols = world.shape
     size = np.array([cols, rows]) * world.cell_m

@@ -20,10 +20,10 @@ from sim.config import DemonstratorConfig
 from sim.demonstrator import (
     LENGTH_COST_PER_M,
     CostGrid,
-    _grid_graph,
     choose_episodes,
     driver_command,
     driver_init,
+    grid_graph,
     pad_route,
     path_cost,
     plan_route,
@@ -121,7 +121,7 @@ def _reference_dijkstra(grid: CostGrid, start, goal):
 def test_grid_shortest_paths_against_reference(seed):
     grid = _toy_grid(seed)
     rows, cols = grid.shape
-    dist = scipy.sparse.csgraph.dijkstra(_grid_graph(grid), indices=0)
+    dist = scipy.sparse.csgraph.dijkstra(grid_graph(grid), indices=0)
     for goal in [(rows - 1, cols - 1), (3, 20), (20, 4)]:
         if grid.forbidden[goal]:
             continue
