@@ -34,5 +34,5 @@ def get_config() -> Config:
         sim=SimConfig(episode_s=40.0, num_worlds=4, texture_px=128),
         eval=EvalConfig(train_demos=8, trajectories=4, trials=2, trajectory_s=60.0, park_trajectories=2,
                         adapt_demos=3, adapt_demo_s=20.0, adapt_steps=300, adapt_trajectories=2,
-                        extended_world_size_m=80.0, extended_s=600.0),
+                        extended_world_size_m=100.0, extended_s=600.0),
     )

@@ -154,7 +154,11 @@ def episode_summary(log: EpisodeLog) -> dict:
     """Host: the trajectory up to completion (or the whole run) and counts, from one episode's log."""
     done = np.asarray(log.done)
     end = int(np.argmax(done)) + 1 if done.any() else len(done)
+    xy = np.asarray(log.pose)[:end, :2]
+    steps = np.linalg.norm(np.diff(xy, axis=0), axis=1)
+    carried = np.asarray(log.intervention)[:end - 1] != NO_INTERVENTION  # the operator moved it, not the wheels
     return {
+        "driven_m": float(np.sum(steps[~carried])),
         "trajectory": np.asarray(log.pose)[:end, :2],
         "terrain": np.asarray(log.terrain)[:end],
         "times_s": np.asarray(log.time_s)[:end],

@@ -257,7 +257,7 @@ def trial_metrics(summary: dict, task: Task, world: World, within_m: float) -> d
     m["interventions"] = summary["interventions"]
     m["reached"] = summary["reached"]
     m["duration_s"] = summary["duration_s"]
-    m["length_m"] = path_length_m(traj)
+    m["length_m"] = summary["driven_m"]
     m["within_1m_fraction"] = within_fraction(traj, ref, within_m)
     if "novel" in world.class_names:
         novel = world.class_names.index("novel")
@@ -423,7 +423,7 @@ def run_evaluation(config, out_dir: str | os.PathLike) -> dict:
     log(f"extended: {ev.extended_goals} goals, reference {path_length_m(ext_task.reference):.0f} m")
     ext = run_tasks(sim, ext_world, planners["vrlpap"], [ext_task], 1, round(ev.extended_s * config.sim.camera_hz),
                     ev.operator, ext_key)[0][0]
-    extended = {"length_m": path_length_m(ext["trajectory"]), "reference_length_m": path_length_m(ext_task.reference),
+    extended = {"length_m": ext["driven_m"], "reference_length_m": path_length_m(ext_task.reference),
                 "goals": ev.extended_goals, "reached_all": ext["reached"], "interventions": ext["interventions"],
                 "within_1m_fraction": within_fraction(ext["trajectory"], ext_task.reference, ev.within_m),
                 "duration_s": ext["duration_s"]}

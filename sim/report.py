@@ -40,6 +40,14 @@ def _save(fig, path: Path) -> str:
     return path.name
 
 
+def drawable(trajectory: np.ndarray, max_step_m: float = 1.0) -> np.ndarray:
+    """The trajectory with NaN rows where the operator carried the robot (a jump, not driving),
+    so plots break the line there instead of drawing the carry as a path."""
+    trajectory = np.asarray(trajectory, float)
+    jumps = np.flatnonzero(np.linalg.norm(np.diff(trajectory, axis=0), axis=1) > max_step_m) + 1
+    return np.insert(trajectory, jumps, np.nan, axis=0)
+
+
 def _map_axes(ax, world: World):
     x0, y0, x1, y1 = world_bounds(world)
     ax.imshow(world_image(world, px_per_m=6.0), extent=(x0, x1, y0, y1))
@@ -58,7 +66,7 @@ def plot_trajectories(path: Path, world: World, tasks, runs: dict, title: str) -
         _map_axes(ax, world)
         ax.plot(*task.reference.T, "--", color="white", lw=2, label="reference (demonstrator)")
         for name, results in runs.items():
-            traj = results[i][0]["trajectory"]
+            traj = drawable(results[i][0]["trajectory"])
             ax.plot(*traj.T, color=COLOURS.get(name, "k"), lw=1.6, label=name)
         ax.plot(*task.start[:2], "o", color="white", ms=6)
         ax.plot(*task.goals.T, "*", color="yellow", ms=12, mec="k")
@@ -169,7 +177,7 @@ def plot_single(path: Path, world: World, reference: np.ndarray, trajectory: np.
     fig, ax = plt.subplots(figsize=(6.5, 6.5))
     _map_axes(ax, world)
     ax.plot(*reference.T, "--", color="white", lw=2, label="reference")
-    ax.plot(*trajectory.T, color=COLOURS["vrlpap"], lw=1.6, label="VRL-PAP")
+    ax.plot(*drawable(trajectory).T, color=COLOURS["vrlpap"], lw=1.6, label="VRL-PAP (breaks: operator carries)")
     ax.plot(*np.asarray(goals).T, "*", color="yellow", ms=14, mec="k")
     ax.set_title(title)
     ax.legend(loc="lower left", fontsize=8)
