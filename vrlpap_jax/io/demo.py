@@ -38,8 +38,22 @@ FORMAT = "vrlpap-demo"
 VERSION = 1
 
 
+class _Timeline:
+    """What both kinds of demo derive from their timestamps."""
+
+    timestamps_s: np.ndarray
+
+    @property
+    def num_frames(self) -> int:
+        return len(self.timestamps_s)
+
+    @property
+    def duration_s(self) -> float:
+        return float(self.timestamps_s[-1] - self.timestamps_s[0]) if self.num_frames else 0.0
+
+
 @dataclasses.dataclass(frozen=True)
-class Demo:
+class Demo(_Timeline):
     """A demonstration opened from disk; frames are read lazily (`frame`, `frames`)."""
 
     path: Path
@@ -50,14 +64,6 @@ class Demo:
     frame_pattern: str
     image_size: tuple[int, int]  # (width, height)
     provenance: dict
-
-    @property
-    def num_frames(self) -> int:
-        return len(self.timestamps_s)
-
-    @property
-    def duration_s(self) -> float:
-        return float(self.timestamps_s[-1] - self.timestamps_s[0]) if self.num_frames else 0.0
 
     def frame_path(self, index: int) -> Path:
         return self.path / self.frame_pattern.format(int(index))
@@ -91,7 +97,7 @@ class Demo:
 
 
 @dataclasses.dataclass(frozen=True)
-class InMemoryDemo:
+class InMemoryDemo(_Timeline):
     """A demo held in memory (e.g. straight from the simulator, no disk round trip).
 
     Same interface as `Demo`: training code accepts either.
@@ -110,14 +116,6 @@ class InMemoryDemo:
         if len(self.frames_rgb) != len(self.timestamps_s):
             raise DemoFormatError(f"in-memory demo {self.name}: {len(self.frames_rgb)} frames but "
                                   f"{len(self.timestamps_s)} timestamps/poses (they must match)")
-
-    @property
-    def num_frames(self) -> int:
-        return len(self.timestamps_s)
-
-    @property
-    def duration_s(self) -> float:
-        return float(self.timestamps_s[-1] - self.timestamps_s[0]) if self.num_frames else 0.0
 
     @property
     def image_size(self) -> tuple[int, int]:
