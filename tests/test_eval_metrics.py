@@ -46,7 +46,7 @@ def test_directed_hausdorff_matches_scipy_on_dense_curves(a, b):
     a, b = resample(np.array(a), 0.05), np.array(b)
     ours = directed_hausdorff_m(a, b)
     ref = directed_hausdorff(a, resample(b))[0]
-    assert ref - DENSE_TOL_M <= ours <= ref
+    assert ref - DENSE_TOL_M <= ours <= ref + 1e-12  # segments are never farther than their vertices
 
 
 def test_point_to_polyline_matches_kdtree_on_dense_polyline():
