@@ -3,8 +3,8 @@
     python bench/bench_planner.py [--arcs 31 1000] [--samples 80] [--batches 1 4 16] [--out bench/out/planner.json]
 
 Each step is the full tick: a 1280x720 frame tiled into every patch of the default tile grid,
-all patches rescored with the reference-size cost network (vrlpap_jax/models.py f_vis + J_c
-when present; otherwise a conv net of the same shape defined here), the cost map moved and
+all patches rescored with the reference-size cost network (vrlpap_jax/models.py f_vis + J_c),
+the cost map moved and
 updated, every arc scored against a 360-beam scan, the command computed. Rows also give the
 parts alone (tiling, the cost network, the geometric arc scoring) to show where the time goes.
 `ms`/`hz` are wall-clock medians; `cpu_ms` is process CPU time per call, which stays meaningful
@@ -28,50 +28,16 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 from common import report, time_call
 
 from vrlpap_jax.camera import jackal_calibration
+from vrlpap_jax.models import ModelConfig, init_params, model_functions
 from vrlpap_jax.planner import PlannerConfig, make_planner
 from vrlpap_jax.projection import TileSpec, tile_frame
 from vrlpap_jax.synthetic import render_ground, sample_texture_image
 
 
 def reference_cost_network(patch_px: int):
-    """(cost_fn, params, source): f_vis + J_c of the reference size."""
-    try:
-        from vrlpap_jax.models import ModelConfig, init_params, model_functions
-    except ImportError:
-        return _bench_conv_net(patch_px) + ("bench conv net (models.py absent)",)
+    """(cost_fn, params, source): the reference-size f_vis + J_c of vrlpap_jax.models."""
     config = ModelConfig()
     return model_functions(patch_px, config).cost, init_params(jax.random.key(0), patch_px, config), "vrlpap_jax.models"
-
-
-def _bench_conv_net(patch_px: int):
-    """Conv 3->32 5x5, PReLU, pool 2 -> Conv 32->64 5x5, PReLU, pool 2 -> 3136 -> 256 -> 256 -> 6
-    -> 32 -> 32 -> 16 -> 1 (ReLU out), like the reference f_vis + J_c."""
-    keys = iter(jax.random.split(jax.random.key(0), 16))
-    side = ((patch_px - 4) // 2 - 4) // 2
-
-    def dense(n_in, n_out):
-        return {"w": jax.random.normal(next(keys), (n_in, n_out)) / np.sqrt(n_in), "b": jnp.zeros(n_out)}
-
-    params = {"c1": {"w": jax.random.normal(next(keys), (5, 5, 3, 32)) * 0.1, "b": jnp.zeros(32)},
-              "c2": {"w": jax.random.normal(next(keys), (5, 5, 32, 64)) * 0.05, "b": jnp.zeros(64)},
-              "dense": [dense(a, b) for a, b in zip((side * side * 64, 256, 256, 6, 32, 32, 16),
-                                                    (256, 256, 6, 32, 32, 16, 1), strict=True)]}
-
-    def conv_block(x, p):
-        x = jax.lax.conv_general_dilated(x, p["w"], (1, 1), "VALID", dimension_numbers=("NHWC", "HWIO", "NHWC"))
-        x = x + p["b"]
-        x = jnp.where(x > 0, x, 0.25 * x)
-        return jax.lax.reduce_window(x, -jnp.inf, jax.lax.max, (1, 2, 2, 1), (1, 2, 2, 1), "VALID")
-
-    def cost(params, patches):
-        x = patches.astype(jnp.float32) / 127.5 - 1.0
-        x = conv_block(conv_block(x, params["c1"]), params["c2"]).reshape(x.shape[0], -1)
-        for k, p in enumerate(params["dense"]):
-            x = x @ p["w"] + p["b"]
-            x = jnp.where(x > 0, x, 0.25 * x) if k < 3 else jax.nn.relu(x)
-        return x[:, 0]
-
-    return cost, params
 
 
 def cpu_seconds_per_call(fn, *args, calls: int = 3) -> float:
