@@ -5,10 +5,9 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
+from sim.commands import WORLD_CHOICES
 from vrlpap_jax.commands import add_config_arguments, config_from_args
 from vrlpap_jax.errors import VrlpapError
-
-WORLD_CHOICES = ("campus", "park", "campus-novel", "park-novel")  # sim.worlds.WORLD_NAMES (checked there)
 
 
 def register_plan(sub) -> None:

@@ -17,7 +17,7 @@ from sim.render import base_from_camera_of, camera_rays, render_rays
 from sim.worlds import World, cost_at, world_bounds, world_image
 from vrlpap_jax.io.atomic import atomic_write_text
 from vrlpap_jax.projection import base_to_world, tile_frame
-from vrlpap_jax.quality import kendall_tau
+from vrlpap_jax.quality import kendall_tau, plot_class_costs
 
 COLOURS = {"vrlpap": "#e41a1c", "segmentation": "#377eb8", "annotated_geometric": "#4daf4a",
            "pure_geometric": "#984ea3", "initial": "#ff7f00", "augmented": "#e41a1c", "reference": "white"}
@@ -143,22 +143,6 @@ def per_class_costs(world: World, camera, base_from_camera, tiles, cost_fn, para
         {world.class_names[c]: int(np.sum(labels == c)) for c in np.unique(labels)}
 
 
-def plot_class_costs(path: Path, learned: dict, hidden: dict, tau: float) -> str:
-    plt = _pyplot()
-    names = sorted(learned, key=lambda n: hidden[n])
-    fig, ax = plt.subplots(figsize=(7, 3.6))
-    x = np.arange(len(names))
-    ax.bar(x - 0.2, [learned[n] for n in names], 0.4, label="learned J_c (mean over patches)")
-    ax2 = ax.twinx()
-    ax2.bar(x + 0.2, [hidden[n] for n in names], 0.4, color="grey", label="hidden cost")
-    ax.set_xticks(x, names, rotation=30)
-    ax.set_ylabel("learned cost")
-    ax2.set_ylabel("hidden cost")
-    ax.set_title(f"per-class costs, Kendall tau = {tau:.2f}")
-    fig.legend(loc="upper left", fontsize=8)
-    return _save(fig, path)
-
-
 def plot_cdf(path: Path, park: dict) -> str:
     plt = _pyplot()
     fig, ax = plt.subplots(figsize=(5.5, 3.8))
@@ -222,7 +206,10 @@ def write_report(out: Path, config, results: dict, ctx: dict) -> Path:
     hidden = {n: float(np.asarray(campus.class_costs)[campus.class_names.index(n)]) for n in class_cost}
     names = list(class_cost)
     tau = kendall_tau([class_cost[n] for n in names], [hidden[n] for n in names]) if len(names) > 1 else float("nan")
-    figs["class_costs"] = plot_class_costs(out / "class_costs.png", class_cost, hidden, tau)
+    ids = {n: i for i, n in enumerate(names)}  # vrlpap_jax.quality's plot takes class ids
+    plot_class_costs({ids[n]: class_cost[n] for n in names}, {ids[n]: hidden[n] for n in names},
+                     out / "class_costs.png", names, f"per-class costs, Kendall tau = {tau:.2f}")
+    figs["class_costs"] = "class_costs.png"
     results["class_costs"] = {"learned": class_cost, "hidden": hidden, "patches": class_count, "kendall_tau": tau}
 
     lines = ["# VRL-PAP in simulation: evaluation report\n",

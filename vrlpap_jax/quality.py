@@ -103,6 +103,15 @@ def _pyplot():
     return plt
 
 
+def _save(fig, path: str | os.PathLike) -> Path:
+    fig.tight_layout()
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path)
+    _pyplot().close(fig)
+    return path
+
+
 def plot_embedding(embeddings: np.ndarray, labels: np.ndarray, path: str | os.PathLike,
                    class_names: Sequence[str] | None = None, title: str = "f_vis embedding (PCA)") -> Path:
     """Scatter of the 2-D PCA projection of the embeddings, coloured by terrain class (PNG)."""
@@ -117,12 +126,7 @@ def plot_embedding(embeddings: np.ndarray, labels: np.ndarray, path: str | os.Pa
     ax.set_ylabel("PC 2")
     ax.set_title(title)
     ax.legend(fontsize=8, markerscale=2)
-    fig.tight_layout()
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(path)
-    plt.close(fig)
-    return path
+    return _save(fig, path)
 
 
 def plot_class_costs(learned: dict[int, float], hidden: dict[int, float] | None, path: str | os.PathLike,
@@ -143,9 +147,4 @@ def plot_class_costs(learned: dict[int, float], hidden: dict[int, float] | None,
     ax.set_ylabel("cost")
     ax.set_title(title)
     ax.legend(fontsize=8)
-    fig.tight_layout()
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(path)
-    plt.close(fig)
-    return path
+    return _save(fig, path)
