@@ -33,11 +33,11 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 import jax
 
-from sim.demonstrator import choose_episodes, cost_grid
-from sim.generate import DemoTask, Plan, batch_runner, generate_to_disk, padded_batch, world_options
-from sim.worlds import make_world
+from sim.config import load_experiment_config
+from sim.demos.demonstrator import choose_episodes, cost_grid
+from sim.demos.generate import DemoTask, Plan, batch_runner, generate_to_disk, padded_batch, world_options
+from sim.world.worlds import make_world
 from vrlpap_jax.calibration import calibration_from_config
-from vrlpap_jax.config import load_config
 
 
 def make_plan(config, robots: int, distinct_worlds: int, episodes_per_world: int, seed: int = 0) -> Plan:
@@ -114,7 +114,7 @@ def main(argv=None) -> int:
     p.add_argument("--out", type=Path, help="write the results as JSON here")
     args = p.parse_args(argv)
 
-    base = load_config("default")
+    base = load_experiment_config("default")
     rows = []
     print(f"devices: {len(jax.devices())} x {jax.devices()[0].device_kind} ({jax.devices()[0].platform}); "
           f"physics 100 Hz, camera 10 Hz, {args.seconds:g} s per robot in memory, {args.episode:g} s demos to disk",

@@ -2,7 +2,7 @@
 
     python bench/bench_render.py [--sizes 640x360 1280x720] [--batch 1 4] [--worlds] [--out FILE]
 
-Each row renders `batch` frames in one jitted, vmapped call (`sim.render.render_rays`, camera
+Each row renders `batch` frames in one jitted, vmapped call (`sim.world.render.render_rays`, camera
 rays precomputed, per-frame exposure/noise keys), from poses spread over the world's sidewalks.
 With --worlds every frame comes from a different world (a stacked batch sharing textures), as
 in demo generation; otherwise all poses share one world. The default run takes under a minute
@@ -22,8 +22,8 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from common import report, time_call
 
-from sim.render import RenderSpec, camera_rays, render_rays
-from sim.worlds import make_world, sample_start_goal, stack_worlds, world_in_axes
+from sim.world.render import RenderSpec, camera_rays, render_rays
+from sim.world.worlds import make_world, sample_start_goal, stack_worlds, world_in_axes
 from vrlpap_jax.camera import jackal_calibration, scaled_calibration
 
 

@@ -4,7 +4,7 @@
     python bench/bench_train.py --model reference --image-scale 0.5 --patch-px 40 \
         --batch-size 16384 --steps-per-call 50 --finetune-steps 500 --out bench/train_gpu.json   # GPU
 
-Demos are synthetic detours (vrlpap_jax.detour_demos), rendered in memory. Throughput counts
+Demos are synthetic detours (vrlpap_jax.testing), rendered in memory. Throughput counts
 triplets per second of the jitted train call (batch sampling + 3 patch cuts per triplet +
 forward/backward + AdamW), after compilation, for the f_vis phase (L_vis) and the J_c phase
 (L_c on the frozen embedding). The fine-tune time is the wall time of `training.train` with
@@ -27,9 +27,9 @@ import jax
 
 from vrlpap_jax.camera import jackal_calibration, scaled_calibration
 from vrlpap_jax.config import load_config
-from vrlpap_jax.detour_demos import detour_poses, procedural_class_tiles, render_demo, square_world
 from vrlpap_jax.models import ModelConfig, init_params
 from vrlpap_jax.projection import PatchSpec
+from vrlpap_jax.testing import detour_poses, procedural_class_tiles, render_demo, square_world
 from vrlpap_jax.training import (
     device_data,
     make_mesh,

@@ -1,4 +1,8 @@
-"""Settings of the simulator's physics, the demonstrator and demo generation (`Config.sim`).
+"""The experiment config (a robot config plus `sim` and `eval`) and its two world-side sections:
+the simulator's physics, the demonstrator and demo generation (`sim`), the evaluation (`eval`).
+
+Built-in experiment configs are the modules `configs.experiment.<name>`; `load_experiment_config`
+finds them like `vrlpap_jax.config.load_config` finds robot configs.
 
 The camera that renders the frames is the robot's camera, `Config.camera` (calibration and
 `image_scale`), so simulated demos and training see the same image size; it is not repeated here.
@@ -7,11 +11,15 @@ The camera that renders the frames is the robot's camera, `Config.camera` (calib
 from __future__ import annotations
 
 import dataclasses
+import typing
 
 import numpy as np
 
-from sim.odometry import OdometryNoise
-from sim.render import RenderSpec
+from sim.eval.baselines import SegmentationConfig
+from sim.eval.operator import OperatorConfig
+from sim.world.odometry import OdometryNoise
+from sim.world.render import RenderSpec
+from vrlpap_jax.config import RobotConfig, load_config
 from vrlpap_jax.lidar import LidarSpec
 
 
@@ -41,9 +49,9 @@ class DemonstratorConfig:
 class SimConfig:
     """Simulated worlds and demo generation (sim/)."""
 
-    world: str = "campus"  # world kind (sim.worlds.WORLD_NAMES: campus, park, campus-novel, park-novel)
+    world: str = "campus"  # world kind (sim.world.worlds.WORLD_NAMES: campus, park, campus-novel, park-novel)
     world_size_m: float | None = None  # side of the square world; None: the kind's default (40 m / 60 m)
-    max_obstacles: int = 64  # obstacle slots per world (sim.worlds.make_world)
+    max_obstacles: int = 64  # obstacle slots per world (sim.world.worlds.make_world)
     texture_px: int = 256  # texels a side of each class texture (power of two)
     terrain: tuple[str, ...] = ()  # NAME=FOLDER: a class's texture from a folder of top-down photos
     costs: tuple[str, ...] = ()  # NAME=VALUE: a class's hidden cost per metre (the demonstrator's)
@@ -61,3 +69,48 @@ class SimConfig:
     render: RenderSpec = RenderSpec()  # camera renderer settings, incl. exposure variation (sim/render.py)
     lidar: LidarSpec = LidarSpec(num_beams=180, angle_max_rad=float(np.pi * (1 - 2 / 180)))  # 2-D scan
     odometry: OdometryNoise = OdometryNoise()  # wheel-odometry drift model (sim/odometry.py)
+
+
+@dataclasses.dataclass(frozen=True)
+class EvalConfig:
+    """The closed-loop evaluation (`vrlpap eval`)."""
+
+    train_worlds: tuple[str, ...] = ("campus", "park")  # world kinds of the training demos
+    train_demos: int = 8  # demos per training world kind (each at most sim.episode_s long)
+    world_seed: int = 777  # seed of the evaluation worlds (training worlds use other seeds)
+    trajectories: int = 4  # evaluation trajectories in campus (Table 1)
+    trials: int = 2  # trials per trajectory and planner (sensor noise, exposure and odometry differ)
+    trajectory_s: float = 60.0  # time limit of one evaluation trajectory
+    carrot_m: float = 2.0  # annotated geometric: look-ahead along its navigation-graph route
+    operator: OperatorConfig = OperatorConfig()  # interventions: collision, unsafe terrain, no progress
+    segmentation: SegmentationConfig = SegmentationConfig()  # the supervised baseline's training
+    park_trajectories: int = 2  # park trajectories for the distance CDF
+    adapt_world: str = "campus-novel"  # world with a terrain the training never saw
+    adapt_demos: int = 3  # fine-tuning demos in it (the paper: 3)
+    adapt_demo_s: float = 20.0  # length limit of each, so the total stays <= 60 s
+    adapt_steps: int = 300  # fine-tuning steps per phase (f_vis, then J_c)
+    adapt_trajectories: int = 2  # evaluation trajectories across the novel terrain
+    extended_world_size_m: float = 80.0  # side of the park of the extended run
+    extended_goals: int = 4  # sequential goals of the extended run
+    extended_s: float = 600.0  # time limit of the extended run
+    within_m: float = 1.0  # "within 1 m of the reference"
+
+
+@dataclasses.dataclass(frozen=True)
+class ExperimentConfig(RobotConfig):
+    """A robot config plus the world side: what `vrlpap demos`, `plan`, `eval` and `bench` take.
+    It is a RobotConfig, so robot-side functions take it as it is."""
+
+    sim: SimConfig = SimConfig()  # simulated worlds, physics, demonstrator, demo generation (above)
+    eval: EvalConfig = EvalConfig()  # closed-loop evaluation, baselines and report (above)
+
+    @classmethod
+    def extend(cls, robot: RobotConfig, **sections) -> ExperimentConfig:
+        """`robot`'s sections with `sections` (sim=..., eval=...) added."""
+        return cls(**{f.name: getattr(robot, f.name) for f in dataclasses.fields(RobotConfig)}, **sections)
+
+
+def load_experiment_config(name_or_path: str = "default", overrides: typing.Sequence[str] = ()) -> ExperimentConfig:
+    """configs.experiment.<name>, a .py file or a saved config.json, with `overrides` applied. A robot
+    config given here runs with the default sim and eval sections."""
+    return load_config(name_or_path, overrides, config_type=ExperimentConfig, package="configs.experiment")

@@ -5,7 +5,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from sim.baselines import (
+from sim.eval.baselines import (
     SegmentationConfig,
     graph_route,
     lookahead_goal,
@@ -13,8 +13,8 @@ from sim.baselines import (
     segmentation_cost_fn,
     train_classifier,
 )
-from sim.metrics import path_length_m
-from sim.worlds import make_world, sample_start_goal, terrain_at
+from sim.eval.metrics import path_length_m
+from sim.world.worlds import make_world, sample_start_goal, terrain_at
 from vrlpap_jax.models import ModelConfig
 
 

@@ -4,8 +4,8 @@ import json
 
 import pytest
 
-from sim.evaluation import PLANNERS, run_evaluation
-from vrlpap_jax.config import load_config
+from sim.config import load_experiment_config
+from sim.eval.evaluation import PLANNERS, run_evaluation
 
 OVERRIDES = ["eval.trajectories=2", "eval.trials=1", "eval.trajectory_s=15.0", "eval.extended_s=30.0",
              "eval.adapt_steps=20", "train.vis_steps=150", "train.cost_steps=100"]
@@ -14,7 +14,7 @@ OVERRIDES = ["eval.trajectories=2", "eval.trials=1", "eval.trajectory_s=15.0", "
 @pytest.fixture(scope="module")
 def report(tmp_path_factory):
     out = tmp_path_factory.mktemp("report")
-    results = run_evaluation(load_config("tiny", OVERRIDES), out)
+    results = run_evaluation(load_experiment_config("tiny", OVERRIDES), out)
     return out, results
 
 

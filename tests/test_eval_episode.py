@@ -7,18 +7,18 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from sim import env
-from sim.episode import EpisodeSpec, episode_inputs, episode_summary, run_episode
-from sim.operator import UNSAFE_TERRAIN, OperatorConfig
-from sim.worlds import make_world, obstacle_distance, terrain_at, world_bounds
+from sim.config import load_experiment_config
+from sim.eval.episode import EpisodeSpec, episode_inputs, episode_summary, run_episode
+from sim.eval.operator import UNSAFE_TERRAIN, OperatorConfig
+from sim.world import env
+from sim.world.worlds import make_world, obstacle_distance, terrain_at, world_bounds
 from vrlpap_jax.calibration import calibration_from_config
-from vrlpap_jax.config import load_config
 from vrlpap_jax.planner import make_planner
 
 
 @pytest.fixture(scope="module")
 def setup():
-    cfg = load_config("tiny")
+    cfg = load_experiment_config("tiny")
     sim = env.make_sim(dataclasses.replace(cfg.sim, lidar=cfg.planner.lidar), calibration_from_config(cfg.camera))
     world = make_world("campus", seed=3, size_m=20.0, max_obstacles=16, texture_px=64)
     planner = make_planner(cfg, None)  # geometric: drives straight for the goal across any terrain

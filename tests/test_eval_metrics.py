@@ -6,7 +6,7 @@ from hypothesis import strategies as st
 from scipy.spatial import cKDTree
 from scipy.spatial.distance import directed_hausdorff
 
-from sim.metrics import (
+from sim.eval.metrics import (
     avoided_classes,
     directed_hausdorff_m,
     distance_cdf,

@@ -4,8 +4,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from sim.metrics import point_to_polyline_distance
-from sim.operator import (
+from sim.eval.metrics import point_to_polyline_distance
+from sim.eval.operator import (
     COLLISION,
     NO_INTERVENTION,
     NO_PROGRESS,

@@ -6,7 +6,7 @@ import json
 import numpy as np
 import pytest
 
-from sim.closed_loop import DriveLog, strip_image, summarise, trim
+from sim.eval.trajectory_files import DriveLog, strip_image, summarise, trim
 from vrlpap_jax.cli import main
 from vrlpap_jax.planner import PlannerConfig
 

@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 from scipy.stats import kendalltau
 
-from vrlpap_jax import quality
+from sim.eval import quality
 
 SHARED = Path(__file__).resolve().parents[1].parent / "shared"
 PHOTOS = SHARED / "data" / "terrain_patches"
@@ -77,9 +77,9 @@ def test_costs_learned_on_photo_textured_worlds_order_the_classes(tmp_path):
 
     from vrlpap_jax.camera import jackal_calibration, scaled_calibration
     from vrlpap_jax.config import load_config
-    from vrlpap_jax.detour_demos import PHOTO_CLASSES, photo_class_tiles, preference_demos
     from vrlpap_jax.inference import load_run, resize_patches
     from vrlpap_jax.io.images import read_image
+    from vrlpap_jax.testing import PHOTO_CLASSES, photo_class_tiles, preference_demos
     from vrlpap_jax.training import train
 
     hidden = [0.0, 1.0, 2.0, 4.0, 3.0]  # pavers < concrete < brick < mulch < grass

@@ -17,7 +17,7 @@ import pytest
 import scipy.sparse.csgraph
 
 from sim.config import DemonstratorConfig
-from sim.demonstrator import (
+from sim.demos.demonstrator import (
     LENGTH_COST_PER_M,
     CostGrid,
     choose_episodes,
@@ -29,15 +29,15 @@ from sim.demonstrator import (
     plan_route,
     resample_polyline,
 )
-from sim.jackal import constants
-from sim.worlds import cost_at, is_unsafe_at, make_world, obstacle_distance
+from sim.world.jackal import constants
+from sim.world.worlds import cost_at, is_unsafe_at, make_world, obstacle_distance
 from vrlpap_jax.cli import main
 
 REPO = Path(__file__).resolve().parents[1]
 PATCHES = REPO.parent / "shared" / "data" / "terrain_patches"
 DEMO_CONFIG = DemonstratorConfig(min_straight_m=4.0, pair_attempts=80)
 EPISODE_S = 15.0
-COST_RTOL = 0.03  # route cost from the planner's grid vs sim.worlds.cost_at sampled densely
+COST_RTOL = 0.03  # route cost from the planner's grid vs sim.world.worlds.cost_at sampled densely
 TRACKING_TOL_M = 0.45  # driven path vs planned route: wobble (0.12 m) + noise + corner cutting
 
 
@@ -197,14 +197,14 @@ def test_demos_command_rejects_missing_and_empty_texture_folders(tmp_path, capsy
 GENERATION_SCRIPT = textwrap.dedent("""
     import json, sys
     import jax, numpy as np
-    from sim.generate import generate_in_memory, plan_demos
-    from sim.worlds import is_unsafe_at
+    from sim.demos.generate import generate_in_memory, plan_demos
+    from sim.world.worlds import is_unsafe_at
     from vrlpap_jax.cli import main
-    from vrlpap_jax.config import load_config
+    from sim.config import load_experiment_config
     from vrlpap_jax.io.demo import find_demos, load_demo
 
     out, overrides = sys.argv[1], sys.argv[2:]
-    config = load_config("tiny", overrides)
+    config = load_experiment_config("tiny", overrides)
     plan = plan_demos(config, 2, seed=7)
     memory = generate_in_memory(plan)
     argv = ["demos", "--config", "tiny", "--num", "2", "--seed", "7", "--out", out, "--no-progress"]

@@ -14,10 +14,10 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from sim import env
-from sim.jackal import constants, load_model
-from sim.render import RenderSpec, camera_rays
-from sim.worlds import BOX, EMPTY, make_world, stack_worlds, world_in_axes
+from sim.world import env
+from sim.world.jackal import constants, load_model
+from sim.world.render import RenderSpec, camera_rays
+from sim.world.worlds import BOX, EMPTY, make_world, stack_worlds, world_in_axes
 from vrlpap_jax.camera import jackal_calibration, scaled_calibration
 from vrlpap_jax.lidar import LidarSpec
 

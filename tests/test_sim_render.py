@@ -13,9 +13,9 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 from scipy import ndimage
 
-from sim import render as rd
-from sim import textures as tex
-from sim import worlds as wl
+from sim.world import render as rd
+from sim.world import textures as tex
+from sim.world import worlds as wl
 from vrlpap_jax.camera import jackal_calibration, project_ground, scaled_calibration
 from vrlpap_jax.projection import BevSpec, bev_ground_points, warp_to_bev
 
@@ -124,7 +124,7 @@ def test_marker_lands_on_projected_pixel(base_world, render, camera, calibration
         np.testing.assert_allclose(centroid, cv2_project(calibration, [[*centre_base, 0.0]])[0], atol=MARKER_TOL_PX)
     # Pixel by pixel: a pixel centre clearly inside the projected marker outline is the marker,
     # one clearly outside is not. A lone cell reads as the curved diamond (1 - |dx|)(1 - |dy|)
-    # > 1/2 in cell units (sim.worlds.blend_at); its outline, 400 points, projected.
+    # > 1/2 in cell units (sim.world.worlds.blend_at); its outline, 400 points, projected.
     dx = np.linspace(-0.5, 0.5, 200)
     dy = 1 - 0.5 / (1 - np.abs(dx))
     edge = np.concatenate([np.stack([dx, dy], -1), np.stack([dx[::-1], -dy[::-1]], -1)])

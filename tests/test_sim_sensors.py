@@ -11,9 +11,9 @@ import pytest
 from hypothesis import assume, given, settings
 from hypothesis import strategies as st
 
-from sim import lidar as ld
-from sim import odometry as od
-from sim import worlds as wl
+from sim.world import lidar as ld
+from sim.world import odometry as od
+from sim.world import worlds as wl
 from vrlpap_jax.lidar import LidarSpec, scan_to_points
 
 RANGE_TOL_M = 2e-3  # lidar vs the NumPy reference (its bisection stops at 1e-5 m; float32 ranges)

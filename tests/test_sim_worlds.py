@@ -13,8 +13,8 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from sim import textures as tex
-from sim import worlds as wl
+from sim.world import textures as tex
+from sim.world import worlds as wl
 from vrlpap_jax.errors import VrlpapError
 
 SHARED = Path(__file__).resolve().parents[1].parent / "shared"

@@ -14,16 +14,15 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from configs.base import Config
 from vrlpap_jax.camera import jackal_calibration, scaled_calibration
 from vrlpap_jax.checkpoint import CheckpointError, latest_step
 from vrlpap_jax.cli import main
-from vrlpap_jax.config import config_from_dict, load_config
-from vrlpap_jax.detour_demos import labelled_patches, preference_demos, procedural_class_tiles
+from vrlpap_jax.config import RobotConfig, config_from_dict, load_config
 from vrlpap_jax.inference import load_run
 from vrlpap_jax.io.demo import write_demo
 from vrlpap_jax.io.images import write_image
 from vrlpap_jax.models import init_params, model_functions
+from vrlpap_jax.testing import labelled_patches, preference_demos, procedural_class_tiles
 from vrlpap_jax.training import (
     Progress,
     batch_losses,
@@ -87,7 +86,7 @@ def run(setup, tmp_path_factory):
 def test_run_directory_holds_config_metrics_and_checkpoints(run, setup):
     config = setup[3]
     doc = json.loads((run.run_dir / "config.json").read_text())
-    assert config_from_dict(Config, doc["config"]) == config
+    assert config_from_dict(RobotConfig, doc["config"]) == config
     info = json.loads((run.run_dir / "run.json").read_text())
     assert info["num_triplets"] > 0 and [m["kept"] for m in info["mining"]] == [True] * 3
     lines = [json.loads(x) for x in (run.run_dir / "metrics.jsonl").read_text().splitlines()]
@@ -219,7 +218,7 @@ SHARDED_SCRIPT = textwrap.dedent("""
     import jax, jax.numpy as jnp, numpy as np
     from vrlpap_jax.camera import jackal_calibration, scaled_calibration
     from vrlpap_jax.config import load_config
-    from vrlpap_jax.detour_demos import preference_demos, procedural_class_tiles
+    from vrlpap_jax.testing import preference_demos, procedural_class_tiles
     from vrlpap_jax.models import init_params, model_functions
     from vrlpap_jax.training import device_data, make_mesh, make_optimizer, make_state, make_train_call
     from vrlpap_jax.training import replicate, trainable_part

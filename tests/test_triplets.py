@@ -12,10 +12,10 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from vrlpap_jax.camera import jackal_calibration, scaled_calibration
-from vrlpap_jax.detour_demos import detour_poses, procedural_class_tiles, render_demo, square_world
 from vrlpap_jax.errors import DemoFormatError
 from vrlpap_jax.io.demo import load_demo, write_demo
 from vrlpap_jax.projection import PatchSpec, project_patch
+from vrlpap_jax.testing import detour_poses, procedural_class_tiles, render_demo, square_world
 from vrlpap_jax.triplets import (
     NoTripletsError,
     TripletConfig,

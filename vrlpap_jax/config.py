@@ -1,14 +1,23 @@
-"""Configs: frozen dataclasses built by one Python file per use under configs/.
+"""Configs: frozen dataclasses, one Python module per use, loaded by name.
 
-A config file defines `get_config()` returning the config object. `load_config` finds it by
-name (`tiny` -> configs/tiny.py) or path; `apply_overrides` changes single fields from the
-command line (`train.learning_rate=3e-4`, `tiles.patch.size_px=32`); `save_config` writes the
-resolved config as JSON next to an output, and `config_from_dict` reads it back.
+Two kinds, one per side of the house (docs/architecture.md):
+
+- the **robot config** (`RobotConfig`, here): camera, tiles, model, triplets, training, planner,
+  bag import: everything a robot needs. Built-in ones are the modules `configs.robot.<name>`
+  (default, tiny, full); loading one imports no simulator.
+- the **experiment config** (`sim.config.ExperimentConfig`): a robot config plus the simulator
+  and evaluation sections, in `configs.experiment.<name>`.
+
+A config module defines `get_config()`. `load_config` finds it by name (`tiny` ->
+configs.robot.tiny), by path to a `.py` file, or takes a `config.json` that `save_config` wrote
+(the resolved config saved next to every output); `apply_overrides` changes single fields from
+the command line (`train.learning_rate=3e-4`, `tiles.patch.size_px=32`).
 """
 
 from __future__ import annotations
 
 import dataclasses
+import importlib
 import importlib.util
 import json
 import os
@@ -18,31 +27,77 @@ from pathlib import Path
 
 import yaml
 
+import configs
+from vrlpap_jax.calibration import CameraConfig
 from vrlpap_jax.errors import ConfigError
 from vrlpap_jax.io.atomic import atomic_write_text
+from vrlpap_jax.io.bags import BagImportConfig
+from vrlpap_jax.models import ModelConfig
+from vrlpap_jax.planner.config import PlannerConfig
+from vrlpap_jax.projection import BevSpec, TileSpec
+from vrlpap_jax.training import TrainConfig
+from vrlpap_jax.triplets import TripletConfig
 
-CONFIG_DIR = Path(__file__).resolve().parent.parent / "configs"
+
+@dataclasses.dataclass(frozen=True)
+class RobotConfig:
+    """Everything the robot side needs; each section is the config dataclass of the module that uses it,
+    with its fields commented there."""
+
+    seed: int = 0  # root of every random key in a run
+    camera: CameraConfig = CameraConfig()  # the robot's camera (vrlpap_jax/calibration.py)
+    bev: BevSpec = BevSpec()  # bird's-eye views for people to look at (vrlpap_jax/projection.py)
+    tiles: TileSpec = TileSpec()  # patch size and the per-frame tile grid (vrlpap_jax/projection.py)
+    planner: PlannerConfig = PlannerConfig()  # arcs, costs, robot limits, cost map (vrlpap_jax/planner/config.py)
+    model: ModelConfig = ModelConfig()  # f_vis and J_c dimensions (vrlpap_jax/models.py)
+    triplets: TripletConfig = TripletConfig()  # triplet mining from demos (vrlpap_jax/triplets.py)
+    train: TrainConfig = TrainConfig()  # losses, optimiser, steps, checkpoints (vrlpap_jax/training.py)
+    bag_import: BagImportConfig = BagImportConfig()  # ROS bag -> demos: rate, clocks, splits (vrlpap_jax/io/bags.py)
 
 
-def config_path(name_or_path: str) -> Path:
+def robot_part(config) -> RobotConfig:
+    """The RobotConfig inside a config of any kind (an experiment config extends it)."""
+    if type(config) is RobotConfig:
+        return config
+    return RobotConfig(**{f.name: getattr(config, f.name) for f in dataclasses.fields(RobotConfig)})
+
+
+def _config_module(name_or_path: str, package: str) -> types.ModuleType:
     path = Path(name_or_path)
     if path.suffix == ".py":
-        return path
-    return CONFIG_DIR / f"{name_or_path}.py"
+        if not path.is_file():
+            raise ConfigError(f"{path}: no such config file")
+        spec = importlib.util.spec_from_file_location(f"vrlpap_config_{path.stem}", path)
+        module = importlib.util.module_from_spec(spec)
+        spec.loader.exec_module(module)
+        return module
+    known = configs.builtin(package)
+    if name_or_path not in known:
+        raise ConfigError(f"--config {name_or_path}: no such config (built-in: {', '.join(known)}; or a path to a "
+                          f".py file defining get_config(), or to a config.json written by vrlpap)")
+    return importlib.import_module(f"{package}.{name_or_path}")
 
 
-def load_config(name_or_path: str = "default", overrides: typing.Sequence[str] = ()):
-    """Runs the config file's `get_config()` and applies `overrides` ("a.b=value")."""
-    path = config_path(name_or_path)
-    if not path.is_file():
-        known = sorted(p.stem for p in CONFIG_DIR.glob("*.py") if not p.stem.startswith("_"))
-        raise ConfigError(f"{path}: no such config file (built-in configs: {', '.join(known)})")
-    spec = importlib.util.spec_from_file_location(f"vrlpap_config_{path.stem}", path)
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
-    if not hasattr(module, "get_config"):
-        raise ConfigError(f"{path}: a config file must define get_config()")
-    return apply_overrides(module.get_config(), overrides)
+def load_config(name_or_path: str = "default", overrides: typing.Sequence[str] = (), *,
+                config_type: type = RobotConfig, package: str = "configs.robot"):
+    """The config named `name_or_path` (a module of `package`, a .py file, or a saved config.json) as a
+    `config_type`, with `overrides` ("a.b=value") applied. A richer config (an experiment config asked
+    for as a robot config) gives its robot part."""
+    if Path(name_or_path).suffix == ".json":
+        config = read_saved_config(name_or_path, config_type)
+    else:
+        module = _config_module(name_or_path, package)
+        if not hasattr(module, "get_config"):
+            raise ConfigError(f"{module.__file__}: a config file must define get_config()")
+        config = module.get_config()
+        if config_type is RobotConfig and isinstance(config, RobotConfig):
+            config = robot_part(config)
+        elif type(config) is RobotConfig and issubclass(config_type, RobotConfig):
+            config = config_type.extend(config)  # a robot config run with the default world-side sections
+        if not isinstance(config, config_type):
+            raise ConfigError(f"{module.__file__}: get_config() returned a {type(config).__name__}, expected a "
+                              f"{config_type.__name__}")
+    return apply_overrides(config, overrides)
 
 
 def _coerce(value: str, current, field: str):
@@ -99,6 +154,22 @@ def save_config(config, path: str | os.PathLike) -> Path:
     """Writes the resolved config as JSON (atomically)."""
     doc = {"type": f"{type(config).__module__}.{type(config).__qualname__}", "config": config_to_dict(config)}
     return atomic_write_text(path, json.dumps(doc, indent=2, default=str))
+
+
+def read_saved_config(path: str | os.PathLike, config_type: type = RobotConfig):
+    """A config.json written by `save_config`, as `config_type` (sections it does not have are dropped,
+    so a saved experiment config serves as a robot config)."""
+    try:
+        doc = json.loads(Path(path).read_text())
+    except FileNotFoundError as e:
+        raise ConfigError(f"{path}: no such config file") from e
+    except (OSError, ValueError) as e:
+        raise ConfigError(f"{path}: not a config JSON written by vrlpap ({e})") from e
+    if not isinstance(doc, dict) or not isinstance(doc.get("config"), dict):
+        raise ConfigError(f"{path}: expected a JSON object with a \"config\" object (a config.json written by vrlpap)")
+    names = {f.name for f in dataclasses.fields(config_type)}
+    data = {k: v for k, v in doc["config"].items() if k in names or config_type is not RobotConfig}
+    return config_from_dict(config_type, data, str(path))
 
 
 def config_from_dict(cls, data: dict, where: str = "config"):

@@ -32,8 +32,8 @@ from flax import struct
 from scipy import ndimage
 
 from sim.config import DemonstratorConfig
-from sim.jackal import constants
-from sim.worlds import World, obstacle_distance, world_bounds
+from sim.world.jackal import constants
+from sim.world.worlds import World, obstacle_distance, world_bounds
 from vrlpap_jax.errors import VrlpapError
 
 # Cells of zero hidden cost still cost this much per metre, so that among equally cheap routes the
@@ -51,7 +51,7 @@ class CostGrid:
     cost: (rows, cols) float64 cost per metre of each cell (blended over hybrid cells).
     forbidden: (rows, cols) bool, cells the robot's centre must not enter (unsafe terrain and
     obstacles, grown as the module docstring says, and a band along the map edge).
-    Cell [r, c] covers origin_m + (c, r) * cell_m (sim.worlds convention).
+    Cell [r, c] covers origin_m + (c, r) * cell_m (sim.world.worlds convention).
     """
 
     cost: np.ndarray

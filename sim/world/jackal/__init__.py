@@ -4,7 +4,7 @@
 
 Obstacles are a fixed number of static geoms on the world body (a "slot" each: boxes for
 benches and tables, cylinders for trees, bollards and boulders), so one compiled MJX step serves
-every world: `sim.env` moves and resizes the slots per world (batched geom_pos / geom_size /
+every world: `sim.world.env` moves and resizes the slots per world (batched geom_pos / geom_size /
 geom_quat) and parks unused ones far below the ground. The slots hold the obstacles nearest the
 robot, refreshed every control period, so a world's 64 obstacles cost the physics only a few
 collision pairs (the robot moves at most 0.2 m per period).
@@ -17,7 +17,7 @@ import dataclasses
 import mujoco
 import numpy as np
 
-from sim.jackal import constants
+from sim.world.jackal import constants
 
 # Unused obstacle slots are parked here (far away and below the floor), where nothing touches them.
 PARK_XYZ = (-1.0e4, -1.0e4, -50.0)

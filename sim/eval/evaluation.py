@@ -3,7 +3,7 @@
 `run_evaluation(config, out_dir)` is the project's main job, end to end:
 
 1. demos: the hidden-preference demonstrator drives `eval.train_demos` episodes in each kind of
-   world of `eval.train_worlds` (simulated in memory, `sim.generate`);
+   world of `eval.train_worlds` (simulated in memory, `sim.demos.generate`);
 2. training: VRL-PAP (f_vis + J_c, `vrlpap_jax.training`) on those demos, unlabelled; the
    segmentation baseline (same backbone) on their ground-truth terrain labels;
 3. Table 1: four evaluation trajectories in a campus world the training never saw (start, goal
@@ -35,21 +35,21 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from sim import env
-from sim.baselines import (
-    SegmentationConfig,
+from sim.config import EvalConfig
+from sim.demos.demonstrator import Episode, choose_episodes, cost_grid, grid_graph, plan_route
+from sim.demos.generate import generate_in_memory, plan_demos, world_options
+from sim.eval.baselines import (
     graph_route,
     labelled_tiles,
     navigation_graph,
     segmentation_cost_fn,
     train_classifier,
 )
-from sim.demonstrator import Episode, choose_episodes, cost_grid, grid_graph, plan_route
-from sim.episode import EpisodeSpec, episode_inputs, episode_summary, run_episode
-from sim.generate import generate_in_memory, plan_demos, world_options
-from sim.metrics import avoided_classes, distance_cdf, hausdorff, off_path_seconds, path_length_m, within_fraction
-from sim.operator import OperatorConfig
-from sim.worlds import DEFAULT_COSTS, World, make_world, terrain_at
+from sim.eval.episode import EpisodeSpec, episode_inputs, episode_summary, run_episode
+from sim.eval.metrics import avoided_classes, distance_cdf, hausdorff, off_path_seconds, path_length_m, within_fraction
+from sim.eval.operator import OperatorConfig
+from sim.world import env
+from sim.world.worlds import DEFAULT_COSTS, World, make_world, terrain_at
 from vrlpap_jax.calibration import calibration_from_config
 from vrlpap_jax.config import save_config
 from vrlpap_jax.errors import VrlpapError
@@ -59,31 +59,6 @@ from vrlpap_jax.projection import TileSpec, tile_frame
 
 PLANNERS = ("vrlpap", "segmentation", "annotated_geometric", "pure_geometric")
 TABLE_METRICS = ("hausdorff_m", "hausdorff_max_m", "off_path_s", "interventions")
-
-
-@dataclasses.dataclass(frozen=True)
-class EvalConfig:
-    """The closed-loop evaluation (`vrlpap eval`)."""
-
-    train_worlds: tuple[str, ...] = ("campus", "park")  # world kinds of the training demos
-    train_demos: int = 8  # demos per training world kind (each at most sim.episode_s long)
-    world_seed: int = 777  # seed of the evaluation worlds (training worlds use other seeds)
-    trajectories: int = 4  # evaluation trajectories in campus (Table 1)
-    trials: int = 2  # trials per trajectory and planner (sensor noise, exposure and odometry differ)
-    trajectory_s: float = 60.0  # time limit of one evaluation trajectory
-    carrot_m: float = 2.0  # annotated geometric: look-ahead along its navigation-graph route
-    operator: OperatorConfig = OperatorConfig()  # interventions: collision, unsafe terrain, no progress
-    segmentation: SegmentationConfig = SegmentationConfig()  # the supervised baseline's training
-    park_trajectories: int = 2  # park trajectories for the distance CDF
-    adapt_world: str = "campus-novel"  # world with a terrain the training never saw
-    adapt_demos: int = 3  # fine-tuning demos in it (the paper: 3)
-    adapt_demo_s: float = 20.0  # length limit of each, so the total stays <= 60 s
-    adapt_steps: int = 300  # fine-tuning steps per phase (f_vis, then J_c)
-    adapt_trajectories: int = 2  # evaluation trajectories across the novel terrain
-    extended_world_size_m: float = 80.0  # side of the park of the extended run
-    extended_goals: int = 4  # sequential goals of the extended run
-    extended_s: float = 600.0  # time limit of the extended run
-    within_m: float = 1.0  # "within 1 m of the reference"
 
 
 @dataclasses.dataclass
@@ -316,7 +291,7 @@ def train_segmentation(config, demos, worlds: dict, class_names: tuple[str, ...]
 
 def run_evaluation(config, out_dir: str | os.PathLike) -> dict:
     """Runs everything (see the module docstring) and writes the report into out_dir."""
-    from sim import report as report_mod
+    from sim.eval import report as report_mod
     from vrlpap_jax.inference import load_run
     from vrlpap_jax.training import train
 

@@ -126,7 +126,7 @@ def render_demo(name: str, world: World, calibration: Calibration, poses: np.nda
                              for i in range(0, len(poses), 64)])
     return InMemoryDemo(name=name, frames_rgb=frames, timestamps_s=np.arange(len(poses)) * dt_s,
                         odom_poses=np.asarray(poses, np.float64), calibration=calibration,
-                        provenance=provenance or {"source": "vrlpap_jax.detour_demos"},
+                        provenance=provenance or {"source": "vrlpap_jax.testing"},
                         ground_truth_arrays={"true_poses": np.asarray(poses, np.float64),
                                              "terrain_labels": world.label_at(poses[:, :2])})
 

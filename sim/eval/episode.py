@@ -26,9 +26,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from sim import env
-from sim.jackal import constants
-from sim.operator import (
+from sim.eval.operator import (
     NO_INTERVENTION,
     OperatorConfig,
     operator_init,
@@ -36,7 +34,9 @@ from sim.operator import (
     pose_on_reference,
     project_to_reference,
 )
-from sim.worlds import World, is_unsafe_at, obstacle_distance, terrain_at
+from sim.world import env
+from sim.world.jackal import constants
+from sim.world.worlds import World, is_unsafe_at, obstacle_distance, terrain_at
 from vrlpap_jax.projection import base_to_world, world_to_base
 
 
@@ -66,7 +66,7 @@ class EpisodeLog(NamedTuple):
     pose: jax.Array  # (T, 3) true world pose
     terrain: jax.Array  # (T,) int32 class id under the robot
     command: jax.Array  # (T, 2) (v, omega) the planner sent
-    intervention: jax.Array  # (T,) int32 operator reason (sim.operator), 0 = none
+    intervention: jax.Array  # (T,) int32 operator reason (sim.eval.operator), 0 = none
     done: jax.Array  # (T,) bool: the last goal was reached at or before this tick
     time_s: jax.Array  # (T,) simulated seconds since the start
 

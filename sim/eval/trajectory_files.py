@@ -27,9 +27,9 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from sim import env
-from sim.episode import collides
-from sim.worlds import World, terrain_at, world_bounds, world_image, world_to_image_px
+from sim.eval.episode import collides
+from sim.world import env
+from sim.world.worlds import World, terrain_at, world_bounds, world_image, world_to_image_px
 from vrlpap_jax.camera import Camera
 from vrlpap_jax.io.atomic import atomic_write_text
 from vrlpap_jax.io.images import write_image

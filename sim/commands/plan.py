@@ -5,8 +5,7 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
-from sim.commands import WORLD_CHOICES
-from vrlpap_jax.commands import add_config_arguments, config_from_args
+from sim.commands import WORLD_CHOICES, add_experiment_arguments, experiment_config_from_args
 from vrlpap_jax.errors import VrlpapError
 
 
@@ -28,7 +27,7 @@ def register_plan(sub) -> None:
     p.add_argument("--seconds", type=float, default=60.0, help="longest drive in simulated seconds (default 60)")
     p.add_argument("--seed", type=int, help="world seed and sensor noise (default: the config's seed)")
     p.add_argument("--no-progress", action="store_true", help="no progress lines")
-    add_config_arguments(p)
+    add_experiment_arguments(p)
     p.set_defaults(run=run_plan)
 
 
@@ -38,15 +37,15 @@ def run_plan(args: argparse.Namespace) -> int:
     import jax
     import numpy as np
 
-    from sim import env
-    from sim.closed_loop import DriveSpec, make_drive, write_outputs
-    from sim.generate import world_options
-    from sim.worlds import make_world, obstacle_distance, sample_start_goal, world_bounds
+    from sim.demos.generate import world_options
+    from sim.eval.trajectory_files import DriveSpec, make_drive, write_outputs
+    from sim.world import env
+    from sim.world.worlds import make_world, obstacle_distance, sample_start_goal, world_bounds
     from vrlpap_jax.calibration import calibration_from_config
     from vrlpap_jax.config import save_config
     from vrlpap_jax.planner import make_planner
 
-    config = config_from_args(args)
+    config = experiment_config_from_args(args)
     if not args.geometric and args.run_dir is None:
         raise VrlpapError("--run RUN is needed (a training run directory), or --geometric for the planner without "
                           "the learned cost")

@@ -8,8 +8,8 @@ from pathlib import Path
 
 import numpy as np
 
-from sim.demonstrator import Episode
-from sim.worlds import World, legend_image, world_image, world_to_image_px
+from sim.demos.demonstrator import Episode
+from sim.world.worlds import World, legend_image, world_image, world_to_image_px
 from vrlpap_jax.io.atomic import atomic_write_bytes
 
 PX_PER_M = 12.0  # map resolution of the picture

@@ -1,12 +1,10 @@
-"""CI-sized: a 320x180 image, small patches, so everything compiles and runs in seconds on 2 CPUs."""
+"""CI-sized robot: a 320x180 image, small patches and nets, so everything compiles and runs in seconds on
+2 CPUs."""
 
 import dataclasses
 
-from configs.base import Config
-from sim.baselines import SegmentationConfig
-from sim.config import DemonstratorConfig, SimConfig
-from sim.evaluation import EvalConfig
 from vrlpap_jax.calibration import CameraConfig
+from vrlpap_jax.config import RobotConfig
 from vrlpap_jax.io.align import SplitConfig
 from vrlpap_jax.io.bags import BagImportConfig
 from vrlpap_jax.models import ModelConfig
@@ -16,9 +14,9 @@ from vrlpap_jax.training import TrainConfig
 from vrlpap_jax.triplets import TripletConfig
 
 
-def get_config() -> Config:
+def get_config() -> RobotConfig:
     return dataclasses.replace(
-        Config(),
+        RobotConfig(),
         camera=CameraConfig(image_scale=0.25),  # 1280x720 -> 320x180
         tiles=TileSpec(x_range_m=(0.6, 3.0), y_range_m=(-1.2, 1.2), patch=PatchSpec(size_px=16, resolution_m=0.025)),
         planner=PlannerConfig(num_arcs=11, samples_per_arc=24, horizon_m=3.0, costmap_size_m=7.0,
@@ -28,10 +26,4 @@ def get_config() -> Config:
         train=TrainConfig(batch_size=64, vis_steps=300, cost_steps=200, steps_per_call=50, warmup_steps=20,
                           checkpoint_every_steps=250, progress=False),
         bag_import=BagImportConfig(max_rate_hz=5.0, split=SplitConfig(min_frames=5, min_length_m=0.2)),
-        sim=SimConfig(world_size_m=20.0, max_obstacles=16, texture_px=64, episode_s=15.0, num_worlds=2,
-                      frames_per_chunk=25, demonstrator=DemonstratorConfig(min_straight_m=4.0, pair_attempts=60)),
-        eval=EvalConfig(train_demos=2, trajectories=2, trials=1, trajectory_s=20.0, park_trajectories=1,
-                        adapt_demos=3, adapt_demo_s=10.0, adapt_steps=30, adapt_trajectories=1,
-                        extended_world_size_m=40.0, extended_s=90.0,
-                        segmentation=SegmentationConfig(steps=60, batch_size=64)),
     )

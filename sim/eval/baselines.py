@@ -21,7 +21,7 @@ from scipy.sparse import coo_matrix
 from scipy.sparse.csgraph import dijkstra
 from skimage.morphology import skeletonize
 
-from sim.worlds import World, obstacle_distance, terrain_at, world_bounds
+from sim.world.worlds import World, obstacle_distance, terrain_at, world_bounds
 from vrlpap_jax.camera import Camera
 from vrlpap_jax.models import ModelConfig, VisualEmbedding
 from vrlpap_jax.projection import PatchSpec, base_to_world, extract_patches

@@ -2,7 +2,7 @@
 
 Closed loop (for planners and evaluation; everything jit- and vmap-ready):
 
-    from sim import env
+    from sim.world import env
     sim = env.make_sim(config.sim, calibration)        # host, once: robot, camera rays, sensor specs
     state, obs = env.reset(sim, world, pose, key)      # robot at rest at pose (x, y, theta) in world
     state, obs = env.step(sim, world, state, command)  # hold (v m/s, omega rad/s) for 1 / camera_hz s
@@ -13,9 +13,9 @@ Closed loop (for planners and evaluation; everything jit- and vmap-ready):
     batched = jax.vmap(env.step, in_axes=(None, world_in_axes(worlds), 0, 0))   # many robots
 
 `step` = `advance` (physics and odometry) then `sense` (camera, lidar); call them separately to
-skip rendering. The odometry pose starts at the true pose and drifts (sim.odometry); the true
+skip rendering. The odometry pose starts at the true pose and drifts (sim.world.odometry); the true
 pose, velocity and terrain are ground truth for evaluation. `obs.frame` is what the robot's
-camera sees (sim.render, the calibration's lens distortion applied).
+camera sees (sim.world.render, the calibration's lens distortion applied).
 
 Physics (MJX, `impl="jax"`, 100 Hz by default): the robot is `sim/jackal/jackal.xml`, a 17 kg
 skid-steer on four sphere wheels driven by velocity motors (left pair, right pair). A command
@@ -35,11 +35,11 @@ import mujoco
 from flax import struct
 from mujoco import mjx
 
-from sim.jackal import PARK_HALF_SIZE, ModelIds, constants, load_model, park_position
-from sim.lidar import lidar_scan
-from sim.odometry import OdometryNoise, odometry_step, relative_pose
-from sim.render import CameraRays, RenderSpec, base_from_camera_of, camera_rays, render_rays
-from sim.worlds import BOX, CYLINDER, World, blend_at, obstacle_sdf, terrain_at, world_in_axes
+from sim.world.jackal import PARK_HALF_SIZE, ModelIds, constants, load_model, park_position
+from sim.world.lidar import lidar_scan
+from sim.world.odometry import OdometryNoise, odometry_step, relative_pose
+from sim.world.render import CameraRays, RenderSpec, base_from_camera_of, camera_rays, render_rays
+from sim.world.worlds import BOX, CYLINDER, World, blend_at, obstacle_sdf, terrain_at, world_in_axes
 from vrlpap_jax.camera import Calibration
 from vrlpap_jax.lidar import LidarSpec
 
@@ -91,7 +91,7 @@ class Robot:
     @classmethod
     def create(cls, box_slots: int = 4, cylinder_slots: int = 4, physics_hz: int = 100,
                control_hz: int = 10) -> Robot:
-        """The Jackal with obstacle slots (`sim.jackal.load_model`), physics step 1 / physics_hz."""
+        """The Jackal with obstacle slots (`sim.world.jackal.load_model`), physics step 1 / physics_hz."""
         if physics_hz < 100 or physics_hz % control_hz:
             raise ValueError(f"physics_hz must be >= 100 and a multiple of control_hz, got {physics_hz}/{control_hz}")
         model, ids = load_model(box_slots, cylinder_slots)
@@ -178,7 +178,7 @@ def world_model(robot: Robot, model: mjx.Model, world: World, xy: jax.Array) -> 
 def batched_model(robot: Robot, worlds: World, xy: jax.Array) -> tuple[mjx.Model, mjx.Model]:
     """N worlds' models as one MJX model with a leading world axis on the per-world fields.
 
-    worlds: a batch from `sim.worlds.stack_worlds`; xy: (N, 2) where each robot starts. Returns
+    worlds: a batch from `sim.world.worlds.stack_worlds`; xy: (N, 2) where each robot starts. Returns
     (model, in_axes): `jax.vmap(f, in_axes=(in_axes, ...))(model, ...)` runs f on each world's
     model (the MuJoCo Playground domain-randomisation pattern; only BATCHED_FIELDS carry the
     world axis).
@@ -269,7 +269,7 @@ class Sim:
     sensor settings. Build once on the host with `make_sim`; pass to the pure `reset` / `step`."""
 
     robot: Robot
-    rays: CameraRays  # per-pixel rays of the robot's camera (sim.render.camera_rays)
+    rays: CameraRays  # per-pixel rays of the robot's camera (sim.world.render.camera_rays)
     render: RenderSpec = struct.field(pytree_node=False)
     lidar: LidarSpec = struct.field(pytree_node=False)
     odometry: OdometryNoise = struct.field(pytree_node=False)

@@ -5,7 +5,7 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
-from vrlpap_jax.commands import add_config_arguments, config_from_args
+from sim.commands import add_experiment_arguments, experiment_config_from_args
 
 
 def register_eval(sub) -> None:
@@ -14,12 +14,12 @@ def register_eval(sub) -> None:
                                    "planner closed loop in unseen worlds and writes REPORT/report.md, "
                                    "REPORT/results.json and figures.")
     p.add_argument("--out", type=Path, required=True, help="report directory (created)")
-    add_config_arguments(p)
+    add_experiment_arguments(p)
     p.set_defaults(run=run_eval)
 
 
 def run_eval(args: argparse.Namespace) -> int:
-    from sim.evaluation import run_evaluation
+    from sim.eval.evaluation import run_evaluation
 
-    run_evaluation(config_from_args(args), args.out)
+    run_evaluation(experiment_config_from_args(args), args.out)
     return 0

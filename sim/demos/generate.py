@@ -5,10 +5,10 @@
     paths = generate_to_disk(config, plan, out_dir)   # demos in the on-disk format
 
 A batch is `sim.num_worlds` worlds x `sim.episodes_per_world` episodes (B robots). Per batch the
-host makes the worlds (`sim.worlds.make_world`, seeds from the run seed) and plans each episode
-(`sim.demonstrator.choose_episodes`); then `rollout_chunk` advances all B robots by
+host makes the worlds (`sim.world.worlds.make_world`, seeds from the run seed) and plans each episode
+(`sim.demos.demonstrator.choose_episodes`); then `rollout_chunk` advances all B robots by
 `frames_per_chunk` frames in one `jax.jit` of a `lax.scan` over frames, `vmap`ped over robots:
-per frame it senses (camera at camera_hz with `sim.render`, lidar, odometry), lets the
+per frame it senses (camera at camera_hz with `sim.world.render`, lidar, odometry), lets the
 demonstrator choose (v, omega) and steps the MJX physics physics_hz / camera_hz times. The
 batch axis is sharded over all local devices (`jax.sharding.Mesh` over `jax.devices()`, padded to
 a multiple of the device count); the host pulls each chunk's frames and hands them on (in memory,
@@ -43,9 +43,8 @@ import numpy as np
 from flax import struct
 from jax.sharding import Mesh, NamedSharding, PartitionSpec
 
-from sim import env
 from sim.config import SimConfig
-from sim.demonstrator import (
+from sim.demos.demonstrator import (
     DriverState,
     Episode,
     Route,
@@ -55,8 +54,9 @@ from sim.demonstrator import (
     driver_init,
     pad_route,
 )
-from sim.textures import parse_assignments
-from sim.worlds import World, make_world, stack_worlds, world_class_names, world_in_axes
+from sim.world import env
+from sim.world.textures import parse_assignments
+from sim.world.worlds import World, make_world, stack_worlds, world_class_names, world_in_axes
 from vrlpap_jax.calibration import calibration_from_config
 from vrlpap_jax.camera import Calibration
 from vrlpap_jax.config import config_to_dict
@@ -499,7 +499,7 @@ def generate_to_disk(plan: Plan, out_dir: str | os.PathLike, progress: bool = Tr
     """Simulates the plan and writes each demo under out_dir (`vrlpap_jax.io.demo.write_demo`), with
     ground truth and provenance, plus a picture per demo when sim.pictures. Frames are encoded by a
     thread pool as chunks arrive and staged in out_dir/.staging, so memory holds one chunk."""
-    from sim.pictures import demo_picture
+    from sim.demos.pictures import demo_picture
 
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)

@@ -8,7 +8,7 @@ first footprint it enters, `spec.range_max_m` when it hits nothing within range 
 `scan_to_points`), and 0 when the sensor is inside a footprint.
 
 Jit- and vmap-ready: `jax.vmap(lidar_scan, in_axes=(None, 0, None))` over poses, or over a
-batched World with `sim.worlds.world_in_axes`.
+batched World with `sim.world.worlds.world_in_axes`.
 """
 
 from __future__ import annotations
@@ -16,7 +16,7 @@ from __future__ import annotations
 import jax
 import jax.numpy as jnp
 
-from sim.worlds import BOX, CYLINDER, World
+from sim.world.worlds import BOX, CYLINDER, World
 from vrlpap_jax.lidar import LidarSpec
 from vrlpap_jax.projection import base_to_world
 

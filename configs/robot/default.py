@@ -1,38 +1,32 @@
-"""The embedded default: the main job (`vrlpap eval`) end to end in <= 30 minutes on a 2-core CPU.
+"""The robot side of the embedded default: the main job (`vrlpap eval`) end to end in <= 30 minutes on
+a 2-core CPU (configs/experiment/default.py adds the simulator and the evaluation).
 
-The paper-sized setup (1280x720 camera, 40 px patches at 1 cm, the reference network, more demos
-and trials) is configs/full.py, for a GPU. What is smaller here and why:
+The paper-sized setup (1280x720 camera, 40 px patches at 1 cm, the reference network) is
+configs/robot/full.py, for a GPU. What is smaller here and why:
 - camera at quarter resolution (320x180): rendering and patch cutting scale with pixels;
 - patches of 16 px at 2.5 cm (still 0.4 m of ground, the paper's size): at 320x180 the camera
   has about 2 cm/px at 3 m, so 1 cm patches would only interpolate;
 - f_vis with the reference layout but narrower (8/16 channels, 64-wide dense layers), trained
   for 500 + 300 steps of 128 triplets: XLA's CPU convolutions train the reference net at under
-  100 triplets/s on 2 cores, so the reference net is for the GPU;
-- 2 x 8 demos of <= 40 s, 4 evaluation trajectories x 2 trials.
+  100 triplets/s on 2 cores, so the reference net is for the GPU.
 """
 
 import dataclasses
 
-from configs.base import Config
-from sim.config import SimConfig
-from sim.evaluation import EvalConfig
 from vrlpap_jax.calibration import CameraConfig
+from vrlpap_jax.config import RobotConfig
 from vrlpap_jax.models import ModelConfig
 from vrlpap_jax.planner.config import PlannerConfig
 from vrlpap_jax.projection import PatchSpec, TileSpec
 from vrlpap_jax.training import TrainConfig
 
 
-def get_config() -> Config:
+def get_config() -> RobotConfig:
     return dataclasses.replace(
-        Config(),
+        RobotConfig(),
         camera=CameraConfig(image_scale=0.25),
         tiles=TileSpec(x_range_m=(0.6, 4.2), y_range_m=(-2.0, 2.0), patch=PatchSpec(size_px=16, resolution_m=0.025)),
         model=ModelConfig(conv_features=(8, 16), dense_features=(64, 64), cost_features=(16, 16, 8)),
         planner=PlannerConfig(samples_per_arc=40, weight_preference=8.0),
         train=TrainConfig(batch_size=128, vis_steps=500, cost_steps=300, progress=False),
-        sim=SimConfig(episode_s=40.0, num_worlds=4, texture_px=128),
-        eval=EvalConfig(train_demos=8, trajectories=4, trials=2, trajectory_s=60.0, park_trajectories=2,
-                        adapt_demos=3, adapt_demo_s=20.0, adapt_steps=300, adapt_trajectories=2,
-                        extended_world_size_m=100.0, extended_s=600.0),
     )

@@ -34,7 +34,7 @@ import numpy as np
 from flax import struct
 from scipy import ndimage
 
-from sim import textures as tex
+from sim.world import textures as tex
 from vrlpap_jax.errors import VrlpapError
 
 WORLD_NAMES = ("campus", "park", "campus-novel", "park-novel")
@@ -83,7 +83,7 @@ class World:
       m, obstacle_rgb (K, 3) float32 colour.
     Canopies (K,): canopy_xy (K, 2), canopy_radius (K,) (0: none), canopy_z (K, 2) bottom, top m.
     Textures: texture_mips (C, M, 3) uint8, the packed mip pyramids of (T, T) textures
-      (`sim.textures.build_mips`), texel [row, col] at origin_m + (col, row) * texture_m, tiled.
+      (`sim.world.textures.build_mips`), texel [row, col] at origin_m + (col, row) * texture_m, tiled.
     sun_dir: (3,) unit vector towards the sun. origin_m: (2,). seed: () int32.
     Static: name, class_names, cell_m, texture_size (T), texture_m.
     """

@@ -12,12 +12,12 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from sim.baselines import labelled_tiles
-from sim.render import base_from_camera_of, camera_rays, render_rays
-from sim.worlds import World, cost_at, world_bounds, world_image
+from sim.eval.baselines import labelled_tiles
+from sim.eval.quality import kendall_tau, plot_class_costs
+from sim.world.render import base_from_camera_of, camera_rays, render_rays
+from sim.world.worlds import World, cost_at, world_bounds, world_image
 from vrlpap_jax.io.atomic import atomic_write_text
 from vrlpap_jax.projection import base_to_world, tile_frame
-from vrlpap_jax.quality import kendall_tau, plot_class_costs
 
 COLOURS = {"vrlpap": "#e41a1c", "segmentation": "#377eb8", "annotated_geometric": "#4daf4a",
            "pure_geometric": "#984ea3", "initial": "#ff7f00", "augmented": "#e41a1c", "reference": "white"}
@@ -206,7 +206,7 @@ def write_report(out: Path, config, results: dict, ctx: dict) -> Path:
     hidden = {n: float(np.asarray(campus.class_costs)[campus.class_names.index(n)]) for n in class_cost}
     names = list(class_cost)
     tau = kendall_tau([class_cost[n] for n in names], [hidden[n] for n in names]) if len(names) > 1 else float("nan")
-    ids = {n: i for i, n in enumerate(names)}  # vrlpap_jax.quality's plot takes class ids
+    ids = {n: i for i, n in enumerate(names)}  # sim.eval.quality's plot takes class ids
     plot_class_costs({ids[n]: class_cost[n] for n in names}, {ids[n]: hidden[n] for n in names},
                      out / "class_costs.png", names, f"per-class costs, Kendall tau = {tau:.2f}")
     figs["class_costs"] = "class_costs.png"

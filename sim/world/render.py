@@ -26,8 +26,8 @@ import jax.numpy as jnp
 import numpy as np
 from flax import struct
 
-from sim import textures as tex
-from sim.worlds import BOX, CYLINDER, World, blend_at
+from sim.world import textures as tex
+from sim.world.worlds import BOX, CYLINDER, World, blend_at
 from vrlpap_jax.camera import Camera, normalized_from_pixels, undistort_normalized
 
 # Ground hits farther than this (metres) are clamped: they only see the coarsest mip and haze,

@@ -1,4 +1,4 @@
-"""World-side subcommands of `vrlpap` (registered in pyproject.toml; importing this is cheap)."""
+"""`vrlpap demos`: simulated demonstrations (MJX Jackal driven by hidden terrain preferences)."""
 
 from __future__ import annotations
 
@@ -8,10 +8,8 @@ import json
 import time
 from pathlib import Path
 
-from vrlpap_jax.commands import add_config_arguments, config_from_args
+from sim.commands import WORLD_CHOICES, add_experiment_arguments, experiment_config_from_args
 from vrlpap_jax.errors import VrlpapError
-
-WORLD_CHOICES = ("campus", "park", "campus-novel", "park-novel")  # sim.worlds.WORLD_NAMES (checked there)
 
 
 def register_demos(sub) -> None:
@@ -32,13 +30,13 @@ def register_demos(sub) -> None:
                    help="hidden cost per metre of terrain class NAME for the demonstrator (repeatable)")
     p.add_argument("--overwrite", action="store_true", help="replace demos that already exist in --out")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
-    add_config_arguments(p)
+    add_experiment_arguments(p)
     p.set_defaults(run=run_demos)
 
 
 def demos_config(args: argparse.Namespace):
     """The resolved Config: the config file, --set overrides, then the dedicated flags."""
-    config = config_from_args(args)
+    config = experiment_config_from_args(args)
     sim = config.sim
     changes = {}
     if args.world is not None:
@@ -62,7 +60,7 @@ def run_demos(args: argparse.Namespace) -> int:
     if args.num < 1:
         raise VrlpapError(f"--num {args.num}: expected at least one demo")
 
-    from sim.generate import generate_to_disk, plan_demos, world_options
+    from sim.demos.generate import generate_to_disk, plan_demos, world_options
     from vrlpap_jax.config import save_config
     from vrlpap_jax.io.atomic import atomic_write_text
 

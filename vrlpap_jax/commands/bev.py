@@ -1,7 +1,4 @@
-"""Robot-side subcommands of `vrlpap` and the argument helpers every subcommand shares.
-
-`register_*` functions only declare arguments (cheap: no JAX import); `run_*` do the work.
-"""
+"""`vrlpap bev`: the bird's-eye view of a camera image, to check a calibration by eye."""
 
 from __future__ import annotations
 
@@ -10,23 +7,8 @@ import dataclasses
 import json
 from pathlib import Path
 
+from vrlpap_jax.commands import add_config_arguments, config_from_args
 from vrlpap_jax.errors import VrlpapError
-
-
-def add_config_arguments(parser: argparse.ArgumentParser, default: str = "default") -> None:
-    parser.add_argument("--config", default=default,
-                        help=f"config name in configs/ or path to a config .py file (default: {default})")
-    parser.add_argument("--set", dest="overrides", action="append", default=[], metavar="FIELD=VALUE",
-                        help="override one config field, e.g. --set tiles.patch.size_px=32 (repeatable)")
-
-
-def config_from_args(args: argparse.Namespace):
-    from vrlpap_jax.config import load_config
-
-    return load_config(args.config, args.overrides)
-
-
-# --------------------------------------------------------------------------- bev
 
 
 def register_bev(sub) -> None:

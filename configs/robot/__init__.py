@@ -1,0 +1,1 @@
+"""Robot configs (vrlpap_jax.config.RobotConfig): what a robot needs, no simulator."""
