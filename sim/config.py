@@ -94,6 +94,7 @@ class EvalConfig:
     extended_goals: int = 4  # sequential goals of the extended run
     extended_s: float = 600.0  # time limit of the extended run
     within_m: float = 1.0  # "within 1 m of the reference"
+    goal_tolerance_m: float = 0.6  # a goal counts as reached this close (true position), every closed loop
 
 
 @dataclasses.dataclass(frozen=True)

@@ -21,7 +21,8 @@ def setup():
     cfg = load_experiment_config("tiny")
     sim = env.make_sim(dataclasses.replace(cfg.sim, lidar=cfg.planner.lidar), calibration_from_config(cfg.camera))
     world = make_world("campus", seed=3, size_m=20.0, max_obstacles=16, texture_px=64)
-    planner = make_planner(cfg, None)  # geometric: drives straight for the goal across any terrain
+    # geometric: drives straight for the goal across any terrain
+    planner = make_planner(cfg.planner, None, None, cfg.tiles)
     spec = EpisodeSpec(max_steps=120, operator=OperatorConfig(stuck_s=6.0))
     run = jax.jit(jax.vmap(lambda i: run_episode(sim, world, planner, None, spec, i)))
     return world, run

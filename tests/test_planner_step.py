@@ -14,8 +14,8 @@ from planner_reference import ref_contact
 
 from vrlpap_jax.camera import jackal_calibration, scaled_calibration
 from vrlpap_jax.config import load_config
+from vrlpap_jax.geometry import base_to_world
 from vrlpap_jax.planner import CostMap, evaluate_arcs, lookup, make_planner
-from vrlpap_jax.projection import base_to_world
 from vrlpap_jax.synthetic import render_ground
 
 CONFIG = load_config("tiny")
@@ -51,7 +51,7 @@ def texture(left_grey_from_y: float | None) -> jax.Array:
 
 @pytest.fixture(scope="module")
 def planner():
-    return make_planner(CONFIG, CAMERA, greenness)
+    return make_planner(CONFIG.planner, CAMERA, greenness, CONFIG.tiles)
 
 
 @pytest.fixture(scope="module")
@@ -61,7 +61,7 @@ def step(planner):
 
 @pytest.fixture(scope="module")
 def geometric():
-    planner = make_planner(CONFIG, CAMERA, None)
+    planner = make_planner(CONFIG.planner, CAMERA, None, CONFIG.tiles)
     return planner, jax.jit(planner.step)
 
 

@@ -25,6 +25,7 @@ import numpy as np
 
 from vrlpap_jax.camera import Camera, distort_normalized, normalized_from_pixels, pixels_from_normalized, project_ground
 from vrlpap_jax.errors import CalibrationError
+from vrlpap_jax.geometry import base_to_world, world_to_base
 
 
 @dataclasses.dataclass(frozen=True)
@@ -99,23 +100,6 @@ class Tiles(NamedTuple):
     patches: jax.Array
     centres_m: jax.Array
     validity: jax.Array
-
-
-# --------------------------------------------------------------------------- SE(2)
-
-
-def world_to_base(pose: jax.Array, xy_world: jax.Array) -> jax.Array:
-    """World points (..., 2) into the base frame of `pose` (x, y, theta)."""
-    c, s = jnp.cos(pose[2]), jnp.sin(pose[2])
-    d = xy_world - pose[:2]
-    return jnp.stack([c * d[..., 0] + s * d[..., 1], -s * d[..., 0] + c * d[..., 1]], axis=-1)
-
-
-def base_to_world(pose: jax.Array, xy_base: jax.Array) -> jax.Array:
-    """Base-frame points (..., 2) of `pose` into the world frame."""
-    c, s = jnp.cos(pose[2]), jnp.sin(pose[2])
-    return jnp.stack([c * xy_base[..., 0] - s * xy_base[..., 1] + pose[0],
-                      s * xy_base[..., 0] + c * xy_base[..., 1] + pose[1]], axis=-1)
 
 
 # --------------------------------------------------------------------------- sampling

@@ -14,7 +14,8 @@ import jax.numpy as jnp
 import numpy as np
 
 from vrlpap_jax.camera import Camera, normalized_from_pixels, pixels_from_normalized, undistort_normalized
-from vrlpap_jax.projection import base_to_world, bilinear_sample
+from vrlpap_jax.geometry import base_to_world
+from vrlpap_jax.projection import bilinear_sample
 
 SKY_RGB = (170.0, 200.0, 235.0)
 

@@ -109,9 +109,9 @@ def detour_poses(length_m: float = 8.0, detour_m: float = 2.4, step_m: float = 0
     up = np.clip((x - start_flat_m) / ramp_m, 0, 1)
     down = np.clip((length_m - start_flat_m - x) / ramp_m, 0, 1)
     y = detour_m * 0.5 * (1 - np.cos(np.pi * np.minimum(up, down)))
-    from vrlpap_jax.triplets import resample_path
+    from vrlpap_jax.geometry import resample_poses
 
-    return resample_path(np.stack([x, y], -1), step_m)
+    return resample_poses(np.stack([x, y], -1), step_m)
 
 
 _render_many = jax.jit(jax.vmap(render_ground, in_axes=(None, None, None, None, 0)), static_argnums=3)

@@ -37,8 +37,9 @@ import numpy as np
 
 from vrlpap_jax.camera import Calibration, Camera, project_ground
 from vrlpap_jax.errors import DemoFormatError, VrlpapError
+from vrlpap_jax.geometry import base_to_world, polyline_length, resample_poses, world_to_base
 from vrlpap_jax.io.demo import validate_poses
-from vrlpap_jax.projection import PatchSpec, base_to_world, patch_offsets, world_to_base
+from vrlpap_jax.projection import PatchSpec, patch_offsets
 
 log = logging.getLogger(__name__)
 
@@ -117,23 +118,6 @@ class TripletDataset:
 # --------------------------------------------------------------------------- geometry
 
 
-def path_length(xy: np.ndarray) -> float:
-    """Length in metres of a polyline (M, 2)."""
-    return float(np.sum(np.linalg.norm(np.diff(xy, axis=0), axis=1))) if len(xy) > 1 else 0.0
-
-
-def resample_path(xy: np.ndarray, step_m: float) -> np.ndarray:
-    """States (M, 3) every `step_m` along a polyline (K, 2), heading along the path, ends included."""
-    seg = np.linalg.norm(np.diff(xy, axis=0), axis=1)
-    s = np.concatenate([[0.0], np.cumsum(seg)])
-    n = max(int(np.ceil(s[-1] / step_m)), 1) + 1
-    t = np.linspace(0.0, s[-1], n)
-    x, y = np.interp(t, s, xy[:, 0]), np.interp(t, s, xy[:, 1])
-    heading_xy = np.gradient(np.stack([x, y], -1), axis=0) if n > 1 else np.array([[1.0, 0.0]])
-    theta = np.arctan2(heading_xy[:, 1], heading_xy[:, 0])
-    return np.stack([x, y, theta], axis=-1)
-
-
 def straight_path(start: np.ndarray, end: np.ndarray, num: int = 2) -> np.ndarray:
     """(num, 2) points of the segment start -> end."""
     t = np.linspace(0.0, 1.0, num)[:, None]
@@ -167,7 +151,7 @@ def hypothesised_paths(poses: np.ndarray, config: TripletConfig, extra_paths: Se
     """Candidate paths Γ̂ (each (M, 3) states every path_step_m) with the demo's start and end,
     shorter than max_length_ratio * the demo's length and accepted by `is_free` (if given)."""
     start, end = poses[0, :2], poses[-1, :2]
-    demo_length = path_length(poses[:, :2])
+    demo_length = polyline_length(poses[:, :2])
     shapes = [straight_path(start, end)]
     shapes += [arc_path(start, end, sign * b) for b in config.arc_bulges for sign in (1.0, -1.0)]
     shapes += [np.asarray(p, dtype=float)[:, :2] for p in extra_paths]
@@ -175,9 +159,9 @@ def hypothesised_paths(poses: np.ndarray, config: TripletConfig, extra_paths: Se
     for xy in shapes:
         if np.linalg.norm(xy[0] - start) > 1e-6 or np.linalg.norm(xy[-1] - end) > 1e-6:
             raise VrlpapError("a hypothesised path must start and end where the demo does")
-        if path_length(xy) >= config.max_length_ratio * demo_length:
+        if polyline_length(xy) >= config.max_length_ratio * demo_length:
             continue
-        states = resample_path(xy, config.path_step_m)
+        states = resample_poses(xy, config.path_step_m)
         if is_free is not None and not is_free(states):
             continue
         kept.append(states)
@@ -247,7 +231,7 @@ def mine_demo(name: str, poses: np.ndarray, camera: Camera, spec: PatchSpec, con
     """Mines one demo's triplets from its poses (T, 3) alone; returns (None, report) when discarded."""
     poses = np.asarray(poses, dtype=np.float64)
     T = len(poses)
-    length = path_length(poses[:, :2])
+    length = polyline_length(poses[:, :2])
     report = dict(name=name, num_frames=T, demo_length_m=length)
 
     def discard(reason: str, **counts):

@@ -1,4 +1,5 @@
-"""`vrlpap plan`: the planner closed loop in a simulated world (sim/closed_loop.py)."""
+"""`vrlpap plan`: the planner driving the simulated Jackal to a goal (the closed loop of sim/eval/episode.py,
+without the safety operator, with pictures)."""
 
 from __future__ import annotations
 
@@ -38,7 +39,8 @@ def run_plan(args: argparse.Namespace) -> int:
     import numpy as np
 
     from sim.demos.generate import world_options
-    from sim.eval.trajectory_files import DriveSpec, make_drive, write_outputs
+    from sim.eval.episode import PictureSpec, closed_loop_config, drive, episode_inputs, episode_spec
+    from sim.eval.trajectory_files import write_outputs
     from sim.world import env
     from sim.world.worlds import make_world, obstacle_distance, sample_start_goal, world_bounds
     from vrlpap_jax.calibration import calibration_from_config
@@ -54,8 +56,9 @@ def run_plan(args: argparse.Namespace) -> int:
     if not args.seconds > 0:
         raise VrlpapError(f"--seconds {args.seconds}: expected a positive duration")
     seed = config.seed if args.seed is None else args.seed
-    sim_config = dataclasses.replace(config.sim, world=args.world or config.sim.world, lidar=config.planner.lidar)
-    config = dataclasses.replace(config, sim=sim_config)
+    world_kind = args.world or config.sim.world
+    config = closed_loop_config(dataclasses.replace(config, sim=dataclasses.replace(config.sim, world=world_kind)))
+    sim_config, planner_config = config.sim, config.planner
     world = make_world(sim_config.world, seed, **world_options(sim_config))
 
     if args.start is None:
@@ -76,9 +79,6 @@ def run_plan(args: argparse.Namespace) -> int:
     calibration = calibration_from_config(config.camera)
     camera = calibration.camera()
     sim = env.make_sim(sim_config, calibration)
-    # The planner's speed profile must know how long each command is held: one camera period.
-    planner_config = dataclasses.replace(config.planner, control_period_s=sim.control_dt_s)
-    config = dataclasses.replace(config, planner=planner_config)
     if args.geometric:
         planner, params, mode = make_planner(planner_config, camera, None, config.tiles), None, "geometric"
     else:
@@ -87,16 +87,16 @@ def run_plan(args: argparse.Namespace) -> int:
         run = load_run(args.run_dir)
         tiles = dataclasses.replace(config.tiles, patch=run.patch)
         planner, params, mode = make_planner(planner_config, camera, run.cost, tiles), run.params, "vrlpap"
-    spec = DriveSpec(max_steps=max(1, round(args.seconds / sim.control_dt_s)),
-                     chunk_steps=max(1, min(50, round(args.seconds / sim.control_dt_s))))
+    spec = episode_spec(config, args.seconds, operator=False, pictures=PictureSpec())
     progress = None if args.no_progress else (lambda line: print(f"vrlpap plan: {line}", flush=True))
     if progress:
         progress(f"{mode} planner in {world.name} (seed {seed}): start {start[0]:.1f} {start[1]:.1f}, "
                  f"goal {goal[0]:.1f} {goal[1]:.1f}, up to {args.seconds:.0f} s")
     args.out.mkdir(parents=True, exist_ok=True)
     save_config(config, args.out / "config.json")
-    drive = make_drive(sim, world, planner, camera, spec)
-    log = drive(params, start, goal, jax.random.key(seed), progress)
+    inputs = jax.tree.map(lambda x: x[0], episode_inputs([start], [goal[None]], [np.stack([start[:2], goal])],
+                                                          [jax.random.key(seed)]))
+    log = drive(sim, world, planner, params, spec, inputs, camera, progress=progress)
     summary = write_outputs(args.out, log, world, planner_config, start, goal, sim.control_dt_s,
                             {"planner": mode, "world": world.name, "seed": seed,
                              "run": None if args.run_dir is None else str(args.run_dir)})

@@ -35,6 +35,7 @@ from sim.config import DemonstratorConfig
 from sim.world.jackal import constants
 from sim.world.worlds import World, obstacle_distance, world_bounds
 from vrlpap_jax.errors import VrlpapError
+from vrlpap_jax.geometry import polyline_length, resample_polyline
 
 # Cells of zero hidden cost still cost this much per metre, so that among equally cheap routes the
 # shortest wins (and Dijkstra never wanders).
@@ -146,21 +147,6 @@ def grid_graph(grid: CostGrid) -> scipy.sparse.csr_matrix:
     n = rows * cols
     return scipy.sparse.csr_matrix((np.concatenate([weight, weight]), (np.concatenate([src, dst]),
                                                                       np.concatenate([dst, src]))), shape=(n, n))
-
-
-def polyline_length(points: np.ndarray) -> float:
-    return float(np.sum(np.linalg.norm(np.diff(points, axis=0), axis=1))) if len(points) > 1 else 0.0
-
-
-def resample_polyline(points: np.ndarray, spacing_m: float) -> np.ndarray:
-    """Points (P, 2) -> points evenly spaced by ~spacing_m along the polyline (ends kept)."""
-    seg = np.linalg.norm(np.diff(points, axis=0), axis=1)
-    s = np.concatenate([[0.0], np.cumsum(seg)])
-    if s[-1] <= 0:
-        return points[:1].copy()
-    n = max(2, int(np.ceil(s[-1] / spacing_m)) + 1)
-    t = np.linspace(0.0, s[-1], n)
-    return np.stack([np.interp(t, s, points[:, 0]), np.interp(t, s, points[:, 1])], -1)
 
 
 def path_cost(grid: CostGrid, points: np.ndarray, step_m: float = 0.02) -> float:

@@ -23,8 +23,9 @@ from skimage.morphology import skeletonize
 
 from sim.world.worlds import World, obstacle_distance, terrain_at, world_bounds
 from vrlpap_jax.camera import Camera
+from vrlpap_jax.geometry import base_to_world, points_every
 from vrlpap_jax.models import ModelConfig, VisualEmbedding
-from vrlpap_jax.projection import PatchSpec, base_to_world, extract_patches
+from vrlpap_jax.projection import PatchSpec, extract_patches
 
 # What a person annotating the map would draw as "the paths" of each kind of world.
 ANNOTATED_PATH_CLASSES = {"campus": ("pavers", "concrete", "brick"), "park": ("dirt",)}
@@ -179,14 +180,7 @@ def graph_route(nodes: np.ndarray, adjacency, start_xy: np.ndarray, goal_xy: np.
     while chain[-1] != a:
         chain.append(int(predecessors[chain[-1]]))
     route = np.vstack([start_xy, nodes[chain[::-1]], goal_xy])
-    return resample_polyline(route, spacing_m)
-
-
-def resample_polyline(points: np.ndarray, spacing_m: float) -> np.ndarray:
-    seg = np.linalg.norm(np.diff(points, axis=0), axis=1)
-    s = np.concatenate([[0.0], np.cumsum(seg)])
-    t = np.append(np.arange(0.0, s[-1], spacing_m), s[-1])
-    return np.column_stack([np.interp(t, s, points[:, 0]), np.interp(t, s, points[:, 1])])
+    return points_every(route, spacing_m)
 
 
 def lookahead_goal(route: np.ndarray, xy: np.ndarray, lookahead_m: float) -> np.ndarray:

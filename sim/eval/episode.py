@@ -1,25 +1,31 @@
-"""Closed-loop episodes: the planner driving the MJX Jackal in a world, with the safety operator.
+"""The one closed loop: the planner driving the MJX Jackal in a world, tick by tick.
 
-One episode is a `lax.scan` over control ticks (the camera rate), so a batch of episodes is one
-`jax.vmap` of it and the whole evaluation of a planner is one jitted call:
+One tick is planner -> physics -> sensors -> safety operator (optional) -> log. An episode is a
+`lax.scan` of ticks (`run_episode`, pure: jit and vmap it, as the evaluation does for every
+trajectory x trial of a planner in one call), or the same ticks in jitted chunks with progress
+and an early stop at the goal (`drive`, what `vrlpap plan` and the benchmarks use):
 
-    spec = EpisodeSpec(max_steps=600)
+    config = closed_loop_config(config)                  # planner and simulator agree on rates and beams
+    spec = episode_spec(config, seconds=60.0)
     run = jax.jit(jax.vmap(lambda inputs: run_episode(sim, world, planner, params, spec, inputs)))
     log = run(episode_inputs(starts, goal_lists, references, keys, guides))
 
-Per tick: the planner sees the camera frame, the lidar scan and the drifting odometry, and the
-current goal expressed in its odometry frame (the goal is known relative to the robot, as with
-a localised goal on a real robot); the robot moves for one control period; then the operator
-checks for a collision (footprint against the obstacles), unsafe terrain or a lack of progress
-and, if it steps in, puts the robot back on the reference path (the planner's memory is reset,
-as a carried robot's odometry would jump). Goals are visited in order; the episode is done when
-the last is reached. The annotated-geometric baseline steers with a carrot on a guide path
-(`EpisodeInputs.carrot_m`) instead of the goal itself.
+Per tick the planner sees exactly what a robot would: the camera frame, the lidar scan, the
+drifting odometry pose and the current goal expressed in its odometry frame (a localised goal).
+The robot moves for one control period; then the operator (if any) checks for a collision
+(footprint against the obstacles), unsafe terrain or a lack of progress and, if it steps in,
+puts the robot back on the reference path and resets the planner's memory, as a carried
+robot's odometry would jump. Goals are visited in order; the episode is done when the last is
+reached. The annotated-geometric baseline steers with a carrot on a guide path
+(`EpisodeInputs.carrot_m`) instead of the goal itself. With `EpisodeSpec.pictures` the log also
+holds what people look at: a BEV of the frame the planner saw, its cost map and its arcs.
 """
 
 from __future__ import annotations
 
 import dataclasses
+import time
+from collections.abc import Callable
 from typing import NamedTuple
 
 import jax
@@ -37,14 +43,42 @@ from sim.eval.operator import (
 from sim.world import env
 from sim.world.jackal import constants
 from sim.world.worlds import World, is_unsafe_at, obstacle_distance, terrain_at
-from vrlpap_jax.projection import base_to_world, world_to_base
+from vrlpap_jax.camera import Camera
+from vrlpap_jax.geometry import base_to_world, world_to_base
+from vrlpap_jax.planner import local_costmap
+from vrlpap_jax.projection import BevSpec, warp_to_bev
+
+
+@dataclasses.dataclass(frozen=True)
+class PictureSpec:
+    """What the log keeps for people (`vrlpap plan`): BEV pictures and the robot-frame cost map."""
+
+    bev: BevSpec = BevSpec(x_range_m=(0.5, 4.5), y_range_m=(-2.0, 2.0), resolution_m=0.05)  # logged BEV pictures
+    map_size_m: float = 8.0  # side of the logged robot-frame cost map
 
 
 @dataclasses.dataclass(frozen=True)
 class EpisodeSpec:
     max_steps: int = 600  # control ticks (at the camera rate: 600 = 60 s at 10 Hz)
-    goal_tolerance_m: float = 0.6  # a goal counts as reached this close
-    operator: OperatorConfig = OperatorConfig()  # when and how the safety operator steps in
+    goal_tolerance_m: float = 0.6  # a goal counts as reached this close (true position)
+    operator: OperatorConfig | None = OperatorConfig()  # None: no operator (collisions are counted, not undone)
+    pictures: PictureSpec | None = None  # None: no pictures in the log (the evaluation)
+
+
+def closed_loop_config(config):
+    """The one place where the planner and the simulator are made to agree: the simulated lidar has the
+    planner's beams, and the planner's speed profile holds each command for one camera period (the
+    control rate is the camera rate)."""
+    sim = dataclasses.replace(config.sim, lidar=config.planner.lidar)
+    planner = dataclasses.replace(config.planner, control_period_s=1.0 / config.sim.camera_hz)
+    return dataclasses.replace(config, sim=sim, planner=planner)
+
+
+def episode_spec(config, seconds: float, operator: bool = True, pictures: PictureSpec | None = None) -> EpisodeSpec:
+    """An EpisodeSpec of `seconds` at the camera rate, with the config's goal tolerance and operator."""
+    return EpisodeSpec(max_steps=max(1, round(seconds * config.sim.camera_hz)),
+                       goal_tolerance_m=config.eval.goal_tolerance_m,
+                       operator=config.eval.operator if operator else None, pictures=pictures)
 
 
 class EpisodeInputs(NamedTuple):
@@ -60,15 +94,30 @@ class EpisodeInputs(NamedTuple):
     key: jax.Array  # typed PRNG key
 
 
+class Pictures(NamedTuple):
+    """Per tick (T,): what the planner saw and thought, for people."""
+
+    bev: jax.Array  # (T, rows, cols, 3) uint8 BEV of the frame the planner saw
+    costmap: jax.Array  # (T, M, M) float32 robot-frame cost map after the update
+    seen: jax.Array  # (T, M, M) bool
+    curvature: jax.Array  # (T, C)
+    length: jax.Array  # (T, C) arc lengths
+    free_length: jax.Array  # (T, C)
+    chosen: jax.Array  # (T,) int32 (-1: stopped)
+
+
 class EpisodeLog(NamedTuple):
     """Per tick (T = max_steps), after the tick's motion and before any operator reset."""
 
     pose: jax.Array  # (T, 3) true world pose
+    odom: jax.Array  # (T, 3) odometry pose the planner was given
     terrain: jax.Array  # (T,) int32 class id under the robot
     command: jax.Array  # (T, 2) (v, omega) the planner sent
+    collision: jax.Array  # (T,) bool: the footprint touches an obstacle
     intervention: jax.Array  # (T,) int32 operator reason (sim.eval.operator), 0 = none
     done: jax.Array  # (T,) bool: the last goal was reached at or before this tick
     time_s: jax.Array  # (T,) simulated seconds since the start
+    pictures: Pictures | None = None  # with EpisodeSpec.pictures
 
 
 def pad_polyline(points: np.ndarray, length: int) -> np.ndarray:
@@ -113,41 +162,111 @@ def _select(flag, a, b):
     return jax.tree.map(lambda x, y: jnp.where(flag, x, y), a, b)
 
 
-def run_episode(sim: env.Sim, world: World, planner, params, spec: EpisodeSpec, inputs: EpisodeInputs) -> EpisodeLog:
-    """Drives one episode for spec.max_steps ticks (pure; jit and vmap it)."""
+class Carry(NamedTuple):
+    """The loop's state between ticks."""
+
+    state: env.State
+    obs: env.Observation
+    planner: object  # PlannerState
+    operator: object  # sim.eval.operator state
+    goal_index: jax.Array  # () int32
+    done: jax.Array  # () bool
+
+
+def episode_start(sim: env.Sim, world: World, planner, inputs: EpisodeInputs) -> Carry:
     state, obs = env.reset(sim, world, inputs.start, inputs.key)
-    last = inputs.num_goals - 1
+    return Carry(state, obs, planner.init(), operator_init(), jnp.zeros((), jnp.int32), jnp.asarray(False))
 
-    def tick(carry, _):
-        state, obs, pstate, op, goal_i, done = carry
-        goal_world = inputs.goals[goal_i]
-        # The carrot (annotated baseline) is a dynamic choice, so all geometric planners share one compile.
-        s, _ = project_to_reference(inputs.guide, obs.true_pose[:2])
-        carrot = pose_on_reference(inputs.guide, s + inputs.carrot_m)[:2]
-        near_goal = jnp.linalg.norm(goal_world - obs.true_pose[:2]) < inputs.carrot_m
-        goal_world = jnp.where((inputs.carrot_m > 0) & ~near_goal, carrot, goal_world)
-        goal_odom = base_to_world(obs.odom_pose, world_to_base(obs.true_pose, goal_world))
-        pstate, command = planner.step(params, pstate, obs.frame, obs.odom_pose, obs.scan, goal_odom)
-        command = jnp.where(done, 0.0, command)
 
-        moved = env.advance(sim, world, state, command)
-        pose = env.true_pose(moved.data)
-        op, reason, resume_pose = operator_step(spec.operator, op, inputs.reference, pose, moved.time_s,
-                                                collides(world, pose), is_unsafe_at(world, pose[:2]))
+def _steering_goal(inputs: EpisodeInputs, goal_world: jax.Array, position: jax.Array) -> jax.Array:
+    """The goal itself, or the carrot on the guide path (a dynamic choice, so that every geometric
+    planner shares one compile)."""
+    s, _ = project_to_reference(inputs.guide, position)
+    carrot = pose_on_reference(inputs.guide, s + inputs.carrot_m)[:2]
+    near_goal = jnp.linalg.norm(goal_world - position) < inputs.carrot_m
+    return jnp.where((inputs.carrot_m > 0) & ~near_goal, carrot, goal_world)
+
+
+def _pictures(spec: PictureSpec, camera: Camera, planner, frame, pstate) -> Pictures:
+    bev, _ = warp_to_bev(camera, frame, spec.bev)
+    costs, seen = local_costmap(pstate.costmap, pstate.pose, planner.config, spec.map_size_m)
+    sc = pstate.scores
+    return Pictures(bev, costs, seen, sc.curvature, sc.length, sc.free_length, sc.chosen)
+
+
+def tick(sim: env.Sim, world: World, planner, params, spec: EpisodeSpec, inputs: EpisodeInputs, carry: Carry,
+         camera: Camera | None = None) -> tuple[Carry, EpisodeLog]:
+    """One control period: plan on what the robot senses, move, let the operator step in, log."""
+    state, obs, pstate, op, goal_i, done = carry
+    odom = obs.odom_pose
+    goal_world = _steering_goal(inputs, inputs.goals[goal_i], obs.true_pose[:2])
+    goal_odom = base_to_world(obs.odom_pose, world_to_base(obs.true_pose, goal_world))
+    pstate, command = planner.step(params, pstate, obs.frame, obs.odom_pose, obs.scan, goal_odom)
+    command = jnp.where(done, 0.0, command)
+    pictures = None if spec.pictures is None else _pictures(spec.pictures, camera, planner, obs.frame, pstate)
+
+    moved = env.advance(sim, world, state, command)
+    pose = env.true_pose(moved.data)
+    collision = collides(world, pose)
+    if spec.operator is None:
+        reason = jnp.asarray(NO_INTERVENTION, jnp.int32)
+        state, obs = env.sense(sim, world, moved)
+    else:
+        op, reason, resume_pose = operator_step(spec.operator, op, inputs.reference, pose, moved.time_s, collision,
+                                                is_unsafe_at(world, pose[:2]))
         intervene = (reason != NO_INTERVENTION) & ~done
+        reason = jnp.where(intervene, reason, NO_INTERVENTION)
         reset = env.reset_state(sim, world, resume_pose, moved.key).replace(time_s=moved.time_s)
         state, obs = env.sense(sim, world, _select(intervene, reset, moved))
         pstate = _select(intervene, planner.init(), pstate)
 
-        reached = jnp.linalg.norm(obs.true_pose[:2] - inputs.goals[goal_i]) < spec.goal_tolerance_m
-        done = done | (reached & (goal_i == last))
-        goal_i = jnp.where(reached & (goal_i < last), goal_i + 1, goal_i)
-        log = EpisodeLog(pose=pose, terrain=terrain_at(world, pose[:2]), command=command,
-                         intervention=jnp.where(intervene, reason, NO_INTERVENTION), done=done, time_s=moved.time_s)
-        return (state, obs, pstate, op, goal_i, done), log
+    last = inputs.num_goals - 1
+    reached = jnp.linalg.norm(obs.true_pose[:2] - inputs.goals[goal_i]) < spec.goal_tolerance_m
+    done = done | (reached & (goal_i == last))
+    goal_i = jnp.where(reached & (goal_i < last), goal_i + 1, goal_i)
+    log = EpisodeLog(pose=pose, odom=odom, terrain=terrain_at(world, pose[:2]), command=command, collision=collision,
+                     intervention=reason, done=done, time_s=moved.time_s, pictures=pictures)
+    return Carry(state, obs, pstate, op, goal_i, done), log
 
-    carry = (state, obs, planner.init(), operator_init(), jnp.zeros((), jnp.int32), jnp.asarray(False))
-    return jax.lax.scan(tick, carry, None, length=spec.max_steps)[1]
+
+def run_ticks(sim: env.Sim, world: World, planner, params, spec: EpisodeSpec, inputs: EpisodeInputs, carry: Carry,
+              steps: int, camera: Camera | None = None) -> tuple[Carry, EpisodeLog]:
+    """`steps` ticks from `carry` in one `lax.scan` (pure)."""
+    return jax.lax.scan(lambda c, _: tick(sim, world, planner, params, spec, inputs, c, camera), carry, None,
+                        length=steps)
+
+
+def run_episode(sim: env.Sim, world: World, planner, params, spec: EpisodeSpec, inputs: EpisodeInputs,
+                camera: Camera | None = None) -> EpisodeLog:
+    """Drives one episode for spec.max_steps ticks (pure; jit and vmap it)."""
+    carry = episode_start(sim, world, planner, inputs)
+    return run_ticks(sim, world, planner, params, spec, inputs, carry, spec.max_steps, camera)[1]
+
+
+def drive(sim: env.Sim, world: World, planner, params, spec: EpisodeSpec, inputs: EpisodeInputs,
+          camera: Camera | None = None, chunk_steps: int = 50,
+          progress: Callable[[str], None] | None = None) -> EpisodeLog:
+    """Host: one episode (unbatched inputs) as jitted chunks of `chunk_steps` ticks, stopping after the
+    chunk in which the last goal is reached. Returns the log of the ticks run (host arrays)."""
+    chunk_steps = max(1, min(chunk_steps, spec.max_steps))
+    start = jax.jit(lambda i: episode_start(sim, world, planner, i))
+    chunk = jax.jit(lambda p, i, c: run_ticks(sim, world, planner, p, spec, i, c, chunk_steps, camera))
+    carry, logs, wall0 = start(inputs), [], time.perf_counter()
+    for done_ticks in range(chunk_steps, spec.max_steps + chunk_steps, chunk_steps):
+        carry, log = chunk(params, inputs, carry)
+        logs.append(jax.device_get(log))
+        if progress:
+            progress(_progress_line(logs[-1], inputs, done_ticks, spec.max_steps, time.perf_counter() - wall0))
+        if bool(carry.done):
+            break
+    return jax.tree.map(lambda *parts: np.concatenate(parts)[:spec.max_steps], *logs)
+
+
+def _progress_line(log: EpisodeLog, inputs: EpisodeInputs, done_ticks: int, max_steps: int, wall_s: float) -> str:
+    distance = float(np.linalg.norm(np.asarray(log.pose[-1, :2]) - np.asarray(inputs.goals[-1])))
+    rate = done_ticks / max(wall_s, 1e-9)  # includes the first chunk's compile
+    return (f"tick {min(done_ticks, max_steps)}/{max_steps}: t = {float(log.time_s[-1]):.1f} s, {distance:.1f} m to "
+            f"the goal, {rate:.1f} ticks/s, at most {max(max_steps - done_ticks, 0) / rate:.0f} s left")
 
 
 def episode_summary(log: EpisodeLog) -> dict:

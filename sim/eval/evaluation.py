@@ -35,7 +35,6 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from sim.config import EvalConfig
 from sim.demos.demonstrator import Episode, choose_episodes, cost_grid, grid_graph, plan_route
 from sim.demos.generate import generate_in_memory, plan_demos, world_options
 from sim.eval.baselines import (
@@ -45,14 +44,14 @@ from sim.eval.baselines import (
     segmentation_cost_fn,
     train_classifier,
 )
-from sim.eval.episode import EpisodeSpec, episode_inputs, episode_summary, run_episode
-from sim.eval.metrics import avoided_classes, distance_cdf, hausdorff, off_path_seconds, path_length_m, within_fraction
-from sim.eval.operator import OperatorConfig
+from sim.eval.episode import EpisodeSpec, closed_loop_config, episode_inputs, episode_spec, episode_summary, run_episode
+from sim.eval.metrics import avoided_classes, distance_cdf, hausdorff, off_path_seconds, within_fraction
 from sim.world import env
 from sim.world.worlds import DEFAULT_COSTS, World, make_world, terrain_at
 from vrlpap_jax.calibration import calibration_from_config
 from vrlpap_jax.config import save_config
 from vrlpap_jax.errors import VrlpapError
+from vrlpap_jax.geometry import polyline_length
 from vrlpap_jax.io.atomic import atomic_write_text
 from vrlpap_jax.planner import make_planner
 from vrlpap_jax.projection import TileSpec, tile_frame
@@ -163,11 +162,12 @@ def calibrated_cost_fn(cost_fn, uncertainty_cost: float):
 
 def contenders(config, camera, vrlpap_run, segmentation, tiles: np.ndarray) -> dict[str, Contender]:
     """The four planners; the two with a terrain cost are calibrated on the same training tiles."""
-    geometric = make_planner(config, None)
+    geometric = make_planner(config.planner, None, None, config.tiles)
 
     def with_cost(name, cost_fn, params):
         stats = cost_statistics(cost_fn, params, tiles)
-        planner = make_planner(config, camera, calibrated_cost_fn(cost_fn, config.planner.uncertainty_cost))
+        planner = make_planner(config.planner, camera, calibrated_cost_fn(cost_fn, config.planner.uncertainty_cost),
+                               config.tiles)
         return Contender(name, planner, {"model": params, **stats}, calibration=stats)
 
     out = {
@@ -179,10 +179,23 @@ def contenders(config, camera, vrlpap_run, segmentation, tiles: np.ndarray) -> d
     return out
 
 
-def run_tasks(sim: env.Sim, world: World, contender: Contender, tasks: list[Task], trials: int, max_steps: int,
-              operator: OperatorConfig, key: jax.Array) -> list[list[dict]]:
+@dataclasses.dataclass
+class Bench:
+    """What every experiment shares: the resolved config, the simulator and camera, the report folder,
+    one PRNG key per experiment and the wall times."""
+
+    config: object  # ExperimentConfig after closed_loop_config
+    out: Path
+    sim: env.Sim
+    camera: object
+    keys: dict
+    timings: dict
+
+
+def run_tasks(bench: Bench, world: World, contender: Contender, tasks: list[Task], trials: int, seconds: float,
+              key: jax.Array) -> list[list[dict]]:
     """Every task x trial in one jitted vmap; returns summaries [task][trial]."""
-    spec = EpisodeSpec(max_steps=max_steps, operator=operator)
+    spec = episode_spec(bench.config, seconds)
     guides = None
     if contender.carrot_m is not None:
         nodes, adjacency = navigation_graph(world)
@@ -196,7 +209,7 @@ def run_tasks(sim: env.Sim, world: World, contender: Contender, tasks: list[Task
             guide_list.append(t.reference if guides is None else guides[i])
     inputs = episode_inputs(starts, goals, refs, jax.random.split(key, len(starts)), guide_list,
                             contender.carrot_m or 0.0)
-    logs = jax.device_get(episode_runner(sim, contender.planner, spec)(world, contender.params, inputs))
+    logs = jax.device_get(episode_runner(bench.sim, contender.planner, spec)(world, contender.params, inputs))
     out = []
     for i in range(len(tasks)):
         row = []
@@ -292,33 +305,74 @@ def train_segmentation(config, demos, worlds: dict, class_names: tuple[str, ...]
 def run_evaluation(config, out_dir: str | os.PathLike) -> dict:
     """Runs everything (see the module docstring) and writes the report into out_dir."""
     from sim.eval import report as report_mod
+
+    bench = make_bench(closed_loop_config(config), Path(out_dir))
+    trained = train_contenders(bench)
+    campus = campus_table(bench, trained)
+    park = park_cdf(bench, trained)
+    adapt = adaptability(bench, trained)
+    extended = extended_run(bench, trained)
+    bench.timings["total_s"] = time.time() - bench.timings.pop("start")
+
+    park_summary = {name: {k: v for k, v in r.items() if k != "trajectories"} for name, r in park["results"].items()}
+    calibration = {k: trained.planners[k].calibration for k in ("vrlpap", "segmentation")}
+    results = {"table": campus["table"], "adaptability": adapt["metrics"], "extended": extended["metrics"],
+               "park": park_summary, "training": trained.summary,
+               "cost_calibration": calibration | {"augmented": adapt["calibration"]},
+               "timings_s": bench.timings, "devices": [str(d) for d in jax.devices()]}
+    atomic_write_text(bench.out / "results.json", json.dumps(results, indent=2, default=_json))
+    log("writing the report and figures")
+    report_mod.write_report(bench.out, bench.config, results, {
+        "campus": (campus["world"], campus["tasks"], campus["runs"]),
+        "park": (park["world"], park["tasks"], park["results"]),
+        "adapt": (adapt["world"], adapt["tasks"], adapt["runs"]),
+        "extended": (extended["world"], extended["task"], extended["run"]),
+        "vrlpap_run": trained.vrlpap_run, "augmented_run": adapt["run"], "camera": bench.camera,
+        "tiles": bench.config.tiles, "segmentation": trained.segmentation})
+    log(f"done in {bench.timings['total_s'] / 60:.1f} min: {bench.out / 'report.md'}")
+    return results
+
+
+def make_bench(config, out: Path) -> Bench:
+    out.mkdir(parents=True, exist_ok=True)
+    save_config(config, out / "config.json")
+    names = ("segmentation", "campus", "park", "adapt", "extended")
+    keys = dict(zip(names, jax.random.split(jax.random.key(config.seed), len(names)), strict=True))
+    calibration = calibration_from_config(config.camera)
+    return Bench(config, out, env.make_sim(config.sim, calibration), calibration.camera(), keys,
+                 {"start": time.time()})
+
+
+@dataclasses.dataclass
+class Trained:
+    """The planners under evaluation and what they were trained on."""
+
+    demos: list
+    worlds: dict
+    run_dir: Path
+    vrlpap_run: object
+    segmentation: dict
+    planners: dict[str, Contender]
+    training_tiles: np.ndarray
+    summary: dict
+
+
+def train_contenders(bench: Bench) -> Trained:
+    """Steps 1-2: demos in every training world kind, VRL-PAP on them (unlabelled), the segmentation
+    baseline on their ground-truth labels, and the four planners."""
     from vrlpap_jax.inference import load_run
     from vrlpap_jax.training import train
 
-    out = Path(out_dir)
-    out.mkdir(parents=True, exist_ok=True)
-    save_config(config, out / "config.json")
-    ev: EvalConfig = config.eval
-    t_start = time.time()
-    key = jax.random.key(config.seed)
-    seg_key, campus_key, park_key, adapt_key, ext_key = jax.random.split(key, 5)
-    calibration = calibration_from_config(config.camera)
-    camera = calibration.camera()
-    if config.sim.lidar != config.planner.lidar:
-        config = dataclasses.replace(config, sim=dataclasses.replace(config.sim, lidar=config.planner.lidar))
-    sim = env.make_sim(config.sim, calibration)
-    timings = {}
-
-    # 1-2. Demos and training.
+    config, ev, timings = bench.config, bench.config.eval, bench.timings
     demos, worlds = [], {}
     for i, kind in enumerate(ev.train_worlds):
         log(f"simulating {ev.train_demos} {kind} demos")
         d, w = simulate_demos(config, kind, ev.train_demos, config.seed * 10 + i)
         demos += d
         worlds.update(w)
-    timings["demos_s"] = time.time() - t_start
+    timings["demos_s"] = time.time() - timings["start"]
     log(f"{len(demos)} demos, {sum(d.duration_s for d in demos):.0f} s of driving; training VRL-PAP")
-    run_dir = out / "run_vrlpap"
+    run_dir = bench.out / "run_vrlpap"
     t = time.time()
     train(config, demos, run_dir)
     vrlpap_run = load_run(run_dir)
@@ -326,100 +380,108 @@ def run_evaluation(config, out_dir: str | os.PathLike) -> dict:
     class_names = tuple(dict.fromkeys(n for w in worlds.values() for n in w.class_names))
     log(f"training the segmentation baseline on ground-truth labels of {len(class_names)} classes")
     t = time.time()
-    segmentation = train_segmentation(config, demos, worlds, class_names, camera, seg_key)
+    segmentation = train_segmentation(config, demos, worlds, class_names, bench.camera, bench.keys["segmentation"])
     timings["segmentation_s"] = time.time() - t
-    planners = contenders(config, camera, vrlpap_run, segmentation, training_tiles(config, camera, demos))
+    tiles = training_tiles(config, bench.camera, demos)
+    planners = contenders(config, bench.camera, vrlpap_run, segmentation, tiles)
     log(f"cost calibration: {planners['vrlpap'].calibration} (VRL-PAP), {planners['segmentation'].calibration}")
-    opts = world_options(dataclasses.replace(config.sim, world="campus"))
-    steps = round(ev.trajectory_s * config.sim.camera_hz)
+    summary = {"demos": len(demos), "driving_s": float(sum(d.duration_s for d in demos)),
+               "worlds": list(ev.train_worlds), "segmentation_labels": segmentation["label_counts"]}
+    return Trained(demos, worlds, run_dir, vrlpap_run, segmentation, planners, tiles, summary)
 
-    # 3. Table 1 in campus.
-    campus = make_world("campus", ev.world_seed, **opts)
+
+def eval_world(config, kind: str, seed: int, **changes) -> World:
+    """An evaluation world of `kind` (seeds other than the training worlds')."""
+    return make_world(kind, seed, **(world_options(dataclasses.replace(config.sim, world=kind)) | changes))
+
+
+def campus_table(bench: Bench, trained: Trained) -> dict:
+    """Step 3, Table 1: every planner on the campus trajectories, `eval.trials` trials each."""
+    config, ev = bench.config, bench.config.eval
+    campus = eval_world(config, "campus", ev.world_seed)
     tasks = evaluation_tasks(campus, config, ev.trajectories, ev.world_seed, ev.trajectory_s)
     table, runs = [], {}
     for name in PLANNERS:
         log(f"campus: {name}, {len(tasks)} trajectories x {ev.trials} trials")
         t = time.time()
-        results = run_tasks(sim, campus, planners[name], tasks, ev.trials, steps, ev.operator, campus_key)
-        timings[f"campus_{name}_s"] = time.time() - t
+        results = run_tasks(bench, campus, trained.planners[name], tasks, ev.trials, ev.trajectory_s,
+                            bench.keys["campus"])
+        bench.timings[f"campus_{name}_s"] = time.time() - t
         runs[name] = results
         for i, (task, trials) in enumerate(zip(tasks, results, strict=True)):
             rows = [trial_metrics(s, task, campus, ev.within_m) for s in trials]
             table.append({"planner": name, "trajectory": i + 1, **mean_std(rows, (*TABLE_METRICS, "reached")),
                           "trials": len(rows)})
+    return {"world": campus, "tasks": tasks, "runs": runs, "table": table}
 
-    # 4. Park CDF.
-    park_opts = world_options(dataclasses.replace(config.sim, world="park"))
-    park = make_world("park", ev.world_seed, **park_opts)
-    park_tasks = evaluation_tasks(park, config, ev.park_trajectories, ev.world_seed + 1, ev.trajectory_s)
-    park_results = {}
+
+def park_cdf(bench: Bench, trained: Trained) -> dict:
+    """Step 4: distance-to-reference CDF of VRL-PAP and pure geometric in a park."""
+    config, ev = bench.config, bench.config.eval
+    park = eval_world(config, "park", ev.world_seed)
+    tasks = evaluation_tasks(park, config, ev.park_trajectories, ev.world_seed + 1, ev.trajectory_s)
+    results = {}
     for name in ("vrlpap", "pure_geometric"):
         log(f"park: {name}")
-        res = run_tasks(sim, park, planners[name], park_tasks, 1, steps, ev.operator, park_key)
-        d = [distance_cdf(r[0]["trajectory"], t.reference) for r, t in zip(res, park_tasks, strict=True)]
-        park_results[name] = {"cdf": _merge_cdfs(d, [len(r[0]["trajectory"]) for r in res]),
-                              "within_1m_fraction": float(np.mean([within_fraction(r[0]["trajectory"], t.reference,
-                                                                                   ev.within_m)
-                                                                   for r, t in zip(res, park_tasks, strict=True)])),
-                              "interventions": int(sum(r[0]["interventions"] for r in res)),
-                              "trajectories": [r[0]["trajectory"] for r in res]}
+        res = run_tasks(bench, park, trained.planners[name], tasks, 1, ev.trajectory_s, bench.keys["park"])
+        trajectories = [r[0]["trajectory"] for r in res]
+        cdfs = [distance_cdf(x, t.reference) for x, t in zip(trajectories, tasks, strict=True)]
+        results[name] = {"cdf": _merge_cdfs(cdfs, [len(x) for x in trajectories]),
+                         "within_1m_fraction": float(np.mean([within_fraction(x, t.reference, ev.within_m)
+                                                              for x, t in zip(trajectories, tasks, strict=True)])),
+                         "interventions": int(sum(r[0]["interventions"] for r in res)),
+                         "trajectories": trajectories}
+    return {"world": park, "tasks": tasks, "results": results}
 
-    # 5. Adaptability.
+
+def adaptability(bench: Bench, trained: Trained) -> dict:
+    """Step 5: fine-tune VRL-PAP on a few demos of a world with a novel terrain; the initial and the
+    augmented planner and segmentation across it."""
+    from vrlpap_jax.inference import load_run
+    from vrlpap_jax.training import train
+
+    config, ev = bench.config, bench.config.eval
     log(f"adaptability: {ev.adapt_demos} demos of <= {ev.adapt_demo_s:g} s in {ev.adapt_world}, fine-tuning")
-    adapt_opts = world_options(dataclasses.replace(config.sim, world=ev.adapt_world))
-    novel_world = make_world(ev.adapt_world, ev.world_seed, **adapt_opts)
+    novel_world = eval_world(config, ev.adapt_world, ev.world_seed)
     adapt_demos, _ = simulate_demos(config, ev.adapt_world, ev.adapt_demos, config.seed * 10 + 7, ev.adapt_demo_s)
     t = time.time()
     tune = dataclasses.replace(config, train=dataclasses.replace(config.train, vis_steps=ev.adapt_steps,
                                                                  cost_steps=ev.adapt_steps))
-    train(tune, adapt_demos, out / "run_vrlpap_augmented", init_run=run_dir)
-    augmented_run = load_run(out / "run_vrlpap_augmented")
-    timings["fine_tune_s"] = time.time() - t
-    novel_tasks = evaluation_tasks(novel_world, config, ev.adapt_trajectories, ev.world_seed + 2, ev.trajectory_s)
-    stats = cost_statistics(augmented_run.cost, augmented_run.params, training_tiles(config, camera, demos))
-    adapt_planners = {"initial": planners["vrlpap"],
-                      "augmented": Contender("augmented", planners["vrlpap"].planner,
-                                             {"model": augmented_run.params, **stats}, calibration=stats),
-                      "segmentation": planners["segmentation"]}
-    adaptability, adapt_runs = {}, {}
-    for name, contender in adapt_planners.items():
+    train(tune, adapt_demos, bench.out / "run_vrlpap_augmented", init_run=trained.run_dir)
+    augmented_run = load_run(bench.out / "run_vrlpap_augmented")
+    bench.timings["fine_tune_s"] = time.time() - t
+    tasks = evaluation_tasks(novel_world, config, ev.adapt_trajectories, ev.world_seed + 2, ev.trajectory_s)
+    stats = cost_statistics(augmented_run.cost, augmented_run.params, trained.training_tiles)
+    vrlpap = trained.planners["vrlpap"]
+    planners = {"initial": vrlpap,
+                "augmented": Contender("augmented", vrlpap.planner, {"model": augmented_run.params, **stats},
+                                       calibration=stats),
+                "segmentation": trained.planners["segmentation"]}
+    metrics, runs = {}, {}
+    for name, contender in planners.items():
         log(f"adaptability: {name}")
-        res = run_tasks(sim, novel_world, contender, novel_tasks, 1, steps, ev.operator, adapt_key)
-        adapt_runs[name] = res
-        rows = [trial_metrics(r[0], t, novel_world, ev.within_m) for r, t in zip(res, novel_tasks, strict=True)]
-        adaptability[name] = mean_std(rows, (*TABLE_METRICS, "novel_s", "reached"))
-    adaptability["fine_tune"] = {"demos": len(adapt_demos), "driving_s": float(sum(d.duration_s for d in adapt_demos)),
-                                 "wall_s": timings["fine_tune_s"]}
+        res = run_tasks(bench, novel_world, contender, tasks, 1, ev.trajectory_s, bench.keys["adapt"])
+        runs[name] = res
+        rows = [trial_metrics(r[0], t, novel_world, ev.within_m) for r, t in zip(res, tasks, strict=True)]
+        metrics[name] = mean_std(rows, (*TABLE_METRICS, "novel_s", "reached"))
+    metrics["fine_tune"] = {"demos": len(adapt_demos), "driving_s": float(sum(d.duration_s for d in adapt_demos)),
+                            "wall_s": bench.timings["fine_tune_s"]}
+    return {"world": novel_world, "tasks": tasks, "runs": runs, "metrics": metrics, "run": augmented_run,
+            "calibration": stats}
 
-    # 6. Extended deployment.
-    ext_opts = dict(park_opts, size_m=ev.extended_world_size_m)
-    ext_world = make_world("park", ev.world_seed + 3, **ext_opts)
-    ext_task = extended_task(ext_world, config, ev.extended_goals)
-    log(f"extended: {ev.extended_goals} goals, reference {path_length_m(ext_task.reference):.0f} m")
-    ext = run_tasks(sim, ext_world, planners["vrlpap"], [ext_task], 1, round(ev.extended_s * config.sim.camera_hz),
-                    ev.operator, ext_key)[0][0]
-    extended = {"length_m": ext["driven_m"], "reference_length_m": path_length_m(ext_task.reference),
-                "goals": ev.extended_goals, "reached_all": ext["reached"], "interventions": ext["interventions"],
-                "within_1m_fraction": within_fraction(ext["trajectory"], ext_task.reference, ev.within_m),
-                "duration_s": ext["duration_s"]}
-    timings["total_s"] = time.time() - t_start
 
-    results = {"table": table, "adaptability": adaptability, "extended": extended,
-               "park": {k: {kk: vv for kk, vv in v.items() if kk != "trajectories"} for k, v in park_results.items()},
-               "training": {"demos": len(demos), "driving_s": float(sum(d.duration_s for d in demos)),
-                            "worlds": list(ev.train_worlds), "segmentation_labels": segmentation["label_counts"]},
-               "cost_calibration": {k: planners[k].calibration for k in ("vrlpap", "segmentation")}
-               | {"augmented": stats},
-               "timings_s": timings, "devices": [str(d) for d in jax.devices()]}
-    atomic_write_text(out / "results.json", json.dumps(results, indent=2, default=_json))
-    log("writing the report and figures")
-    report_mod.write_report(out, config, results, {
-        "campus": (campus, tasks, runs), "park": (park, park_tasks, park_results),
-        "adapt": (novel_world, novel_tasks, adapt_runs), "extended": (ext_world, ext_task, ext),
-        "vrlpap_run": vrlpap_run, "augmented_run": augmented_run, "camera": camera, "tiles": config.tiles,
-        "segmentation": segmentation})
-    log(f"done in {timings['total_s'] / 60:.1f} min: {out / 'report.md'}")
-    return results
+def extended_run(bench: Bench, trained: Trained) -> dict:
+    """Step 6: one long VRL-PAP run through sequential goals in a large park."""
+    config, ev = bench.config, bench.config.eval
+    world = eval_world(config, "park", ev.world_seed + 3, size_m=ev.extended_world_size_m)
+    task = extended_task(world, config, ev.extended_goals)
+    log(f"extended: {ev.extended_goals} goals, reference {polyline_length(task.reference):.0f} m")
+    run = run_tasks(bench, world, trained.planners["vrlpap"], [task], 1, ev.extended_s, bench.keys["extended"])[0][0]
+    metrics = {"length_m": run["driven_m"], "reference_length_m": polyline_length(task.reference),
+               "goals": ev.extended_goals, "reached_all": run["reached"], "interventions": run["interventions"],
+               "within_1m_fraction": within_fraction(run["trajectory"], task.reference, ev.within_m),
+               "duration_s": run["duration_s"]}
+    return {"world": world, "task": task, "run": run, "metrics": metrics}
 
 
 def _merge_cdfs(cdfs: list[dict], weights: list[int]) -> dict:

@@ -64,10 +64,6 @@ def within_fraction(trajectory: np.ndarray, reference: np.ndarray, radius_m: flo
     return float(np.mean(point_to_polyline_distance(trajectory, reference) <= radius_m))
 
 
-def path_length_m(trajectory: np.ndarray) -> float:
-    return float(np.sum(np.linalg.norm(np.diff(np.asarray(trajectory, dtype=float), axis=0), axis=1)))
-
-
 def avoided_classes(reference_classes: np.ndarray, class_costs: np.ndarray, min_share: float = 0.05) -> np.ndarray:
     """Classes the demonstrator avoids: (C,) bool.
 

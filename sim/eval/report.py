@@ -16,8 +16,9 @@ from sim.eval.baselines import labelled_tiles
 from sim.eval.quality import kendall_tau, plot_class_costs
 from sim.world.render import base_from_camera_of, camera_rays, render_rays
 from sim.world.worlds import World, cost_at, world_bounds, world_image
+from vrlpap_jax.geometry import base_to_world
 from vrlpap_jax.io.atomic import atomic_write_text
-from vrlpap_jax.projection import base_to_world, tile_frame
+from vrlpap_jax.projection import tile_frame
 
 COLOURS = {"vrlpap": "#e41a1c", "segmentation": "#377eb8", "annotated_geometric": "#4daf4a",
            "pure_geometric": "#984ea3", "initial": "#ff7f00", "augmented": "#e41a1c", "reference": "white"}

@@ -37,10 +37,11 @@ from mujoco import mjx
 
 from sim.world.jackal import PARK_HALF_SIZE, ModelIds, constants, load_model, park_position
 from sim.world.lidar import lidar_scan
-from sim.world.odometry import OdometryNoise, odometry_step, relative_pose
+from sim.world.odometry import OdometryNoise, odometry_step
 from sim.world.render import CameraRays, RenderSpec, base_from_camera_of, camera_rays, render_rays
 from sim.world.worlds import BOX, CYLINDER, World, blend_at, obstacle_sdf, terrain_at, world_in_axes
 from vrlpap_jax.camera import Calibration
+from vrlpap_jax.geometry import se2_between
 from vrlpap_jax.lidar import LidarSpec
 
 GRAVITY_MPS2 = 9.81
@@ -346,7 +347,7 @@ def advance(sim: Sim, world: World, state: State, command: jax.Array, model: mjx
     before = true_pose(state.data)
     model = sim.robot.model if model is None else model
     data = control_step(sim.robot, model, state.data, wheel_speeds(command), world)
-    delta = relative_pose(before, true_pose(data))
+    delta = se2_between(before, true_pose(data))
     odom = odometry_step(odom_key, state.odom_pose, delta, sim.odometry)
     return State(data=data, odom_pose=odom, time_s=state.time_s + sim.control_dt_s, key=next_key)
 

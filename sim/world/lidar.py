@@ -17,8 +17,8 @@ import jax
 import jax.numpy as jnp
 
 from sim.world.worlds import BOX, CYLINDER, World
+from vrlpap_jax.geometry import base_to_world
 from vrlpap_jax.lidar import LidarSpec
-from vrlpap_jax.projection import base_to_world
 
 
 def lidar_scan(world: World, pose: jax.Array, spec: LidarSpec = LidarSpec()) -> jax.Array:

@@ -18,6 +18,8 @@ import dataclasses
 import jax
 import jax.numpy as jnp
 
+from vrlpap_jax.geometry import se2_between, se2_compose
+
 
 @dataclasses.dataclass(frozen=True)
 class OdometryNoise:
@@ -35,26 +37,6 @@ class OdometryNoise:
         return OdometryNoise(**{f.name: getattr(self, f.name) * factor for f in dataclasses.fields(self)})
 
 
-def relative_pose(pose_a: jax.Array, pose_b: jax.Array) -> jax.Array:
-    """Pose b in the frame of pose a: (..., 3) (dx, dy, dtheta), dtheta wrapped to (-pi, pi]."""
-    c, s = jnp.cos(pose_a[..., 2]), jnp.sin(pose_a[..., 2])
-    d = pose_b[..., :2] - pose_a[..., :2]
-    dtheta = wrap_angle(pose_b[..., 2] - pose_a[..., 2])
-    return jnp.stack([c * d[..., 0] + s * d[..., 1], -s * d[..., 0] + c * d[..., 1], dtheta], -1)
-
-
-def compose(pose: jax.Array, delta: jax.Array) -> jax.Array:
-    """pose (+) delta: apply a body-frame increment (dx, dy, dtheta) to a pose, (..., 3)."""
-    c, s = jnp.cos(pose[..., 2]), jnp.sin(pose[..., 2])
-    x = pose[..., 0] + c * delta[..., 0] - s * delta[..., 1]
-    y = pose[..., 1] + s * delta[..., 0] + c * delta[..., 1]
-    return jnp.stack([x, y, wrap_angle(pose[..., 2] + delta[..., 2])], -1)
-
-
-def wrap_angle(a: jax.Array) -> jax.Array:
-    return jnp.arctan2(jnp.sin(a), jnp.cos(a))
-
-
 def noisy_delta(key: jax.Array, true_delta: jax.Array, noise: OdometryNoise) -> jax.Array:
     """The increment (3,) odometry reports for the true body-frame increment (3,)."""
     dist = jnp.linalg.norm(true_delta[:2])
@@ -69,12 +51,12 @@ def noisy_delta(key: jax.Array, true_delta: jax.Array, noise: OdometryNoise) -> 
 
 def odometry_step(key: jax.Array, odom_pose: jax.Array, true_delta: jax.Array, noise: OdometryNoise) -> jax.Array:
     """Next odometry pose (3,): odom_pose (+) the noisy version of true_delta (body frame)."""
-    return compose(odom_pose, noisy_delta(key, true_delta, noise))
+    return se2_compose(odom_pose, noisy_delta(key, true_delta, noise))
 
 
 def odometry_track(key: jax.Array, true_poses: jax.Array, noise: OdometryNoise) -> jax.Array:
     """Odometry poses (T, 3) for a true trajectory (T, 3), starting at the true first pose."""
-    deltas = relative_pose(true_poses[:-1], true_poses[1:])
+    deltas = se2_between(true_poses[:-1], true_poses[1:])
     keys = jax.random.split(key, deltas.shape[0])
 
     def step(pose, inputs):

@@ -29,6 +29,7 @@ from flax import struct
 from sim.world import textures as tex
 from sim.world.worlds import BOX, CYLINDER, World, blend_at
 from vrlpap_jax.camera import Camera, normalized_from_pixels, undistort_normalized
+from vrlpap_jax.geometry import wrap_angle
 
 # Ground hits farther than this (metres) are clamped: they only see the coarsest mip and haze,
 # and the clamp keeps texel indices far inside int32.
@@ -329,7 +330,7 @@ def strip_width(width: int, target: int = 16) -> int:
 def _strip_bearings(d: jax.Array, view_az: jax.Array, columns: int) -> jax.Array:
     """(S, 2) smallest and largest horizontal bearing (relative to view_az) of each strip's rays."""
     az = jnp.arctan2(d[..., 1], d[..., 0]) - view_az
-    az = jnp.mod(az + jnp.pi, 2 * jnp.pi) - jnp.pi
+    az = wrap_angle(az)
     H, W = az.shape
     strips = az.reshape(H, W // columns, columns)
     lo, hi = jnp.min(strips, axis=(0, 2)), jnp.max(strips, axis=(0, 2))

@@ -16,57 +16,20 @@ import dataclasses
 
 import numpy as np
 
-# Below this |rotation| (radians) the SE(2) exp/log use Taylor series: sin(w)/w is 0/0 at w = 0.
-SMALL_ANGLE_RAD = 1e-6
-
-
-def wrap_angle(theta: np.ndarray) -> np.ndarray:
-    """Angles wrapped to [-pi, pi)."""
-    return (np.asarray(theta) + np.pi) % (2 * np.pi) - np.pi
+from vrlpap_jax.geometry import (  # noqa: F401  (SMALL_ANGLE_RAD, wrap_angle: part of this module's API)
+    SMALL_ANGLE_RAD,
+    se2_between,
+    se2_compose,
+    se2_exp,
+    se2_log,
+    wrap_angle,
+)
 
 
 def yaw_from_quaternion(x, y, z, w) -> np.ndarray:
     """Heading (rotation about z, radians) of the quaternion (x, y, z, w) (REP 103 z-y-x order)."""
     x, y, z, w = (np.asarray(v, dtype=float) for v in (x, y, z, w))
     return np.arctan2(2.0 * (w * z + x * y), 1.0 - 2.0 * (y * y + z * z))
-
-
-def se2_compose(a: np.ndarray, b: np.ndarray) -> np.ndarray:
-    """a * b for poses (..., 3): b expressed in a's frame, returned in a's parent frame."""
-    c, s = np.cos(a[..., 2]), np.sin(a[..., 2])
-    return np.stack([a[..., 0] + c * b[..., 0] - s * b[..., 1],
-                     a[..., 1] + s * b[..., 0] + c * b[..., 1],
-                     wrap_angle(a[..., 2] + b[..., 2])], axis=-1)
-
-
-def se2_between(a: np.ndarray, b: np.ndarray) -> np.ndarray:
-    """a^-1 * b: pose b (..., 3) expressed in the frame of pose a (..., 3)."""
-    c, s = np.cos(a[..., 2]), np.sin(a[..., 2])
-    dx, dy = b[..., 0] - a[..., 0], b[..., 1] - a[..., 1]
-    return np.stack([c * dx + s * dy, -s * dx + c * dy, wrap_angle(b[..., 2] - a[..., 2])], axis=-1)
-
-
-def _v_factors(w: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """(sin w / w, (1 - cos w) / w), with series near w = 0."""
-    small = np.abs(w) < SMALL_ANGLE_RAD
-    ws = np.where(small, 1.0, w)
-    a = np.where(small, 1.0 - w * w / 6.0, np.sin(ws) / ws)
-    b = np.where(small, w / 2.0 - w ** 3 / 24.0, (1.0 - np.cos(ws)) / ws)
-    return a, b
-
-
-def se2_exp(xi: np.ndarray) -> np.ndarray:
-    """Pose reached from the origin by the body twist xi = (vx, vy, w) (..., 3) applied for unit time."""
-    a, b = _v_factors(xi[..., 2])
-    return np.stack([a * xi[..., 0] - b * xi[..., 1], b * xi[..., 0] + a * xi[..., 1], wrap_angle(xi[..., 2])], -1)
-
-
-def se2_log(pose: np.ndarray) -> np.ndarray:
-    """Inverse of `se2_exp` for |theta| < pi: the twist (..., 3) that reaches `pose`."""
-    w = wrap_angle(pose[..., 2])
-    a, b = _v_factors(w)
-    det = a * a + b * b  # V = [[a, -b], [b, a]] is a scaled rotation; V^-1 = V^T / det
-    return np.stack([(a * pose[..., 0] + b * pose[..., 1]) / det, (-b * pose[..., 0] + a * pose[..., 1]) / det, w], -1)
 
 
 def interpolate_poses(times_s: np.ndarray, poses: np.ndarray, query_s: np.ndarray,

@@ -18,8 +18,9 @@ import jax.numpy as jnp
 import numpy as np
 from flax import struct
 
+from vrlpap_jax.geometry import base_to_world, world_to_base
 from vrlpap_jax.planner.config import PlannerConfig
-from vrlpap_jax.projection import TileSpec, base_to_world, world_to_base
+from vrlpap_jax.projection import TileSpec
 
 
 @struct.dataclass

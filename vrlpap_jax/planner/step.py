@@ -22,13 +22,14 @@ from flax import struct
 
 from vrlpap_jax.camera import Camera
 from vrlpap_jax.errors import VrlpapError
+from vrlpap_jax.geometry import base_to_world, world_to_base, wrap_angle
 from vrlpap_jax.lidar import scan_to_points
 from vrlpap_jax.planner.arcs import arc_length, arc_pose, arc_samples, candidates
 from vrlpap_jax.planner.config import PlannerConfig, validate_planner_config
 from vrlpap_jax.planner.costmap import CostMap, init_costmap, lookup, recentre, update_from_tiles
 from vrlpap_jax.planner.costs import blur_neighbours, clearance, free_path_length, preference_cost, progress_cost
 from vrlpap_jax.planner.speed import next_speed, speed_cap
-from vrlpap_jax.projection import TileSpec, base_to_world, extract_patches, tile_frame, world_to_base
+from vrlpap_jax.projection import TileSpec, extract_patches, tile_frame
 
 # cost_fn(params, patches (N, S, S, 3) uint8) -> (N,) costs >= 0
 CostFn = Callable[[object, jax.Array], jax.Array]
@@ -114,7 +115,7 @@ def _empty_scores(config: PlannerConfig) -> ArcScores:
 def _sanitise_pose(pose: jax.Array) -> jax.Array:
     pose = jnp.nan_to_num(jnp.asarray(pose, jnp.float32))
     xy = jnp.clip(pose[:2], -MAX_POSITION_M, MAX_POSITION_M)
-    theta = jnp.mod(pose[2] + jnp.pi, 2 * jnp.pi) - jnp.pi
+    theta = wrap_angle(pose[2])
     return jnp.concatenate([xy, theta[None]])
 
 
@@ -208,13 +209,10 @@ class Planner:
         return jnp.stack([v, v * curvature]).astype(jnp.float32)
 
 
-def make_planner(config, camera: Camera | None, cost_fn: CostFn | None = None,
+def make_planner(config: PlannerConfig, camera: Camera | None, cost_fn: CostFn | None = None,
                  tiles: TileSpec | None = None) -> Planner:
-    """Builds the planner once. config: a PlannerConfig, or the top-level Config (its planner and
-    tiles sections are used). camera: the robot's Camera (None: geometric only)."""
-    if hasattr(config, "planner"):
-        tiles = tiles or config.tiles
-        config = config.planner
+    """Builds the planner once. camera: the robot's Camera (None: geometric only); tiles: the patch
+    grid cut from each frame (a robot config's `tiles`)."""
     validate_planner_config(config)
     tiles = tiles or TileSpec()
     visible = None if camera is None else visible_tile_ids(camera, tiles)
