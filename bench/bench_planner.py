@@ -15,18 +15,13 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
-import sys
 import time
-from pathlib import Path
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 
-sys.path.insert(0, str(Path(__file__).resolve().parent))
-sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
-from common import report, time_call
-
+from bench.common import report, time_call
 from vrlpap_jax.camera import jackal_calibration
 from vrlpap_jax.models import ModelConfig, init_params, model_functions
 from vrlpap_jax.planner import PlannerConfig, make_planner

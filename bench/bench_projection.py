@@ -9,17 +9,13 @@ cv2.warpPerspective), so the ratio says what the jitted path costs relative to t
 from __future__ import annotations
 
 import argparse
-import sys
-from pathlib import Path
 
 import cv2
 import jax
 import jax.numpy as jnp
 import numpy as np
 
-sys.path.insert(0, str(Path(__file__).resolve().parent))
-from common import report, time_call
-
+from bench.common import report, time_call
 from vrlpap_jax.camera import jackal_calibration
 from vrlpap_jax.projection import (
     BevSpec,

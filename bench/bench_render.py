@@ -12,16 +12,12 @@ on a 2-core CPU.
 from __future__ import annotations
 
 import argparse
-import sys
-from pathlib import Path
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 
-sys.path.insert(0, str(Path(__file__).resolve().parent))
-from common import report, time_call
-
+from bench.common import report, time_call
 from sim.world.render import RenderSpec, camera_rays, render_rays
 from sim.world.worlds import make_world, sample_start_goal, stack_worlds, world_in_axes
 from vrlpap_jax.camera import jackal_calibration, scaled_calibration

@@ -14,7 +14,6 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
-import sys
 from pathlib import Path
 
 import jax
@@ -22,10 +21,8 @@ import jax.numpy as jnp
 import numpy as np
 from scipy.stats import kendalltau
 
-sys.path.insert(0, str(Path(__file__).resolve().parent))
-from ceilings import measure_ceilings
-from common import report, time_call
-
+from bench.ceilings import measure_ceilings
+from bench.common import report, time_call
 from vrlpap_jax.models import ModelConfig, cast_params, init_params, model_functions
 
 

@@ -7,14 +7,11 @@ bandwidth, so that every figure can be reported as measured / floor on the card 
 from __future__ import annotations
 
 import argparse
-import sys
-from pathlib import Path
 
 import jax
 import jax.numpy as jnp
 
-sys.path.insert(0, str(Path(__file__).resolve().parent))
-from common import report, time_call
+from bench.common import report, time_call
 
 
 def measure_ceilings(on_gpu: bool | None = None) -> dict:

@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import datetime
 import json
-import subprocess
 import time
 from collections.abc import Callable
 from pathlib import Path
@@ -12,18 +11,12 @@ from pathlib import Path
 import jax
 import numpy as np
 
+from vrlpap_jax.provenance import git_commit
+
 
 def device_description() -> str:
     d = jax.devices()[0]
     return f"{jax.device_count()}x {d.device_kind}" if d.platform != "cpu" else f"cpu ({jax.device_count()} device)"
-
-
-def git_commit() -> str:
-    try:
-        return subprocess.run(["git", "rev-parse", "--short", "HEAD"], capture_output=True, text=True,
-                              check=True, cwd=Path(__file__).parent).stdout.strip()
-    except (OSError, subprocess.CalledProcessError):
-        return "unknown"
 
 
 def time_call(fn: Callable, *args, repeats: int = 10, min_seconds: float = 0.5) -> dict:

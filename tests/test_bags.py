@@ -15,6 +15,7 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
+from vrlpap_jax import geometry
 from vrlpap_jax.camera import jackal_calibration, scaled_calibration
 from vrlpap_jax.cli import main as cli_main
 from vrlpap_jax.io import align
@@ -212,7 +213,7 @@ def test_reads_the_real_odometry_like_an_independent_parser():
     t, poses = read_poses([REAL_BAG], ODOM)
     np.testing.assert_allclose(t, t_ref, atol=1e-9)
     np.testing.assert_allclose(poses[:, :2], xy_ref, atol=1e-12)
-    np.testing.assert_allclose(align.wrap_angle(poses[:, 2] - yaw_ref), 0.0, atol=1e-9)
+    np.testing.assert_allclose(geometry.wrap_angle(poses[:, 2] - yaw_ref), 0.0, atol=1e-9)
     assert np.all(np.diff(t) > 0) and len(t) == 3060
     # The path the Jackal drove: ~84 m in 61 s.
     assert np.sum(np.hypot(*np.diff(poses[:, :2], axis=0).T)) == pytest.approx(84.2, abs=0.5)
@@ -257,7 +258,7 @@ def test_import_aligns_real_odometry_to_the_camera_frames(recording, imported, k
     for demo in demos:
         idx = np.array([stamp_index[round(s, 6)] for s in demo.timestamps_s])  # every stamp is a camera stamp
         np.testing.assert_allclose(demo.odom_poses[:, :2], recording.true_poses[idx, :2], atol=POSE_TOL_M)
-        np.testing.assert_allclose(align.wrap_angle(demo.odom_poses[:, 2] - recording.true_poses[idx, 2]), 0,
+        np.testing.assert_allclose(geometry.wrap_angle(demo.odom_poses[:, 2] - recording.true_poses[idx, 2]), 0,
                                    atol=YAW_TOL_RAD)
         # The JPEG bytes from the bag are stored as they are (no re-encoding), frame i <-> pose i.
         for i in (0, demo.num_frames // 2, demo.num_frames - 1):
@@ -656,7 +657,7 @@ def _arc(v, w, t, start=np.zeros(3)):
         r = v / w
         x = start[0] + r * (np.sin(theta) - np.sin(start[2]))
         y = start[1] - r * (np.cos(theta) - np.cos(start[2]))
-    return np.stack([x, y, align.wrap_angle(theta)], -1)
+    return np.stack([x, y, geometry.wrap_angle(theta)], -1)
 
 
 INTERP_TOL = 1e-9
@@ -671,7 +672,7 @@ def test_se2_interpolation_is_exact_on_arcs(v, w):
     assert valid.all()
     ref = _arc(v, w, fine, start)
     np.testing.assert_allclose(out[:, :2], ref[:, :2], atol=INTERP_TOL)
-    np.testing.assert_allclose(align.wrap_angle(out[:, 2] - ref[:, 2]), 0.0, atol=INTERP_TOL)
+    np.testing.assert_allclose(geometry.wrap_angle(out[:, 2] - ref[:, 2]), 0.0, atol=INTERP_TOL)
 
 
 def test_interpolation_never_extrapolates_and_respects_gaps():
@@ -696,12 +697,12 @@ def test_interpolation_never_extrapolates_and_respects_gaps():
 @given(st.floats(-3, 3), st.floats(-3, 3), st.floats(-3.1, 3.1))
 def test_se2_log_inverts_exp(vx, vy, w):
     xi = np.array([vx, vy, w])
-    np.testing.assert_allclose(align.se2_log(align.se2_exp(xi)), xi, atol=1e-9)
+    np.testing.assert_allclose(geometry.se2_log(geometry.se2_exp(xi)), xi, atol=1e-9)
 
 
 def test_se2_exp_is_continuous_through_the_small_angle_series():
-    for w in (0.9 * align.SMALL_ANGLE_RAD, 1.1 * align.SMALL_ANGLE_RAD):
-        np.testing.assert_allclose(align.se2_exp(np.array([1.0, 0.5, w])), _arc_pose(1.0, 0.5, w), atol=1e-12)
+    for w in (0.9 * geometry.SMALL_ANGLE_RAD, 1.1 * geometry.SMALL_ANGLE_RAD):
+        np.testing.assert_allclose(geometry.se2_exp(np.array([1.0, 0.5, w])), _arc_pose(1.0, 0.5, w), atol=1e-12)
 
 
 def _arc_pose(vx, vy, w):
@@ -719,13 +720,13 @@ def _arc_pose(vx, vy, w):
 def test_interpolation_commutes_with_moving_the_world(gx, gy, gth, alpha, rel):
     """Left-invariance: interpolating moved poses = moving the interpolated pose; endpoints exact."""
     a = np.array(rel[:3])
-    b = align.se2_compose(a, np.array([rel[3], rel[4], rel[5] * 1.5]))
+    b = geometry.se2_compose(a, np.array([rel[3], rel[4], rel[5] * 1.5]))
     g = np.array([gx, gy, gth])
     t, q = np.array([0.0, 1.0]), np.array([alpha])
     out, _ = align.interpolate_poses(t, np.stack([a, b]), q)
-    moved, _ = align.interpolate_poses(t, align.se2_compose(g[None], np.stack([a, b])), q)
-    np.testing.assert_allclose(moved[0, :2], align.se2_compose(g, out[0])[:2], atol=1e-9)
-    assert abs(align.wrap_angle(moved[0, 2] - align.se2_compose(g, out[0])[2])) < 1e-9
+    moved, _ = align.interpolate_poses(t, geometry.se2_compose(g[None], np.stack([a, b])), q)
+    np.testing.assert_allclose(moved[0, :2], geometry.se2_compose(g, out[0])[:2], atol=1e-9)
+    assert abs(geometry.wrap_angle(moved[0, 2] - geometry.se2_compose(g, out[0])[2])) < 1e-9
     ends, _ = align.interpolate_poses(t, np.stack([a, b]), t)
     np.testing.assert_allclose(ends[:, :2], np.stack([a, b])[:, :2], atol=1e-12)
 

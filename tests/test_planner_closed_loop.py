@@ -1,4 +1,4 @@
-"""`vrlpap plan` (sim/closed_loop.py, sim/plan_command.py): summaries and pictures of a logged
+"""`vrlpap plan` (sim/eval/trajectory_files.py, sim/commands/plan.py): summaries and pictures of a logged
 drive, the command's input errors, and one end-to-end drive in a tiny world (slow)."""
 
 import json
@@ -6,7 +6,8 @@ import json
 import numpy as np
 import pytest
 
-from sim.eval.trajectory_files import DriveLog, strip_image, summarise, trim
+from sim.eval.episode import EpisodeLog, Pictures
+from sim.eval.trajectory_files import strip_image, summarise, trim
 from vrlpap_jax.cli import main
 from vrlpap_jax.planner import PlannerConfig
 
@@ -25,11 +26,12 @@ def fake_log(T=10, C=5, M=20):
     done = np.zeros(T, bool)
     done[8:] = True
     rng = np.random.default_rng(0)
-    return DriveLog(pose=pose, odom=pose, command=np.tile([[2.0, 0.0]], (T, 1)), terrain=terrain, collision=collision,
-                    done=done, time_s=t, bev=rng.integers(0, 255, (T, 40, 40, 3), dtype=np.uint8),
-                    costmap=rng.random((T, M, M), dtype=np.float32), seen=rng.random((T, M, M)) > 0.5,
-                    curvature=np.tile(np.linspace(-2.5, 2.5, C), (T, 1)), length=np.full((T, C), 2.0),
-                    free_length=np.full((T, C), 1.5), chosen=np.full(T, C // 2, np.int32))
+    pictures = Pictures(bev=rng.integers(0, 255, (T, 40, 40, 3), dtype=np.uint8),
+                        costmap=rng.random((T, M, M), dtype=np.float32), seen=rng.random((T, M, M)) > 0.5,
+                        curvature=np.tile(np.linspace(-2.5, 2.5, C), (T, 1)), length=np.full((T, C), 2.0),
+                        free_length=np.full((T, C), 1.5), chosen=np.full(T, C // 2, np.int32))
+    return EpisodeLog(pose=pose, odom=pose, terrain=terrain, command=np.tile([[2.0, 0.0]], (T, 1)), collision=collision,
+                      intervention=np.zeros(T, np.int32), done=done, time_s=t, pictures=pictures)
 
 
 def test_summary_counts_length_time_collisions_and_terrain():

@@ -14,6 +14,7 @@ from hypothesis import strategies as st
 from sim.world import lidar as ld
 from sim.world import odometry as od
 from sim.world import worlds as wl
+from vrlpap_jax import geometry
 from vrlpap_jax.lidar import LidarSpec, scan_to_points
 
 RANGE_TOL_M = 2e-3  # lidar vs the NumPy reference (its bisection stops at 1e-5 m; float32 ranges)
@@ -169,7 +170,7 @@ def test_relative_pose_and_compose_invert_each_other():
     rng = np.random.default_rng(0)
     a = jnp.asarray(rng.uniform(-5, 5, (20, 3)), jnp.float32)
     b = jnp.asarray(rng.uniform(-5, 5, (20, 3)), jnp.float32)
-    back = np.asarray(od.compose(a, od.relative_pose(a, b)))
+    back = np.asarray(geometry.se2_compose(a, geometry.se2_between(a, b)))
     np.testing.assert_allclose(back[:, :2], np.asarray(b)[:, :2], atol=1e-5)
     np.testing.assert_allclose(np.cos(back[:, 2] - np.asarray(b)[:, 2]), 1.0, atol=1e-6)
     # Against homogeneous 3x3 matrices in NumPy.
@@ -178,7 +179,7 @@ def test_relative_pose_and_compose_invert_each_other():
         return np.array([[c, -s, p[0]], [s, c, p[1]], [0, 0, 1]])
     for i in range(5):
         rel = np.linalg.inv(mat(np.asarray(a[i], float))) @ mat(np.asarray(b[i], float))
-        got = np.asarray(od.relative_pose(a[i], b[i]))
+        got = np.asarray(geometry.se2_between(a[i], b[i]))
         np.testing.assert_allclose(got[:2], rel[:2, 2], atol=1e-5)
         assert got[2] == pytest.approx(np.arctan2(rel[1, 0], rel[0, 0]), abs=1e-5)
 

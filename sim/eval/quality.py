@@ -19,6 +19,8 @@ from pathlib import Path
 
 import numpy as np
 
+from sim.eval.figures import pyplot, save_figure
+
 
 def pairwise_sq_distances(x: np.ndarray) -> np.ndarray:
     """(N, N) squared Euclidean distances of rows of x (N, k)."""
@@ -94,28 +96,10 @@ def pca_2d(x: np.ndarray) -> np.ndarray:
     return centred @ vt[:2].T
 
 
-def _pyplot():
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    return plt
-
-
-def _save(fig, path: str | os.PathLike) -> Path:
-    fig.tight_layout()
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(path)
-    _pyplot().close(fig)
-    return path
-
-
 def plot_embedding(embeddings: np.ndarray, labels: np.ndarray, path: str | os.PathLike,
                    class_names: Sequence[str] | None = None, title: str = "f_vis embedding (PCA)") -> Path:
     """Scatter of the 2-D PCA projection of the embeddings, coloured by terrain class (PNG)."""
-    plt = _pyplot()
+    plt = pyplot()
     xy = pca_2d(embeddings)
     fig, ax = plt.subplots(figsize=(5, 4.5), dpi=120)
     for c in np.unique(labels):
@@ -126,14 +110,14 @@ def plot_embedding(embeddings: np.ndarray, labels: np.ndarray, path: str | os.Pa
     ax.set_ylabel("PC 2")
     ax.set_title(title)
     ax.legend(fontsize=8, markerscale=2)
-    return _save(fig, path)
+    return save_figure(fig, path)
 
 
 def plot_class_costs(learned: dict[int, float], hidden: dict[int, float] | None, path: str | os.PathLike,
                      class_names: Sequence[str] | None = None, title: str = "cost per terrain class") -> Path:
     """Bar chart of learned mean cost per class, with the hidden costs (rescaled to the learned
     range) as markers when given (PNG)."""
-    plt = _pyplot()
+    plt = pyplot()
     classes = sorted(learned)
     names = [class_names[c] if class_names is not None else str(c) for c in classes]
     values = np.array([learned[c] for c in classes])
@@ -147,4 +131,4 @@ def plot_class_costs(learned: dict[int, float], hidden: dict[int, float] | None,
     ax.set_ylabel("cost")
     ax.set_title(title)
     ax.legend(fontsize=8)
-    return _save(fig, path)
+    return save_figure(fig, path)

@@ -4,8 +4,6 @@ figures (trajectories over the terrain map, learned cost maps, CDF plots, per-cl
 from __future__ import annotations
 
 import json
-import os
-import subprocess
 from pathlib import Path
 
 import jax
@@ -13,32 +11,21 @@ import jax.numpy as jnp
 import numpy as np
 
 from sim.eval.baselines import labelled_tiles
+from sim.eval.figures import pyplot, save_figure
 from sim.eval.quality import kendall_tau, plot_class_costs
 from sim.world.render import base_from_camera_of, camera_rays, render_rays
 from sim.world.worlds import World, cost_at, world_bounds, world_image
 from vrlpap_jax.geometry import base_to_world
 from vrlpap_jax.io.atomic import atomic_write_text
 from vrlpap_jax.projection import tile_frame
+from vrlpap_jax.provenance import git_commit
 
 COLOURS = {"vrlpap": "#e41a1c", "segmentation": "#377eb8", "annotated_geometric": "#4daf4a",
            "pure_geometric": "#984ea3", "initial": "#ff7f00", "augmented": "#e41a1c", "reference": "white"}
 
 
-def _pyplot():
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    return plt
-
-
 def _save(fig, path: Path) -> str:
-    tmp = path.with_name(f".{path.name}.tmp.png")
-    fig.savefig(tmp, dpi=110, bbox_inches="tight")
-    os.replace(tmp, path)
-    _pyplot().close(fig)
-    return path.name
+    return save_figure(fig, path).name
 
 
 def drawable(trajectory: np.ndarray, max_step_m: float = 1.0) -> np.ndarray:
@@ -60,7 +47,7 @@ def _map_axes(ax, world: World):
 
 def plot_trajectories(path: Path, world: World, tasks, runs: dict, title: str) -> str:
     """One panel per task: the reference (white, dashed) and every planner's first trial."""
-    plt = _pyplot()
+    plt = pyplot()
     n = len(tasks)
     fig, axes = plt.subplots(1, n, figsize=(4.2 * n, 4.4), squeeze=False)
     for i, (ax, task) in enumerate(zip(axes[0], tasks, strict=True)):
@@ -111,7 +98,7 @@ def survey_poses(world: World, spacing_m: float = 2.0) -> np.ndarray:
 
 
 def plot_cost_maps(path: Path, world: World, learned: np.ndarray, title: str) -> str:
-    plt = _pyplot()
+    plt = pyplot()
     x0, y0, x1, y1 = world_bounds(world)
     rows, cols = world.shape
     xs = x0 + (np.arange(cols) + 0.5) * world.cell_m
@@ -145,7 +132,7 @@ def per_class_costs(world: World, camera, base_from_camera, tiles, cost_fn, para
 
 
 def plot_cdf(path: Path, park: dict) -> str:
-    plt = _pyplot()
+    plt = pyplot()
     fig, ax = plt.subplots(figsize=(5.5, 3.8))
     for name, r in park.items():
         ax.plot(r["cdf"]["distance_m"], r["cdf"]["fraction"], color=COLOURS.get(name, "k"), label=name)
@@ -158,7 +145,7 @@ def plot_cdf(path: Path, park: dict) -> str:
 
 
 def plot_single(path: Path, world: World, reference: np.ndarray, trajectory: np.ndarray, goals, title: str) -> str:
-    plt = _pyplot()
+    plt = pyplot()
     fig, ax = plt.subplots(figsize=(6.5, 6.5))
     _map_axes(ax, world)
     ax.plot(*reference.T, "--", color="white", lw=2, label="reference")
@@ -167,14 +154,6 @@ def plot_single(path: Path, world: World, reference: np.ndarray, trajectory: np.
     ax.set_title(title)
     ax.legend(loc="lower left", fontsize=8)
     return _save(fig, path)
-
-
-def _git_commit() -> str:
-    try:
-        return subprocess.run(["git", "rev-parse", "--short", "HEAD"], capture_output=True, text=True, check=True,
-                              cwd=Path(__file__).parent).stdout.strip()
-    except (OSError, subprocess.CalledProcessError):
-        return "unknown"
 
 
 def _pm(row: dict, key: str, fmt: str = "{:.2f}") -> str:
@@ -214,7 +193,7 @@ def write_report(out: Path, config, results: dict, ctx: dict) -> Path:
     results["class_costs"] = {"learned": class_cost, "hidden": hidden, "patches": class_count, "kendall_tau": tau}
 
     lines = ["# VRL-PAP in simulation: evaluation report\n",
-             f"Commit `{_git_commit()}`, config `{config.eval}` (resolved config: `config.json`), devices "
+             f"Commit `{git_commit()}`, config `{config.eval}` (resolved config: `config.json`), devices "
              f"{results['devices']}. Total wall time {results['timings_s']['total_s'] / 60:.1f} min.\n",
              f"Training: {results['training']['demos']} demos, {results['training']['driving_s']:.0f} s of driving "
              f"in {', '.join(results['training']['worlds'])} worlds (unlabelled for VRL-PAP; the segmentation "

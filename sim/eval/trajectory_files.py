@@ -9,6 +9,7 @@ class), a strip of BEV / cost map / arc pictures and the trajectory over the ter
 from __future__ import annotations
 
 import csv
+import io
 import json
 from pathlib import Path
 
@@ -18,7 +19,7 @@ import numpy as np
 
 from sim.eval.episode import EpisodeLog
 from sim.world.worlds import World, world_bounds, world_image, world_to_image_px
-from vrlpap_jax.io.atomic import atomic_write_text
+from vrlpap_jax.io.atomic import atomic_write_bytes, atomic_write_text
 from vrlpap_jax.io.images import write_image
 from vrlpap_jax.planner.viz import draw_costmap
 
@@ -51,19 +52,20 @@ def summarise(log: EpisodeLog, world: World, start: np.ndarray, goal: np.ndarray
 
 
 def write_trajectory(out: Path, log: EpisodeLog, world: World) -> None:
-    np.savez_compressed(out / "trajectory.npz", time_s=log.time_s, pose=log.pose, odom=log.odom,
+    buf = io.BytesIO()
+    np.savez_compressed(buf, time_s=log.time_s, pose=log.pose, odom=log.odom,
                         command=log.command, terrain=log.terrain, collision=log.collision, chosen=log.pictures.chosen,
                         class_names=np.asarray(world.class_names))
+    atomic_write_bytes(out / "trajectory.npz", buf.getvalue())
     lines = [["time_s", "x_m", "y_m", "theta_rad", "odom_x_m", "odom_y_m", "odom_theta_rad", "v_mps", "omega_radps",
               "terrain", "collision"]]
     for k in range(len(log.time_s)):
         lines.append([f"{log.time_s[k]:.3f}", *(f"{v:.4f}" for v in log.pose[k]), *(f"{v:.4f}" for v in log.odom[k]),
                       *(f"{v:.4f}" for v in log.command[k]), world.class_names[int(log.terrain[k])],
                       int(log.collision[k])])
-    tmp = out / "trajectory.csv.tmp"
-    with open(tmp, "w", newline="") as f:
-        csv.writer(f).writerows(lines)
-    tmp.replace(out / "trajectory.csv")
+    text = io.StringIO(newline="")
+    csv.writer(text).writerows(lines)
+    atomic_write_text(out / "trajectory.csv", text.getvalue())
 
 
 def strip_image(log: EpisodeLog, planner_config, panels: int = 8, panel_px: int = 240) -> np.ndarray:

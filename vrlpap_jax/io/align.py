@@ -16,14 +16,7 @@ import dataclasses
 
 import numpy as np
 
-from vrlpap_jax.geometry import (  # noqa: F401  (SMALL_ANGLE_RAD, wrap_angle: part of this module's API)
-    SMALL_ANGLE_RAD,
-    se2_between,
-    se2_compose,
-    se2_exp,
-    se2_log,
-    wrap_angle,
-)
+from vrlpap_jax.geometry import se2_between, se2_compose, se2_exp, se2_log
 
 
 def yaw_from_quaternion(x, y, z, w) -> np.ndarray:
