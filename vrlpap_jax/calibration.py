@@ -152,7 +152,7 @@ def calibration_to_ros_dict(cal: Calibration) -> dict:
     return doc
 
 
-def _read_opencv(path: Path, image_size: tuple[int, int] | None = None) -> Calibration:
+def _read_opencv(path: Path, image_size: tuple[int, int] | None = None) -> Calibration:  # noqa: C901  # one branch per documented form of the file's fields
     where = str(path)
     fs = cv2.FileStorage(str(path), cv2.FILE_STORAGE_READ)
     try:

@@ -100,7 +100,7 @@ def load_config(name_or_path: str = "default", overrides: typing.Sequence[str] =
     return apply_overrides(config, overrides)
 
 
-def _coerce(value: str, current, field: str):
+def _coerce(value: str, current, field: str):  # noqa: C901  # one branch per config field type
     try:
         parsed = yaml.safe_load(value)
     except yaml.YAMLError as e:

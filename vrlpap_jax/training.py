@@ -376,139 +376,171 @@ def _truncate_metrics(path: Path, step: int) -> None:
     atomic_write_text(path, "".join(ln + "\n" for ln in lines))
 
 
+@dataclasses.dataclass
+class _Run:
+    """Host-side bookkeeping of one `train` invocation: where the run is, the device data, and the
+    newest params / optimiser state / step (what a checkpoint saves)."""
+
+    run_dir: Path
+    config: object
+    mesh: Mesh
+    data: TrainData
+    arch: dict
+    plan: list
+    manager: object
+    params: Params
+    opt_state: object = None
+    opt_phase: str | None = None
+    key: jax.Array | None = None
+    step: int = 0
+    last_saved: int = 0
+    state: TrainState | None = None
+    history: list = dataclasses.field(default_factory=list)
+
+    def save(self, phase: str | None) -> None:
+        ckpt.save(self.manager, self.step, self.params, self.opt_state if self.opt_state is not None else {},
+                  {"phase": phase, "step": self.step, "architecture": self.arch})
+        self.last_saved = self.step
+
+
 def train(config, demos: Sequence, run_dir: str | os.PathLike, *, resume: bool = False,
           init_run: str | os.PathLike | None = None, stop_after_steps: int | None = None,
           devices=None, demo_names: Sequence[str] | None = None) -> TrainResult:
     """Trains f_vis and J_c on `demos` (Demo / InMemoryDemo objects) into `run_dir`.
 
-    config: the top-level Config (sections tiles, model, triplets, train, seed). resume: continue
-    from the latest checkpoint in run_dir. init_run: start from another run's params (fine-tuning;
-    same architecture). stop_after_steps: stop (with a checkpoint) once the global step reaches
-    it, as an interruption would. Returns the final params and the metrics of this invocation.
+    config: a robot config (sections tiles, model, triplets, train, seed). resume: continue from the
+    latest checkpoint in run_dir. init_run: start from another run's params (fine-tuning; same
+    architecture). stop_after_steps: stop (with a checkpoint) once the global step reaches it, as an
+    interruption would. Returns the final params and the metrics of this invocation.
     """
-    from vrlpap_jax.config import save_config
-    from vrlpap_jax.io.atomic import atomic_write_text
+    if config.train.distributed:
+        jax.distributed.initialize()
+    run = _init_or_restore(config, demos, Path(run_dir), resume, init_run, devices, demo_names)
+    is_main = jax.process_index() == 0
+    progress = Progress(run.plan[-1][2] if run.plan else 0, config.train.batch_size, config.train.progress and is_main)
+    phase = run.opt_phase
+    try:
+        for phase, first, end in run.plan:
+            if run.step < end:
+                _run_phase(run, phase, first, end, stop_after_steps, progress, is_main)
+    except _StopRequestedError:
+        if run.step != run.last_saved:
+            run.save(phase)
+    except KeyboardInterrupt:
+        # Save the newest state so --resume continues from here. If the interrupt came while a
+        # call was being dispatched, that call owns (was donated) the buffers: keep the last checkpoint.
+        try:
+            if run.state is not None and int(run.state.step) != run.last_saved:
+                run.step, run.params, run.opt_state = int(run.state.step), run.state.params, run.state.opt_state
+                run.save(phase)
+        except RuntimeError:
+            print("interrupted mid-call: resuming will restart from the last checkpoint", file=sys.stderr)
+        raise
+    finally:
+        progress.close()
+        run.manager.close()
+    return TrainResult(run.run_dir, jax.device_get(run.params), run.step, run.history)
+
+
+def _init_or_restore(config, demos: Sequence, run_dir: Path, resume: bool, init_run, devices, demo_names) -> _Run:
+    """Mines the triplets, puts them on the devices and sets up the params: fresh, from `init_run`
+    (fine-tuning) or from run_dir's latest checkpoint (resume). Writes config.json and run.json."""
     from vrlpap_jax.triplets import build_dataset
 
-    tcfg: TrainConfig = config.train
-    if tcfg.distributed:
-        jax.distributed.initialize()
-    is_main = jax.process_index() == 0
     spec: PatchSpec = config.tiles.patch
-    run_dir = Path(run_dir)
     start_step = _prepare_run_dir(run_dir, resume)
-
     mesh = make_mesh(devices)
-    dataset = build_dataset(demos, spec, config.triplets, tcfg.frame_scale)
-    data = device_data(dataset, mesh)
-    root_key = jax.random.key(config.seed)
-    key_init, key_batches = jax.random.split(root_key)
+    dataset = build_dataset(demos, spec, config.triplets, config.train.frame_scale)
+    key_init, key_batches = jax.random.split(jax.random.key(config.seed))
     params = init_params(key_init, spec.size_px, config.model)
     arch = architecture(spec, config.model, params)
-
     if init_run is not None and start_step is None:
         from vrlpap_jax.inference import load_run
 
         loaded = load_run(init_run)
         ckpt.check_architecture(init_run, loaded.architecture, arch)
         params = jax.tree.map(jnp.asarray, loaded.params)
-
-    if is_main:
-        save_config(config, run_dir / "config.json")
-        run_info = {"architecture": arch, "patch": dataclasses.asdict(spec), "init_run": str(init_run or ""),
-                    "demos": list(demo_names or [str(getattr(d, "path", d.name)) for d in demos]),
-                    "num_triplets": int(dataset.triplets.size), "num_frames": int(len(dataset.frames)),
-                    "devices": [str(d) for d in mesh.devices.ravel()],
-                    "mining": [dataclasses.asdict(r) for r in dataset.reports]}
-        atomic_write_text(run_dir / "run.json", json.dumps(run_info, indent=2, default=_json_default))
-
-    plan = phase_plan(tcfg)
-    total = plan[-1][2] if plan else 0
-    mngr = ckpt.manager(run_dir, tcfg.keep_checkpoints)
-    params = replicate(params, mesh)
-    step = 0
-    opt_phase = None
-    opt_state = None
+    if jax.process_index() == 0:
+        _write_run_records(run_dir, config, arch, init_run, demos, demo_names, dataset, mesh)
+    run = _Run(run_dir, config, mesh, device_data(dataset, mesh), arch, phase_plan(config.train),
+               ckpt.manager(run_dir, config.train.keep_checkpoints), replicate(params, mesh), key=key_batches)
     if start_step is not None:
-        step, meta = ckpt.read_meta(run_dir, start_step)
-        ckpt.check_architecture(run_dir, meta["architecture"], arch)
-        opt_phase = meta["phase"]
-        abstract_params = ckpt.abstract_like(params, NamedSharding(mesh, P()))
-        abstract_opt = None
-        if opt_phase in TRAINABLE:
-            phase_len = next(e - s for p, s, e in plan if p == opt_phase)
-            opt = make_optimizer(tcfg, phase_len)
-            abstract_opt = jax.tree.map(
-                lambda x: jax.ShapeDtypeStruct(x.shape, x.dtype, sharding=NamedSharding(mesh, P())),
-                jax.eval_shape(opt.init, trainable_part(params, opt_phase)))
-        params, opt_state = ckpt.restore(run_dir, step, abstract_params, abstract_opt)
-        _truncate_metrics(run_dir / "metrics.jsonl", step)
+        _restore(run, start_step)
+    return run
 
-    progress = Progress(total, tcfg.batch_size, tcfg.progress and is_main)
-    history: list[dict] = []
-    metrics_path = run_dir / "metrics.jsonl"
 
-    def save(phase_name):
-        ckpt.save(mngr, step, params, opt_state if opt_state is not None else {},
-                  {"phase": phase_name, "step": step, "architecture": arch})
+def _write_run_records(run_dir: Path, config, arch: dict, init_run, demos, demo_names, dataset, mesh) -> None:
+    from vrlpap_jax.config import save_config
+    from vrlpap_jax.io.atomic import atomic_write_text
 
-    last_saved = step
-    current_phase = opt_phase
-    state = None
-    try:
-        for phase, first, end in plan:
-            if step >= end:
-                continue
-            current_phase = phase
-            optimizer = make_optimizer(tcfg, end - first)
-            if opt_phase != phase or opt_state is None:
-                opt_state = replicate(jax.device_get(optimizer.init(trainable_part(params, phase))), mesh)
-                opt_phase = phase
-            state = make_state(step, params, opt_state, key_batches, mesh)
-            while step < end:
-                if stop_after_steps is not None and step >= stop_after_steps:
-                    raise _StopRequestedError
-                n = min(tcfg.steps_per_call, end - step)
-                if stop_after_steps is not None:
-                    n = min(n, stop_after_steps - step)
-                call = cached_train_call(spec, config.model, _step_settings(tcfg), phase, end - first, mesh, n)
-                t0 = time.perf_counter()
-                state, metrics = call(state, data)
-                metrics = {k: float(v) for k, v in jax.device_get(metrics).items()}
-                elapsed = time.perf_counter() - t0
-                step = int(state.step)
-                params, opt_state, key_batches = state.params, state.opt_state, state.key
-                rate = n * tcfg.batch_size / elapsed
-                record = {"step": step, "phase": phase, **metrics, "triplets_per_s": rate, "call_s": elapsed,
-                          "time": time.time()}
-                history.append(record)
-                if is_main:
-                    with open(metrics_path, "a") as f:
-                        f.write(json.dumps(record) + "\n")
-                progress.update(step, phase, metrics, rate)
-                if not all(math.isfinite(metrics[k]) for k in ("loss", "grad_norm")):
-                    raise VrlpapError(f"training diverged at step {step} (loss {metrics['loss']}); lower "
-                                      "train.learning_rate or use compute_dtype float32")
-                if step - last_saved >= tcfg.checkpoint_every_steps or step == end:
-                    save(phase)
-                    last_saved = step
-    except _StopRequestedError:
-        if step != last_saved:
-            save(current_phase)
-    except KeyboardInterrupt:
-        # Save the newest state so --resume continues from here. If the interrupt came while a
-        # call was being dispatched, that call owns (was donated) the buffers: keep the last checkpoint.
-        try:
-            if state is not None and int(state.step) != last_saved:
-                step, params, opt_state = int(state.step), state.params, state.opt_state
-                save(current_phase)
-        except RuntimeError:
-            print("interrupted mid-call: resuming will restart from the last checkpoint", file=sys.stderr)
-        raise
-    finally:
-        progress.close()
-        mngr.close()
-    return TrainResult(run_dir, jax.device_get(params), step, history)
+    save_config(config, run_dir / "config.json")
+    run_info = {"architecture": arch, "patch": dataclasses.asdict(config.tiles.patch), "init_run": str(init_run or ""),
+                "demos": list(demo_names or [str(getattr(d, "path", d.name)) for d in demos]),
+                "num_triplets": int(dataset.triplets.size), "num_frames": int(len(dataset.frames)),
+                "devices": [str(d) for d in mesh.devices.ravel()],
+                "mining": [dataclasses.asdict(r) for r in dataset.reports]}
+    atomic_write_text(run_dir / "run.json", json.dumps(run_info, indent=2, default=_json_default))
+
+
+def _restore(run: _Run, start_step: int) -> None:
+    """Params and optimiser state of the checkpoint at `start_step` (resume)."""
+    run.step, meta = ckpt.read_meta(run.run_dir, start_step)
+    ckpt.check_architecture(run.run_dir, meta["architecture"], run.arch)
+    run.opt_phase = meta["phase"]
+    replicated = NamedSharding(run.mesh, P())
+    abstract_params = ckpt.abstract_like(run.params, replicated)
+    abstract_opt = None
+    if run.opt_phase in TRAINABLE:
+        phase_len = next(e - s for p, s, e in run.plan if p == run.opt_phase)
+        opt = make_optimizer(run.config.train, phase_len)
+        abstract_opt = jax.tree.map(lambda x: jax.ShapeDtypeStruct(x.shape, x.dtype, sharding=replicated),
+                                    jax.eval_shape(opt.init, trainable_part(run.params, run.opt_phase)))
+    run.params, run.opt_state = ckpt.restore(run.run_dir, run.step, abstract_params, abstract_opt)
+    run.last_saved = run.step
+    _truncate_metrics(run.run_dir / "metrics.jsonl", run.step)
+
+
+def _run_phase(run: _Run, phase: str, first: int, end: int, stop_after_steps: int | None, progress: Progress,
+               is_main: bool) -> None:
+    """Steps run.step .. end of one phase (f_vis or J_c) in jitted calls of steps_per_call steps,
+    logging each call and checkpointing every checkpoint_every_steps and at the phase's end."""
+    tcfg, spec = run.config.train, run.config.tiles.patch
+    if run.opt_phase != phase or run.opt_state is None:
+        optimizer = make_optimizer(tcfg, end - first)
+        run.opt_state = replicate(jax.device_get(optimizer.init(trainable_part(run.params, phase))), run.mesh)
+        run.opt_phase = phase
+    run.state = make_state(run.step, run.params, run.opt_state, run.key, run.mesh)
+    while run.step < end:
+        if stop_after_steps is not None and run.step >= stop_after_steps:
+            raise _StopRequestedError
+        n = min(tcfg.steps_per_call, end - run.step)
+        if stop_after_steps is not None:
+            n = min(n, stop_after_steps - run.step)
+        call = cached_train_call(spec, run.config.model, _step_settings(tcfg), phase, end - first, run.mesh, n)
+        t0 = time.perf_counter()
+        run.state, metrics = call(run.state, run.data)
+        metrics = {k: float(v) for k, v in jax.device_get(metrics).items()}
+        elapsed = time.perf_counter() - t0
+        run.step = int(run.state.step)
+        run.params, run.opt_state, run.key = run.state.params, run.state.opt_state, run.state.key
+        _log_call(run, phase, metrics, n * tcfg.batch_size / elapsed, elapsed, progress, is_main)
+        if run.step - run.last_saved >= tcfg.checkpoint_every_steps or run.step == end:
+            run.save(phase)
+
+
+def _log_call(run: _Run, phase: str, metrics: dict, rate: float, elapsed: float, progress: Progress,
+              is_main: bool) -> None:
+    """One metrics.jsonl line and the progress line per jitted call; stops on a non-finite loss."""
+    record = {"step": run.step, "phase": phase, **metrics, "triplets_per_s": rate, "call_s": elapsed,
+              "time": time.time()}
+    run.history.append(record)
+    if is_main:
+        with open(run.run_dir / "metrics.jsonl", "a") as f:
+            f.write(json.dumps(record) + "\n")
+    progress.update(run.step, phase, metrics, rate)
+    if not all(math.isfinite(metrics[k]) for k in ("loss", "grad_norm")):
+        raise VrlpapError(f"training diverged at step {run.step} (loss {metrics['loss']}); lower "
+                          "train.learning_rate or use compute_dtype float32")
 
 
 class _StopRequestedError(Exception):

@@ -225,7 +225,8 @@ class DemoTriplets(NamedTuple):
     dissimilar_pose: np.ndarray
 
 
-def mine_demo(name: str, poses: np.ndarray, camera: Camera, spec: PatchSpec, config: TripletConfig,
+# The paper's mining recipe in order: paths, states, anchors, triplets.
+def mine_demo(name: str, poses: np.ndarray, camera: Camera, spec: PatchSpec, config: TripletConfig,  # noqa: PLR0915
               rng: np.random.Generator, extra_paths: Sequence[np.ndarray] = (),
               is_free: Callable[[np.ndarray], bool] | None = None) -> tuple[DemoTriplets | None, MiningReport]:
     """Mines one demo's triplets from its poses (T, 3) alone; returns (None, report) when discarded."""

@@ -42,51 +42,21 @@ def run_plan(args: argparse.Namespace) -> int:
     from sim.eval.episode import PictureSpec, closed_loop_config, drive, episode_inputs, episode_spec
     from sim.eval.trajectory_files import write_outputs
     from sim.world import env
-    from sim.world.worlds import make_world, obstacle_distance, sample_start_goal, world_bounds
+    from sim.world.worlds import make_world
     from vrlpap_jax.calibration import calibration_from_config
     from vrlpap_jax.config import save_config
-    from vrlpap_jax.planner import make_planner
 
     config = experiment_config_from_args(args)
-    if not args.geometric and args.run_dir is None:
-        raise VrlpapError("--run RUN is needed (a training run directory), or --geometric for the planner without "
-                          "the learned cost")
-    if (args.start is None) != (args.goal is None):
-        raise VrlpapError("--start X Y and --goal X Y go together (or give neither for a sampled pair)")
-    if not args.seconds > 0:
-        raise VrlpapError(f"--seconds {args.seconds}: expected a positive duration")
+    _check_arguments(args)
     seed = config.seed if args.seed is None else args.seed
     world_kind = args.world or config.sim.world
     config = closed_loop_config(dataclasses.replace(config, sim=dataclasses.replace(config.sim, world=world_kind)))
-    sim_config, planner_config = config.sim, config.planner
-    world = make_world(sim_config.world, seed, **world_options(sim_config))
-
-    if args.start is None:
-        start_xy, goal = (np.asarray(p, np.float32) for p in sample_start_goal(world, seed, 1)[0])
-    else:
-        start_xy, goal = np.asarray(args.start, np.float32), np.asarray(args.goal, np.float32)
-        x0, y0, x1, y1 = world_bounds(world)
-        for name, xy in (("--start", start_xy), ("--goal", goal)):
-            if not (x0 < xy[0] < x1 and y0 < xy[1] < y1):
-                raise VrlpapError(f"{name} {xy[0]} {xy[1]}: outside world {world.name!r}, which spans "
-                                  f"x {x0}..{x1} m and y {y0}..{y1} m")
-        if float(obstacle_distance(world, jax.numpy.asarray(start_xy[None]))[0]) < 0.5:
-            raise VrlpapError(f"--start {start_xy[0]} {start_xy[1]}: within 0.5 m of an obstacle in world "
-                              f"{world.name!r}; choose a clear start")
-    heading = float(np.arctan2(goal[1] - start_xy[1], goal[0] - start_xy[0]))
-    start = np.array([start_xy[0], start_xy[1], heading], np.float32)
-
+    world = make_world(config.sim.world, seed, **world_options(config.sim))
+    start, goal = _start_and_goal(args, world, seed)
     calibration = calibration_from_config(config.camera)
     camera = calibration.camera()
-    sim = env.make_sim(sim_config, calibration)
-    if args.geometric:
-        planner, params, mode = make_planner(planner_config, camera, None, config.tiles), None, "geometric"
-    else:
-        from vrlpap_jax.inference import load_run
-
-        run = load_run(args.run_dir)
-        tiles = dataclasses.replace(config.tiles, patch=run.patch)
-        planner, params, mode = make_planner(planner_config, camera, run.cost, tiles), run.params, "vrlpap"
+    sim = env.make_sim(config.sim, calibration)
+    planner, params, mode = _planner(args, config, camera)
     spec = episode_spec(config, args.seconds, operator=False, pictures=PictureSpec())
     progress = None if args.no_progress else (lambda line: print(f"vrlpap plan: {line}", flush=True))
     if progress:
@@ -97,7 +67,7 @@ def run_plan(args: argparse.Namespace) -> int:
     inputs = jax.tree.map(lambda x: x[0], episode_inputs([start], [goal[None]], [np.stack([start[:2], goal])],
                                                           [jax.random.key(seed)]))
     log = drive(sim, world, planner, params, spec, inputs, camera, progress=progress)
-    summary = write_outputs(args.out, log, world, planner_config, start, goal, sim.control_dt_s,
+    summary = write_outputs(args.out, log, world, config.planner, start, goal, sim.control_dt_s,
                             {"planner": mode, "world": world.name, "seed": seed,
                              "run": None if args.run_dir is None else str(args.run_dir)})
     terrain = ", ".join(f"{k} {v:.1f} s" for k, v in summary["terrain_s"].items())
@@ -105,3 +75,51 @@ def run_plan(args: argparse.Namespace) -> int:
           f"{summary['time_s']:.1f} s, {summary['collisions']} collisions; {terrain}")
     print(f"wrote {args.out}/summary.json, trajectory.npz, trajectory.csv, strip.png, map.png, config.json")
     return 0
+
+
+def _check_arguments(args: argparse.Namespace) -> None:
+    if not args.geometric and args.run_dir is None:
+        raise VrlpapError("--run RUN is needed (a training run directory), or --geometric for the planner without "
+                          "the learned cost")
+    if (args.start is None) != (args.goal is None):
+        raise VrlpapError("--start X Y and --goal X Y go together (or give neither for a sampled pair)")
+    if not args.seconds > 0:
+        raise VrlpapError(f"--seconds {args.seconds}: expected a positive duration")
+
+
+def _start_and_goal(args: argparse.Namespace, world, seed: int):
+    """(3,) start pose facing the goal and (2,) goal: the flags, checked against the world, or a sampled pair."""
+    import jax.numpy as jnp
+    import numpy as np
+
+    from sim.world.worlds import obstacle_distance, sample_start_goal, world_bounds
+
+    if args.start is None:
+        start_xy, goal = (np.asarray(p, np.float32) for p in sample_start_goal(world, seed, 1)[0])
+    else:
+        start_xy, goal = np.asarray(args.start, np.float32), np.asarray(args.goal, np.float32)
+        x0, y0, x1, y1 = world_bounds(world)
+        for name, xy in (("--start", start_xy), ("--goal", goal)):
+            if not (x0 < xy[0] < x1 and y0 < xy[1] < y1):
+                raise VrlpapError(f"{name} {xy[0]} {xy[1]}: outside world {world.name!r}, which spans "
+                                  f"x {x0}..{x1} m and y {y0}..{y1} m")
+        if float(obstacle_distance(world, jnp.asarray(start_xy[None]))[0]) < 0.5:
+            raise VrlpapError(f"--start {start_xy[0]} {start_xy[1]}: within 0.5 m of an obstacle in world "
+                              f"{world.name!r}; choose a clear start")
+    heading = float(np.arctan2(goal[1] - start_xy[1], goal[0] - start_xy[0]))
+    return np.array([start_xy[0], start_xy[1], heading], np.float32), goal
+
+
+def _planner(args: argparse.Namespace, config, camera):
+    """(planner, params, mode): the geometric planner, or VRL-PAP with the run's learned cost."""
+    import dataclasses
+
+    from vrlpap_jax.planner import make_planner
+
+    if args.geometric:
+        return make_planner(config.planner, camera, None, config.tiles), None, "geometric"
+    from vrlpap_jax.inference import load_run
+
+    run = load_run(args.run_dir)
+    tiles = dataclasses.replace(config.tiles, patch=run.patch)
+    return make_planner(config.planner, camera, run.cost, tiles), run.params, "vrlpap"

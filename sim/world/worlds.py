@@ -495,7 +495,7 @@ def _ids(class_names, *names):
 # --------------------------------------------------------------------------- campus
 
 
-def _campus_layout(rng, grid, class_names, novel) -> _Terrain:
+def _campus_layout(rng, grid, class_names, novel) -> _Terrain:  # noqa: C901, PLR0915  # one layout recipe read top to bottom: paths, beds, then obstacles
     """Sidewalks of pavers, concrete and brick in a grid through grass; mulch beds with shrubs,
     flower beds, a dirt desire path cutting a corner, trees along the paths, benches, bollards."""
     L = grid.size_m
@@ -620,7 +620,7 @@ def _bed(rng, grid, cls, cid, allowed, inner, wobble):
 # --------------------------------------------------------------------------- park
 
 
-def _park_layout(rng, grid, class_names, novel) -> _Terrain:
+def _park_layout(rng, grid, class_names, novel) -> _Terrain:  # noqa: C901, PLR0915  # one layout recipe read top to bottom: paths, beds, then obstacles
     """Less delineated dirt trails through grass and mulch with hybrid grass/dirt edges, mud
     puddles on the trails, clusters of trees, benches along the trails, picnic tables, boulders."""
     L = grid.size_m

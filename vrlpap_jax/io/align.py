@@ -122,7 +122,8 @@ def moving_mask(times_s: np.ndarray, poses: np.ndarray, config: SplitConfig) -> 
     return moving
 
 
-def split_segments(times_s: np.ndarray, poses: np.ndarray, pose_valid: np.ndarray,
+# One pass over the timeline, one rule per split reason.
+def split_segments(times_s: np.ndarray, poses: np.ndarray, pose_valid: np.ndarray,  # noqa: C901, PLR0915
                    config: SplitConfig) -> tuple[list[Segment], dict[str, int]]:
     """Cuts aligned frames into demonstrations at gaps, frames without a pose, and long stops.
 

@@ -323,7 +323,7 @@ BAYER_CODES = {"bayer_rggb8": cv2.COLOR_BayerRGGB2RGB, "bayer_bggr8": cv2.COLOR_
                "bayer_gbrg8": cv2.COLOR_BayerGBRG2RGB, "bayer_grbg8": cv2.COLOR_BayerGRBG2RGB}
 
 
-def _raw_image_rgb(msg) -> np.ndarray:
+def _raw_image_rgb(msg) -> np.ndarray:  # noqa: C901  # one branch per ROS image encoding
     """(H, W, 3) uint8 RGB of a sensor_msgs/Image; raises FrameError for unsupported encodings."""
     enc, h, w, step = str(msg.encoding).lower(), int(msg.height), int(msg.width), int(msg.step)
     data = np.asarray(msg.data, dtype=np.uint8)
@@ -566,7 +566,8 @@ def import_bag(paths: Sequence[str | os.PathLike], out_dir: str | os.PathLike, i
     return report
 
 
-def _import_group(group, out_dir, base, image_topic, pose_topic, camera_info_topic, calibration, base_from_camera,
+# The import of one bag group, step by step, each step naming what it refuses.
+def _import_group(group, out_dir, base, image_topic, pose_topic, camera_info_topic, calibration, base_from_camera,  # noqa: C901, PLR0915
                   start_s, end_s, config, rectified, overwrite, progress, report, tf_frames) -> None:
     from vrlpap_jax.io.demo import write_demo
     from vrlpap_jax.io.images import encode_image

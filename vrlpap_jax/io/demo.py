@@ -202,7 +202,7 @@ def write_demo(
     return path
 
 
-def load_demo(path: str | os.PathLike) -> Demo:
+def load_demo(path: str | os.PathLike) -> Demo:  # noqa: C901  # each check names the file and field it refuses
     """Opens a demo directory, checking its metadata, poses and calibration (frames stay on disk)."""
     path = Path(path)
     meta_path = path / "demo.json"

@@ -67,7 +67,7 @@ def _decompress_partial(data: bytes, compression: bytes) -> bytes:
     raise BagError(f"chunk compression {compression.decode(errors='replace')!r} is not supported")
 
 
-def reindex_ros1_bag(src: str | os.PathLike, dst: str | os.PathLike) -> dict:
+def reindex_ros1_bag(src: str | os.PathLike, dst: str | os.PathLike) -> dict:  # noqa: C901  # one pass over the records, one branch per record op
     """Rewrites the readable part of a ROS 1 bag (e.g. one cut off while recording, which has no
     index) as a new, indexed bag at `dst` that any reader opens. Returns counts of what was kept.
 
@@ -189,7 +189,7 @@ def _mcap_chunk_records(content: bytes) -> bytes:
     raise BagError(f"MCAP chunk compression {compression!r} is not supported")
 
 
-def reindex_mcap(src: str | os.PathLike, dst: str | os.PathLike) -> dict:
+def reindex_mcap(src: str | os.PathLike, dst: str | os.PathLike) -> dict:  # noqa: C901, PLR0915  # one pass over the records, one branch per record op
     """Rewrites the readable part of a ROS 2 MCAP file (e.g. one cut off while recording: no
     summary, no footer) as a new ROS 2 bag directory at `dst`. Returns counts of what was kept.
 
