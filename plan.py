@@ -1,6 +1,6 @@
 """Drive the arc planner closed loop in a simulated world: `python plan.py --world campus --run RUN --out DIR`.
 
-The same as `vrlpap plan ...` (sim/plan_command.py); run `python plan.py --help` for the options.
+The same as `vrlpap plan ...` (sim/commands/plan.py); run `python plan.py --help` for the options.
 """
 
 import sys

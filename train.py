@@ -1,6 +1,6 @@
 """Train f_vis and J_c from demonstrations: the same as `vrlpap train ...`.
 
-    python train.py --demos DEMOS_DIR --out runs/my_run --config configs/tiny.py
+    python train.py --demos DEMOS_DIR --out runs/my_run --config tiny
 """
 
 import sys

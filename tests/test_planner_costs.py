@@ -1,4 +1,4 @@
-"""Cost terms and the speed profile; each of the original runtime's quirks (DESIGN.md section 1)
+"""Cost terms and the speed profile; each of the original runtime's quirks (docs/architecture.md)
 has a test here that the quirk would fail."""
 
 import jax

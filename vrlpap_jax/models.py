@@ -6,7 +6,7 @@ parameters as plain nested dicts (`nnx.split` + pure dict), and `embed(params, p
 vmap the caller uses. Input normalisation lives inside f_vis, so training and planning can
 never disagree about it: patches go in as (N, S, S, 3) uint8, or float in [0, 255].
 
-Reference architecture (the original runtime, DESIGN.md section 1):
+Reference architecture (the original runtime, docs/architecture.md):
 f_vis: Conv 3->32 5x5, PReLU, MaxPool 2 -> Conv 32->64 5x5, PReLU, MaxPool 2 -> Dense 3136 ->
 256 -> 256 -> 6 (VALID convolutions; 3136 = 7 * 7 * 64 for 40x40 patches; PReLU between the
 dense layers, none after the last). J_c: 6 -> 32 -> 32 -> 16 -> 1, ReLU after every layer

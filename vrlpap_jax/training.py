@@ -1,4 +1,4 @@
-"""Losses and training of f_vis and J_c from mined triplets (DESIGN.md section 1).
+"""Losses and training of f_vis and J_c from mined triplets (docs/architecture.md).
 
     L_vis = max(|f(I_a) - f(I_s)| - |f(I_a) - f(I_d)| + delta, 0)            (plain L2 distances)
     L_c   = max(J_c(phi_a) - J_c(phi_d) + delta_c, 0) + max(J_c(phi_s) - J_c(phi_d) + delta_c, 0)

@@ -1,4 +1,4 @@
-"""Triplet mining from unlabelled demonstrations (DESIGN.md section 1).
+"""Triplet mining from unlabelled demonstrations (docs/architecture.md).
 
 For a demo Γ (odometry poses + images over time):
 - anchor / similar: the ground at Γ(t3) seen from two earlier poses, I_a = P(Γ(t3), Γ(t1)) and

@@ -9,7 +9,7 @@ Planning (host, once per episode, NumPy + SciPy):
 Forbidden cells: unsafe terrain (flowers, shrubs) grown by the robot's half width plus the
 driver's wobble, obstacles grown by the robot's footprint radius plus a margin, and the map edge.
 A start/goal pair is kept only when the demo is informative for learning preferences: the
-straight line between them is obstacle-free (a valid hypothesised path, DESIGN.md section 1),
+straight line between them is obstacle-free (a valid hypothesised path, docs/architecture.md),
 costs at least `min_cost_ratio` times the route under the hidden costs, and the route leaves it
 by at least `min_detour_m` (the triplet threshold T).
 

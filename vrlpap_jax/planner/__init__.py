@@ -6,7 +6,7 @@ the learned preference cost read from a local cost map; one jitted step per cont
     step = jax.jit(planner.step)
     state, (v, omega) = step(params, state, image, odometry, scan, goal)
 
-Fixes of the original C++ runtime's quirks (DESIGN.md section 1), each tested in
+Fixes of the original C++ runtime's quirks (docs/architecture.md), each tested in
 tests/test_planner_*.py: the neighbour-arc blur subtracts the arc's own cost (`blur_neighbours`);
 the distance discount is gamma ** s, positive at any length (`discount_weights`); every arc,
 straight ones included, reads each sample's own cost-map cell (`preference_cost` on
