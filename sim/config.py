@@ -66,9 +66,9 @@ class SimConfig:
     frame_format: str = "png"  # on-disk frame encoding: png (lossless) or jpg
     pictures: bool = True  # write a picture per demo (route over the terrain map, a few frames)
     demonstrator: DemonstratorConfig = DemonstratorConfig()  # the hidden-preference driver
-    render: RenderSpec = RenderSpec()  # camera renderer settings, incl. exposure variation (sim/render.py)
+    render: RenderSpec = RenderSpec()  # camera renderer settings, incl. exposure variation (sim/world/render.py)
     lidar: LidarSpec = LidarSpec(num_beams=180, angle_max_rad=float(np.pi * (1 - 2 / 180)))  # 2-D scan
-    odometry: OdometryNoise = OdometryNoise()  # wheel-odometry drift model (sim/odometry.py)
+    odometry: OdometryNoise = OdometryNoise()  # wheel-odometry drift model (sim/world/odometry.py)
 
 
 @dataclasses.dataclass(frozen=True)

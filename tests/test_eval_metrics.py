@@ -12,10 +12,10 @@ from sim.eval.metrics import (
     distance_cdf,
     hausdorff,
     off_path_seconds,
-    path_length_m,
     point_to_polyline_distance,
     within_fraction,
 )
+from vrlpap_jax.geometry import polyline_length
 
 DENSE_TOL_M = 1e-3  # polyline vs vertex distances on curves resampled every 1 mm
 
@@ -63,7 +63,7 @@ def test_cdf_and_within_fraction():
     assert within_fraction(traj, ref, 1.0) == 8 / 11
     cdf = distance_cdf(traj, ref, np.array([0.0, 0.5, 1.9, 2.0]))
     np.testing.assert_allclose(cdf["fraction"], [6 / 11, 8 / 11, 8 / 11, 1.0])
-    assert path_length_m(traj) > 10
+    assert polyline_length(traj) > 10
 
 
 def test_avoided_classes_and_off_path_seconds():

@@ -118,7 +118,7 @@ def test_update_writes_valid_tiles_and_remembers_out_of_view(fns):
     cm = fns["update"](cm, costs, valid, pose)
     # every cell: seen iff its centre is on a valid tile, with that tile's cost
     from vrlpap_jax.planner.costmap import cell_centres
-    from vrlpap_jax.projection import world_to_base
+    from vrlpap_jax.geometry import world_to_base
 
     centres = np.asarray(world_to_base(pose, cell_centres(cm, CFG))).reshape(-1, 2)
     want_tile = ref_tile_index(TILES, centres)

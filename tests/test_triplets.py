@@ -13,6 +13,7 @@ from hypothesis import strategies as st
 
 from vrlpap_jax.camera import jackal_calibration, scaled_calibration
 from vrlpap_jax.errors import DemoFormatError
+from vrlpap_jax.geometry import polyline_length, resample_poses
 from vrlpap_jax.io.demo import load_demo, write_demo
 from vrlpap_jax.projection import PatchSpec, project_patch
 from vrlpap_jax.testing import detour_poses, procedural_class_tiles, render_demo, square_world
@@ -24,8 +25,6 @@ from vrlpap_jax.triplets import (
     distance_to_path,
     mine_demo,
     pair_validity,
-    path_length,
-    resample_path,
 )
 
 SPEC = PatchSpec(size_px=16, resolution_m=0.025)
@@ -104,7 +103,7 @@ def test_enumeration_is_exhaustive_against_a_brute_force_count(world_and_demos, 
     see = np.zeros((T, T), bool)
     see[i3[m], i1[m]] = pair_validity(camera, poses[i1[m]], poses[i3[m]], SPEC) >= SPEC.min_validity
     far = np.unique(np.round(triplets.dissimilar_pose, 4), axis=0)  # states mining found usable
-    states = resample_path(np.stack([poses[0, :2], poses[-1, :2]]), CONFIG.path_step_m)
+    states = resample_poses(np.stack([poses[0, :2], poses[-1, :2]]), CONFIG.path_step_m)
     states = states[distance_to_path(states[:, :2], poses[:, :2]) > CONFIG.separation_m]
     assert len(far) <= len(states)
     fi, si = np.meshgrid(np.arange(T), np.arange(len(states)), indexing="ij")
@@ -168,8 +167,8 @@ def test_arc_hypotheses_have_the_demo_ends_and_the_requested_bulge():
         arc = arc_path(start, end, bulge, num=401)
         np.testing.assert_allclose(arc[[0, -1]], [start, end], atol=1e-9)
         assert np.isclose(arc[:, 1][np.argmax(np.abs(arc[:, 1]))], bulge * 4.0, atol=1e-3)
-        assert path_length(arc) > 4.0
-    states = resample_path(arc_path(start, end, 0.2), 0.1)
+        assert polyline_length(arc) > 4.0
+    states = resample_poses(arc_path(start, end, 0.2), 0.1)
     steps = np.linalg.norm(np.diff(states[:, :2], axis=0), axis=1)
     assert np.all(steps < 0.1 + 1e-6) and np.all(steps > 0.09)
 

@@ -1,4 +1,4 @@
-"""`vrlpap eval`: the closed-loop evaluation and its report (sim/evaluation.py)."""
+"""`vrlpap eval`: the closed-loop evaluation and its report (sim/eval/evaluation.py)."""
 
 from __future__ import annotations
 

@@ -16,7 +16,7 @@
 6. extended deployment: a long park run through 4 sequential goals;
 7. report: results.json, report.md and figures under out_dir.
 
-Metrics (sim/metrics.py): Hausdorff distance to the reference in the paper's sum form and the
+Metrics (sim/eval/metrics.py): Hausdorff distance to the reference in the paper's sum form and the
 max form, off-path seconds (time on terrain classes the reference avoids), operator
 interventions, the distance CDF, the share within 1 m.
 """

@@ -17,7 +17,7 @@ skip rendering. The odometry pose starts at the true pose and drifts (sim.world.
 pose, velocity and terrain are ground truth for evaluation. `obs.frame` is what the robot's
 camera sees (sim.world.render, the calibration's lens distortion applied).
 
-Physics (MJX, `impl="jax"`, 100 Hz by default): the robot is `sim/jackal/jackal.xml`, a 17 kg
+Physics (MJX, `impl="jax"`, 100 Hz by default): the robot is `sim/world/jackal/jackal.xml`, a 17 kg
 skid-steer on four sphere wheels driven by velocity motors (left pair, right pair). A command
 (v, omega) becomes wheel speeds through `wheel_speeds` (skid-steer kinematics with a slip factor,
 speed capped at 2 m/s, the curvature kept when a wheel saturates); the motor controller ramps
