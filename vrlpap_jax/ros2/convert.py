@@ -87,8 +87,8 @@ def fit_to_camera(rgb: np.ndarray, width: int, height: int, tolerance: float = A
     if (h, w) == (height, width):
         return rgb
     if not aspect_matches(w, h, width, height, tolerance):
-        raise RejectedMessageError("aspect_ratio", f"image is {w}x{h}; the calibration's aspect ratio is {width}:{height} "
-                                              f"(accepted: any size within {tolerance:.0%} of it)")
+        raise RejectedMessageError("aspect_ratio", f"image is {w}x{h}; the calibration's aspect ratio is "
+                                                   f"{width}:{height} (accepted: within {tolerance:.0%} of it)")
     shrink = w > width
     return cv2.resize(rgb, (width, height), interpolation=cv2.INTER_AREA if shrink else cv2.INTER_LINEAR)
 
