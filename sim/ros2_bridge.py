@@ -182,16 +182,6 @@ def make_bridge_node(sim, calibration, config, advance, sense, state, obs):
 
         def publish(self, stamp):
             o = jax_to_numpy(self.obs)
-            if self.camera_enabled:
-                img = Image()
-                img.header.stamp, img.header.frame_id = stamp, "camera_optical"
-                img.height, img.width = o["frame"].shape[:2]
-                img.encoding, img.is_bigendian, img.step = "rgb8", 0, 3 * img.width
-                img.data = o["frame"].tobytes()
-                self.image_pub.publish(img)
-                info = CameraInfo(**info_fields)
-                info.header = img.header
-                self.info_pub.publish(info)
             odom = Odometry()
             odom.header.stamp, odom.header.frame_id, odom.child_frame_id = stamp, "odom", "base_link"
             x, y, theta = (float(v) for v in o["odom_pose"])
@@ -213,6 +203,17 @@ def make_bridge_node(sim, calibration, config, advance, sense, state, obs):
             truth.pose.position.x, truth.pose.position.y = tx, ty
             _, _, truth.pose.orientation.z, truth.pose.orientation.w = yaw_quaternion(tt)
             self.truth_pub.publish(truth)
+            # The frame last: odometry and scan of its period are there when the planner gets it.
+            if self.camera_enabled:
+                img = Image()
+                img.header.stamp, img.header.frame_id = stamp, "camera_optical"
+                img.height, img.width = o["frame"].shape[:2]
+                img.encoding, img.is_bigendian, img.step = "rgb8", 0, 3 * img.width
+                img.data = o["frame"].tobytes()
+                self.image_pub.publish(img)
+                info = CameraInfo(**info_fields)
+                info.header = img.header
+                self.info_pub.publish(info)
 
     return SimBridge()
 

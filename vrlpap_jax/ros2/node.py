@@ -18,7 +18,6 @@ import time
 from collections import Counter
 
 import jax
-import jax.numpy as jnp
 import numpy as np
 
 from vrlpap_jax.camera import Calibration
@@ -191,7 +190,9 @@ class InputGate:
 class PlannerLoop:
     """The README's control loop: `load_run`, `make_planner`, one `jax.jit(planner.step)`.
 
-    `traces` counts how often the step was traced (1 after `warm_up`, and so it must stay).
+    `traces` counts how often the step was traced and `compiles` how many executables jit holds
+    (both 1 after `warm_up`, and so they must stay). The state lives on the device (committed)
+    and every tick passes NumPy arrays, so warm-up and ticks hit the same executable.
     """
 
     def __init__(self, config, calibration: Calibration, run_dir):
@@ -211,7 +212,8 @@ class PlannerLoop:
             return self.planner.step(params, state, image, odometry, scan, goal)
 
         self.step = jax.jit(counted_step)
-        self.state = self.planner.init()
+        self.device = jax.devices()[0]
+        self.state = jax.device_put(self.planner.init(), self.device)
         self.ticks = 0
         self.tick_ms: list[float] = []
 
@@ -224,20 +226,31 @@ class PlannerLoop:
         visible = self.planner.visible_tiles
         return len(self.planner.tiles.centres()) if visible is None else len(visible)
 
+    @property
+    def compiles(self) -> int:
+        """Executables jit holds for the step (-1 where this JAX cannot tell)."""
+        size = getattr(self.step, "_cache_size", None)
+        return int(size()) if size else -1
+
     def warm_up(self) -> float:
-        """Compiles the step on a blank frame (the state is not kept); returns the seconds it took."""
+        """Compiles the step on a blank frame, twice as a tick would call it (from the initial
+        state, then from a returned one); the state is not kept. Returns the seconds it took."""
         start = time.perf_counter()
-        blank = jnp.zeros((self.camera.height, self.camera.width, 3), jnp.uint8)
-        scan = jnp.full((self.config.planner.lidar.num_beams,), jnp.inf, jnp.float32)
-        _, command = self.step(self.run.params, self.planner.init(), blank, jnp.zeros(3), scan, jnp.ones(2))
+        blank = np.zeros((self.camera.height, self.camera.width, 3), np.uint8)
+        scan = np.full((self.config.planner.lidar.num_beams,), np.inf, np.float32)
+        state = self.state
+        for _ in range(2):
+            state, command = self.step(self.run.params, state, blank, np.zeros(3, np.float32), scan,
+                                       np.ones(2, np.float32))
         jax.block_until_ready(command)
         return time.perf_counter() - start
 
     def tick(self, image: np.ndarray, odom_pose: np.ndarray, scan: np.ndarray, goal: np.ndarray) -> np.ndarray:
         """One control tick; returns (v, omega) (2,) float."""
         start = time.perf_counter()
-        self.state, command = self.step(self.run.params, self.state, image, np.asarray(odom_pose, np.float32),
-                                        scan, np.asarray(goal, np.float32))
+        self.state, command = self.step(self.run.params, self.state, np.asarray(image, np.uint8),
+                                        np.asarray(odom_pose, np.float32), np.asarray(scan, np.float32),
+                                        np.asarray(goal, np.float32))
         command = np.asarray(command, np.float64)
         self.tick_ms.append(1e3 * (time.perf_counter() - start))
         del self.tick_ms[:-100]
@@ -270,7 +283,7 @@ def planner_calibration(config, calibration_file) -> Calibration:
 def diagnostics_values(loop: PlannerLoop, gate: InputGate, stale: list[str], stopped_because: str) -> dict:
     ms = np.asarray(loop.tick_ms) if loop.tick_ms else np.zeros(1)
     return {
-        "ticks": loop.ticks, "traces": loop.traces, "tick_ms_last": round(float(ms[-1]), 2),
+        "ticks": loop.ticks, "traces": loop.traces, "compiles": loop.compiles, "tick_ms_last": round(float(ms[-1]), 2),
         "tick_ms_median": round(float(np.median(ms)), 2), "tick_ms_max": round(float(ms.max()), 2),
         "patches_scored_per_tick": loop.patches_per_tick, "patches_scored": loop.patches_per_tick * loop.ticks,
         "stale_inputs": ",".join(stale), "stopped_because": stopped_because,
@@ -355,13 +368,14 @@ def make_node(config, run_dir, calibration_file=None):
             self.create_subscription(Path, s.path_topic, self.on_path, 10)
             if s.camera_info_topic:
                 self.create_subscription(CameraInfo, s.camera_info_topic, self.on_camera_info, 1)
-            # Subscribed last: no frame reaches the planner before it is compiled.
-            self.create_subscription(Image, s.image_topic, lambda m: self.on_frame(m, convert.image_rgb),
-                                     qos_profile_sensor_data)
+            # Subscribed last: no frame reaches the planner before it is compiled. Depth 1: a frame
+            # that waited behind a slow tick is replaced by the newer one, not planned on late.
+            newest = QoSProfile(depth=1, reliability=ReliabilityPolicy.BEST_EFFORT,
+                                durability=DurabilityPolicy.VOLATILE)
+            self.create_subscription(Image, s.image_topic, lambda m: self.on_frame(m, convert.image_rgb), newest)
             if s.compressed_topic:
                 self.create_subscription(CompressedImage, s.compressed_topic,
-                                         lambda m: self.on_frame(m, convert.compressed_image_rgb),
-                                         qos_profile_sensor_data)
+                                         lambda m: self.on_frame(m, convert.compressed_image_rgb), newest)
             self.create_timer(1.0 / s.watchdog_hz, self.watchdog)
             self.create_timer(1.0 / s.diagnostics_hz, self.publish_diagnostics)
             log.info(f"ready: frames on {s.image_topic} / {s.compressed_topic} -> {s.cmd_vel_topic}")
