@@ -74,9 +74,9 @@ def test_gate_drops_wrong_frames_and_skewed_stamps_and_counts_them():
     np.testing.assert_allclose(gate.odom_pose, [1.0, 2.0, 0.5])
     assert not gate.on_scan(scan(10.0, frame="other"), now_s=100.0)
     assert gate.on_scan(scan(10.0), now_s=100.0)
-    assert gate.check_frame(image(10.05), now_s=100.05)
-    assert not gate.check_frame(image(10.5), now_s=100.05)  # 0.5 s from the odometry stamp
-    assert not gate.check_frame(image(10.0, frame="camera_link"), now_s=100.05)
+    assert gate.check_frame(image(10.05))
+    assert not gate.check_frame(image(10.5))  # 0.5 s from the odometry stamp
+    assert not gate.check_frame(image(10.0, frame="camera_link"))
     assert dict(gate.counts) == {"odom_frame": 2, "scan_frame": 1, "stamp_skew": 1, "camera_frame": 1}
 
 
@@ -86,14 +86,15 @@ def test_gate_says_which_inputs_are_stale():
     assert gate.stale(0.0) == ["camera", "odometry", "scan"]  # nothing yet
     gate.on_odometry(odometry(1.0), now_s=1.0)
     gate.on_scan(scan(1.0), now_s=1.0)
-    gate.check_frame(image(1.0), now_s=1.0)
+    assert gate.check_frame(image(1.0)) and gate.stale(1.0) == ["camera"]  # checked is not yet used
+    gate.frame_used(1.0)
     assert gate.stale(1.25) == []
     assert gate.stale(1.35) == ["odometry"]
     assert gate.stale(1.45) == ["odometry", "scan"]
     assert gate.stale(1.55) == ["camera", "odometry", "scan"]
     no_lidar = InputGate(dataclasses.replace(s, scan_topic=""), load_config("tiny").planner.lidar)
     no_lidar.on_odometry(odometry(1.0), now_s=1.0)
-    no_lidar.check_frame(image(1.0), now_s=1.0)
+    no_lidar.frame_used(1.0)
     assert no_lidar.stale(1.1) == []
 
 

@@ -61,7 +61,10 @@ class NodeSettings:
         """Parameter name -> its comment above, for `ros2 param describe` and docs."""
         import inspect
 
-        lines = inspect.getsource(cls).splitlines()
+        try:
+            lines = inspect.getsource(cls).splitlines()
+        except OSError:  # no source (a frozen install): parameters without descriptions
+            return {}
         out = {}
         for line in lines:
             name, _, rest = line.strip().partition(":")
@@ -151,10 +154,9 @@ class InputGate:
             raise convert.RejectedMessageError("no_odometry", "a base-frame goal needs odometry first")
         return np.zeros(3) if self.odom_pose is None else self.odom_pose
 
-    def check_frame(self, msg, now_s: float) -> bool:
+    def check_frame(self, msg) -> bool:
         """Whether a camera frame may be planned on: its frame id and its stamp against odometry's."""
         s = self.settings
-        self.image_received_s = now_s
         if s.camera_frame and msg.header.frame_id != s.camera_frame:
             self.reject("camera_frame", f"image in {msg.header.frame_id!r}, expected {s.camera_frame!r}")
             return False
@@ -164,6 +166,11 @@ class InputGate:
                                       f"{s.max_stamp_skew_s})")
             return False
         return True
+
+    def frame_used(self, now_s: float) -> None:
+        """A frame passed the checks and decoded. Only such frames keep the camera fresh: a
+        stream of dropped frames stops the robot like a silent camera."""
+        self.image_received_s = now_s
 
     def stale(self, now_s: float) -> list[str]:
         """Inputs that are missing or older than their timeout (camera, odometry, scan)."""
@@ -463,7 +470,7 @@ def make_node(config, run_dir, calibration_file=None):
 
         def on_frame(self, msg, decode):
             now = self.now_s()
-            if not self._warn_unless(self.gate.check_frame(msg, now)):
+            if not self._warn_unless(self.gate.check_frame(msg)):
                 return
             try:
                 w, h = self.loop.image_size
@@ -472,6 +479,7 @@ def make_node(config, run_dir, calibration_file=None):
                 self.gate.reject(e.reason, str(e))
                 self._warn_unless(False)
                 return
+            self.gate.frame_used(now)
             stale = self.gate.stale(now)
             target = self.gate.target()
             if stale or target is None:
