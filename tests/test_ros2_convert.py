@@ -334,3 +334,24 @@ def test_twist_fields_through_the_wire():
     assert (t.linear.x, t.angular.z) == (0.8, -0.3)
     assert convert.seconds_to_stamp(12.5) == (12, 500_000_000)
     assert convert.stamp_seconds(header(t=7.25).stamp) == 7.25
+
+
+# --------------------------------------------------------------------------- the commands
+
+
+def test_commands_register_without_importing_rclpy():
+    import subprocess
+    import sys
+
+    code = ("import sys; from vrlpap_jax.cli import build_parser; p = build_parser(); "
+            "a = p.parse_args(['ros2', '--run', 'R', '--ros-args', '-r', '/odom:=/j/odom', '-p', 'x:=1.0']); "
+            "print('rclpy' in sys.modules, a.ros_args)")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True).stdout
+    assert out.strip() == "False ['-r', '/odom:=/j/odom', '-p', 'x:=1.0']"
+
+
+def test_ros2_command_refuses_a_directory_that_is_not_a_run(tmp_path, capsys):
+    from vrlpap_jax.cli import main
+
+    assert main(["ros2", "--run", str(tmp_path)]) == 2
+    assert "not a training run" in capsys.readouterr().err
