@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import sys
 import time
 from collections import Counter
 
@@ -328,7 +329,10 @@ def run_node(config, run_dir, calibration_file=None, ros_args: list[str] | None 
     finally:
         signal.signal(signal.SIGTERM, previous)
         if node is not None:
-            node.stop("shutdown", always=True)
+            try:
+                node.stop("shutdown", always=True)
+            except Exception as e:  # a broken context must not hide why the node ended
+                print(f"vrlpap ros2: could not send the zero command on shutdown: {e}", file=sys.stderr)
             node.destroy_node()
         rclpy.try_shutdown()
     return 0
