@@ -55,13 +55,14 @@ def frames(config, count: int = 8) -> dict[str, list]:
     return out
 
 
-def measure(config_name: str, run_dir: Path, ticks: int, logs: Path) -> list[dict]:
+def measure(config_name: str, run_dir: Path, ticks: int, logs: Path, transports=("rgb8", "jpeg"),
+            reliable: bool = False) -> list[dict]:
     env = private_ros_env()
     os.environ.update({k: env[k] for k in ("ROS_AUTOMATIC_DISCOVERY_RANGE", "ROS_DOMAIN_ID")})
     import rclpy
     from geometry_msgs.msg import PoseStamped, Twist
     from nav_msgs.msg import Odometry
-    from rclpy.qos import qos_profile_sensor_data
+    from rclpy.qos import QoSProfile, ReliabilityPolicy, qos_profile_sensor_data
     from sensor_msgs.msg import CompressedImage, Image, LaserScan
 
     from vrlpap_jax.config import load_config
@@ -70,7 +71,8 @@ def measure(config_name: str, run_dir: Path, ticks: int, logs: Path) -> list[dic
     images = frames(config)
     log = open(logs / f"node_{config_name}.log", "w")  # noqa: SIM115 (closed in finally)
     node_proc = subprocess.Popen([sys.executable, "-m", "vrlpap_jax.cli", "ros2", "--run", str(run_dir), "--config",
-                                  config_name, "--ros-args", "-p", "camera_info_wait_s:=0.0"],
+                                  config_name, "--ros-args", "-p", "camera_info_wait_s:=0.0", "-p",
+                                  f"image_reliable:={'true' if reliable else 'false'}"],
                                  env=env, stdout=log, stderr=subprocess.STDOUT)
     rclpy.init()
     node = rclpy.create_node("vrlpap_bench_robot")
@@ -79,9 +81,11 @@ def measure(config_name: str, run_dir: Path, ticks: int, logs: Path) -> list[dic
                              10)
     pubs = {"odom": node.create_publisher(Odometry, "/odom", 10),
             "scan": node.create_publisher(LaserScan, "/scan", qos_profile_sensor_data),
-            "goal": node.create_publisher(PoseStamped, "/goal_pose", 10),
-            "rgb8": node.create_publisher(Image, "/camera/image_raw", qos_profile_sensor_data),
-            "jpeg": node.create_publisher(CompressedImage, "/camera/image_raw/compressed", qos_profile_sensor_data)}
+            "goal": node.create_publisher(PoseStamped, "/goal_pose", 10)}
+    camera_qos = QoSProfile(depth=1, reliability=ReliabilityPolicy.RELIABLE if reliable else
+                            ReliabilityPolicy.BEST_EFFORT)
+    pubs["rgb8"] = node.create_publisher(Image, "/camera/image_raw", camera_qos)
+    pubs["jpeg"] = node.create_publisher(CompressedImage, "/camera/image_raw/compressed", camera_qos)
     lidar = config.planner.lidar
     rows = []
     try:
@@ -104,7 +108,7 @@ def measure(config_name: str, run_dir: Path, ticks: int, logs: Path) -> list[dic
             s.ranges = [float("inf")] * lidar.num_beams
             pubs["scan"].publish(s)
 
-        for transport in ("rgb8", "jpeg"):
+        for transport in transports:
             latencies, lost = [], 0
             for k in range(ticks + 5):  # the first 5: the goal arrives, the speed ramps up
                 stamp = node.get_clock().now().to_msg()
@@ -136,7 +140,8 @@ def measure(config_name: str, run_dir: Path, ticks: int, logs: Path) -> list[dic
             ms = 1e3 * np.asarray(latencies) if latencies else np.full(1, np.nan)
             size = (f"{images[transport][0].shape[1]}x{images[transport][0].shape[0]}" if transport == "rgb8"
                     else "1280x720")
-            rows.append({"config": config_name, "camera": f"{transport} {size}", "ticks": len(latencies),
+            qos = "reliable" if reliable else "best effort"
+            rows.append({"config": config_name, "camera": f"{transport} {size}", "qos": qos, "ticks": len(latencies),
                          "no_twist": lost, "median_ms": round(float(np.median(ms)), 1),
                          "p99_ms": round(float(np.percentile(ms, 99)), 1), "max_ms": round(float(ms.max()), 1),
                          "load_avg_1min": round(os.getloadavg()[0], 2)})
@@ -158,6 +163,8 @@ def main() -> int:
     ap.add_argument("--configs", nargs="+", default=["default", "full"])
     ap.add_argument("--ticks", type=int, default=100, help="timed frames per config and camera transport")
     ap.add_argument("--run", action="append", default=[], metavar="CONFIG=RUN", help="a trained run to use")
+    ap.add_argument("--transports", nargs="+", default=["rgb8", "jpeg"], choices=["rgb8", "jpeg"])
+    ap.add_argument("--reliable", action="store_true", help="RELIABLE camera QoS on both sides (default best effort)")
     ap.add_argument("--out", default=None, help="JSON output file")
     args = ap.parse_args()
     given = dict(a.split("=", 1) for a in args.run)
@@ -165,20 +172,20 @@ def main() -> int:
     with tempfile.TemporaryDirectory(prefix="bench_ros2_") as tmp:
         for name in args.configs:
             run = Path(given[name]) if name in given else quick_run(name, Path(tmp) / f"run_{name}")
-            rows.extend(measure_in_child(name, run, args.ticks, Path(tmp)))
-    report("ros2 camera -> Twist latency", rows, ["config", "camera", "ticks", "no_twist", "median_ms", "p99_ms",
+            rows.extend(measure_in_child(name, run, args.ticks, Path(tmp), args.transports, args.reliable))
+    report("ros2 camera -> Twist latency", rows, ["config", "camera", "qos", "ticks", "no_twist", "median_ms", "p99_ms",
                                                   "max_ms", "load_avg_1min"], args.out)
     return 0
 
 
-def measure_in_child(name: str, run: Path, ticks: int, logs: Path) -> list[dict]:
-    """`measure` in a fresh interpreter: rclpy is initialised once per process."""
+def measure_in_child(name: str, run: Path, ticks: int, logs: Path, transports, reliable: bool) -> list[dict]:
+    """`measure` in a fresh interpreter: each config gets its own ROS domain and rclpy context."""
     import json
 
     out = logs / f"rows_{name}.json"
     code = ("import json, sys; from pathlib import Path; sys.path.insert(0, 'bench'); import bench_ros2 as b; "
-            f"json.dump(b.measure({name!r}, Path({str(run)!r}), {ticks}, Path({str(logs)!r})), "
-            f"open({str(out)!r}, 'w'))")
+            f"json.dump(b.measure({name!r}, Path({str(run)!r}), {ticks}, Path({str(logs)!r}), {tuple(transports)!r}, "
+            f"{reliable!r}), open({str(out)!r}, 'w'))")
     subprocess.run([sys.executable, "-c", code], check=True, cwd=Path(__file__).resolve().parents[1])
     return json.loads(out.read_text())
 

@@ -56,6 +56,7 @@ class NodeSettings:
     costmap_max_cost: float = 0.0  # learned cost shown as 100 in the OccupancyGrid; 0 = each map's largest
     costmap_every: int = 1  # publish the cost map every N ticks (it is the largest message)
     aspect_tolerance: float = convert.ASPECT_TOLERANCE  # images of another aspect ratio are refused
+    image_reliable: bool = False  # camera subscriptions RELIABLE (only matches reliable publishers); else best effort
 
     @classmethod
     def describe(cls) -> dict[str, str]:
@@ -381,8 +382,8 @@ def make_node(config, run_dir, calibration_file=None):
                 self.create_subscription(CameraInfo, s.camera_info_topic, self.on_camera_info, 1)
             # Subscribed last: no frame reaches the planner before it is compiled. Depth 1: a frame
             # that waited behind a slow tick is replaced by the newer one, not planned on late.
-            newest = QoSProfile(depth=1, reliability=ReliabilityPolicy.BEST_EFFORT,
-                                durability=DurabilityPolicy.VOLATILE)
+            reliability = ReliabilityPolicy.RELIABLE if s.image_reliable else ReliabilityPolicy.BEST_EFFORT
+            newest = QoSProfile(depth=1, reliability=reliability, durability=DurabilityPolicy.VOLATILE)
             self.create_subscription(Image, s.image_topic, lambda m: self.on_frame(m, convert.image_rgb), newest)
             if s.compressed_topic:
                 self.create_subscription(CompressedImage, s.compressed_topic,
