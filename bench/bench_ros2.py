@@ -60,6 +60,7 @@ def measure(config_name: str, run_dir: Path, ticks: int, logs: Path, transports=
     env = private_ros_env()
     os.environ.update({k: env[k] for k in ("ROS_AUTOMATIC_DISCOVERY_RANGE", "ROS_DOMAIN_ID")})
     import rclpy
+    from diagnostic_msgs.msg import DiagnosticArray
     from geometry_msgs.msg import PoseStamped, Twist
     from nav_msgs.msg import Odometry
     from rclpy.qos import QoSProfile, ReliabilityPolicy, qos_profile_sensor_data
@@ -79,6 +80,9 @@ def measure(config_name: str, run_dir: Path, ticks: int, logs: Path, transports=
     got: list[float] = []
     node.create_subscription(Twist, "/cmd_vel", lambda m: got.append(time.perf_counter()) if m.linear.x > 0 else None,
                              10)
+    diagnostics: dict = {}
+    node.create_subscription(DiagnosticArray, "/diagnostics", lambda m: diagnostics.update(
+        {kv.key: kv.value for kv in m.status[0].values}), 10)
     pubs = {"odom": node.create_publisher(Odometry, "/odom", 10),
             "scan": node.create_publisher(LaserScan, "/scan", qos_profile_sensor_data),
             "goal": node.create_publisher(PoseStamped, "/goal_pose", 10)}
@@ -137,6 +141,10 @@ def measure(config_name: str, run_dir: Path, ticks: int, logs: Path, transports=
                 elif k >= 5:
                     lost += 1
                 time.sleep(max(0.0, PERIOD_S - (time.perf_counter() - t0)))
+            diagnostics.clear()
+            end = time.perf_counter() + 3.0
+            while not diagnostics and time.perf_counter() < end:
+                rclpy.spin_once(node, timeout_sec=0.05)
             ms = 1e3 * np.asarray(latencies) if latencies else np.full(1, np.nan)
             size = (f"{images[transport][0].shape[1]}x{images[transport][0].shape[0]}" if transport == "rgb8"
                     else "1280x720")
@@ -144,6 +152,8 @@ def measure(config_name: str, run_dir: Path, ticks: int, logs: Path, transports=
             rows.append({"config": config_name, "camera": f"{transport} {size}", "qos": qos, "ticks": len(latencies),
                          "no_twist": lost, "median_ms": round(float(np.median(ms)), 1),
                          "p99_ms": round(float(np.percentile(ms, 99)), 1), "max_ms": round(float(ms.max()), 1),
+                         "step_ms_median": diagnostics.get("tick_ms_median"),
+                         "drops": {k[len("dropped_"):]: v for k, v in diagnostics.items() if k.startswith("dropped_")},
                          "load_avg_1min": round(os.getloadavg()[0], 2)})
             print(rows[-1], flush=True)
     finally:
@@ -166,15 +176,17 @@ def main() -> int:
     ap.add_argument("--transports", nargs="+", default=["rgb8", "jpeg"], choices=["rgb8", "jpeg"])
     ap.add_argument("--reliable", action="store_true", help="RELIABLE camera QoS on both sides (default best effort)")
     ap.add_argument("--out", default=None, help="JSON output file")
+    ap.add_argument("--logs", type=Path, default=Path("bench/out/ros2_logs"), help="the node's log, per config")
     args = ap.parse_args()
     given = dict(a.split("=", 1) for a in args.run)
     rows = []
+    args.logs.mkdir(parents=True, exist_ok=True)
     with tempfile.TemporaryDirectory(prefix="bench_ros2_") as tmp:
         for name in args.configs:
             run = Path(given[name]) if name in given else quick_run(name, Path(tmp) / f"run_{name}")
-            rows.extend(measure_in_child(name, run, args.ticks, Path(tmp), args.transports, args.reliable))
+            rows.extend(measure_in_child(name, run, args.ticks, args.logs, args.transports, args.reliable))
     report("ros2 camera -> Twist latency", rows, ["config", "camera", "qos", "ticks", "no_twist", "median_ms", "p99_ms",
-                                                  "max_ms", "load_avg_1min"], args.out)
+                                                  "max_ms", "step_ms_median", "drops", "load_avg_1min"], args.out)
     return 0
 
 
