@@ -513,7 +513,9 @@ def make_node(config, run_dir, calibration_file=None):
 
         def send(self, command):
             t = Twist()
-            t.linear.x, t.angular.z = float(command[0]), float(command[1])
+            fields = convert.twist_fields(command[0], command[1])
+            (t.linear.x, t.linear.y, t.linear.z), (t.angular.x, t.angular.y, t.angular.z) = (fields["linear"],
+                                                                                         fields["angular"])
             self.cmd_pub.publish(t)
             self.last_sent = np.asarray(command, np.float64)
 
