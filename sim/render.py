@@ -27,7 +27,7 @@ import numpy as np
 from flax import struct
 
 from sim import textures as tex
-from sim.worlds import BOX, CYLINDER, World, blend_at
+from sim.worlds import BOX, CYLINDER, World
 from vrlpap_jax.camera import Camera, normalized_from_pixels, undistort_normalized
 
 # Ground hits farther than this (metres) are clamped: they only see the coarsest mip and haze,
@@ -207,20 +207,18 @@ def _frame_params(key, spec: RenderSpec) -> FrameParams:
 
 def render_linear(rays: CameraRays, world: World, pose: jax.Array, spec: RenderSpec,
                   params: FrameParams) -> jax.Array:
-    """(H, W, 3) float32 colours before noise and quantisation."""
-    c, s = jnp.cos(pose[2]), jnp.sin(pose[2])
-    R = jnp.array([[c, -s], [s, c]])
-    origin_xy = R @ rays.origin[:2] + pose[:2]
-    origin = jnp.concatenate([origin_xy, rays.origin[2:]])
-    dirs_xy = rays.dirs[..., :2] @ R.T
-    dirs = jnp.concatenate([dirs_xy, rays.dirs[..., 2:]], -1)
-    ground_xy = rays.ground_xy @ R.T + pose[:2]
-    major = rays.footprint_major @ R.T
+    """(H, W, 3) float32 colours before noise and quantisation.
 
-    ground = _ground_colour(world, ground_xy, major, rays.footprint_minor, spec, params)
-    hit_t, hit_rgb = _obstacle_hits(world, origin, dirs, pose[2] + rays.view_azimuth, rays.strip_bearings,
-                                    rays.strip_columns, spec)
-    sky = _sky_colour(dirs, spec)
+    Works in the robot's base frame, where the rays are fixed: per frame only the ground points
+    (for the terrain lookup) and the few visible obstacles are moved, the rays never are.
+    """
+    cos_t, sin_t = jnp.cos(pose[2]), jnp.sin(pose[2])
+    gx, gy = _rotate(rays.ground_xy[..., 0], rays.ground_xy[..., 1], cos_t, sin_t)
+    mx, my = _rotate(rays.footprint_major[..., 0], rays.footprint_major[..., 1], cos_t, sin_t)
+    ground = _ground_colour(world, gx + pose[0], gy + pose[1], mx, my, rays.footprint_major, rays.footprint_minor,
+                            spec, params)
+    hit_t, hit_rgb = _obstacle_hits(world, rays, pose, spec)
+    sky = _sky_colour(rays.dirs, spec)
     horizon = jnp.asarray(spec.sky_horizon_rgb, jnp.float32)
 
     obstacle_first = hit_t < rays.ground_t
@@ -232,32 +230,76 @@ def render_linear(rays: CameraRays, world: World, pose: jax.Array, spec: RenderS
     return colour * params.gain
 
 
+def _rotate(x: jax.Array, y: jax.Array, cos_t: jax.Array, sin_t: jax.Array) -> tuple[jax.Array, jax.Array]:
+    """(x, y) rotated by the angle of (cos_t, sin_t), written out: a matmul with a 2-long inner
+    axis is far slower on a CPU than four multiply-adds."""
+    return cos_t * x - sin_t * y, sin_t * x + cos_t * y
+
+
 # --------------------------------------------------------------------------- ground
 
 
-def _ground_colour(world: World, xy: jax.Array, major: jax.Array, minor: jax.Array, spec: RenderSpec,
-                   params: FrameParams) -> jax.Array:
-    a, b, w = blend_at(world, xy)
+def _ground_colour(world: World, x: jax.Array, y: jax.Array, major_x: jax.Array, major_y: jax.Array,
+                   major_base: jax.Array, minor: jax.Array, spec: RenderSpec, params: FrameParams) -> jax.Array:
+    """(H, W, 3) lit ground colour at world points (x, y); major_x/y: the footprint's long axis
+    in the world frame, major_base (H, W, 2) the same in the base frame (its length sets the mip level)."""
+    a, b, w = blend_classes(world, x, y)
     taps = spec.aniso_taps
-    major_len = jnp.linalg.norm(major, axis=-1)
+    major_len = jnp.sqrt(major_base[..., 0] ** 2 + major_base[..., 1] ** 2)
     footprint = jnp.maximum(jnp.maximum(major_len / taps, minor), major_len / spec.max_anisotropy)
     lod = jnp.log2(jnp.maximum(footprint, 1e-9) / world.texture_m) + spec.lod_bias
-    offsets = (jnp.arange(taps, dtype=jnp.float32) + 0.5) / taps - 0.5
-    mips = world.texture_mips
+    offsets = (np.arange(taps, dtype=np.float32) + 0.5) / taps - 0.5
 
-    def sample(cls, taps):
-        total = 0.0
-        for k in range(taps):
-            p = xy + offsets[k] * major if taps > 1 else xy
-            total = total + _sample_mips(mips, world.texture_size, cls, (p - world.origin_m) / world.texture_m, lod)
-        return total / taps
+    def texel_coords(px, py):
+        return jnp.stack([(px - world.origin_m[0]) / world.texture_m, (py - world.origin_m[1]) / world.texture_m], -1)
 
-    colour = sample(a, taps)
+    def tap(offset):
+        return texel_coords(x + offset * major_x, y + offset * major_y) if taps > 1 else texel_coords(x, y)
+
+    mips, size = world.texture_mips, world.texture_size
+    colour = sum(_sample_mips(mips, size, a, tap(o), lod) for o in offsets) / taps
     # The second class of hybrid cells (weight <= 0.5, most cells pure) with one tap: half the cost.
-    colour = colour + w[..., None] * (sample(b, 1) - colour)
-    light = _sample_clamped(world.light_map, (xy - world.origin_m) / world.cell_m - 0.5)
-    shade = 1.0 - params.shadow_strength * light[..., 0]
-    return colour * (shade * light[..., 1])[..., None]
+    colour = colour + w[..., None] * (_sample_mips(mips, size, b, texel_coords(x, y), lod) - colour)
+    shadow, albedo = _sample_light(world.light_map, (x - world.origin_m[0]) / world.cell_m - 0.5,
+                                   (y - world.origin_m[1]) / world.cell_m - 0.5)
+    shade = 1.0 - params.shadow_strength * shadow
+    return colour * (shade * albedo)[..., None]
+
+
+def blend_classes(world: World, x: jax.Array, y: jax.Array) -> tuple[jax.Array, jax.Array, jax.Array]:
+    """`sim.worlds.blend_at` at world points (x, y) (...,), the same result with fewer gathers.
+
+    The four cells' classes come from one flat gather each; the winner is picked by a chain of
+    selects (first of equal keys wins, as argmax does) instead of stacking and an argmax, and
+    only its blend class and weight are gathered.
+    """
+    rows, cols = world.shape
+    u = (x - world.origin_m[0]) / world.cell_m - 0.5
+    v = (y - world.origin_m[1]) / world.cell_m - 0.5
+    u0f, v0f = jnp.floor(u), jnp.floor(v)
+    fu, fv = jnp.clip(u - u0f, 0.0, 1.0), jnp.clip(v - v0f, 0.0, 1.0)
+    u0, v0 = u0f.astype(jnp.int32), v0f.astype(jnp.int32)
+    c0, c1 = jnp.clip(u0, 0, cols - 1), jnp.clip(u0 + 1, 0, cols - 1)
+    r0, r1 = jnp.clip(v0, 0, rows - 1) * cols, jnp.clip(v0 + 1, 0, rows - 1) * cols
+    cells = [r0 + c0, r0 + c1, r1 + c0, r1 + c1]
+    weights = [(1 - fu) * (1 - fv), fu * (1 - fv), (1 - fu) * fv, fu * fv]
+    classes = [_take(world.class_map.reshape(-1), cell) for cell in cells]
+    # The same sums in the same order as blend_at, so ties break the same way.
+    scores = [sum(jnp.where(classes[i] == classes[j], weights[i], 0.0) for i in range(4)) for j in range(4)]
+    best_key, best_cell, best_class = scores[0] + 1e-3 * weights[0], cells[0], classes[0]
+    for j in range(1, 4):
+        key = scores[j] + 1e-3 * weights[j]
+        better = key > best_key
+        best_key = jnp.where(better, key, best_key)
+        best_cell = jnp.where(better, cells[j], best_cell)
+        best_class = jnp.where(better, classes[j], best_class)
+    return (best_class, _take(world.blend_class.reshape(-1), best_cell),
+            _take(world.blend_weight.reshape(-1), best_cell))
+
+
+def _take(table: jax.Array, index: jax.Array) -> jax.Array:
+    """table[index] along the first axis for indices the caller keeps in range (no clamping)."""
+    return table.at[index].get(mode="promise_in_bounds")
 
 
 def _sample_mips(mips: jax.Array, size: int, cls: jax.Array, uv0: jax.Array, lod: jax.Array) -> jax.Array:
@@ -286,11 +328,11 @@ def _sample_mips(mips: jax.Array, size: int, cls: jax.Array, uv0: jax.Array, lod
         u0, v0 = u0f.astype(jnp.int32), v0f.astype(jnp.int32)
         u1, v1 = (u0 + 1) & mask, (v0 + 1) & mask
         u0, v0 = u0 & mask, v0 & mask
-        start = base + offsets[lv]
+        start = base + _take(offsets, lv)
         row0, row1 = start + v0 * n, start + v1 * n
 
         def tap(row, uu):
-            return flat[row + uu].astype(jnp.float32)
+            return _take(flat, row + uu).astype(jnp.float32)
 
         t00, t01 = tap(row0, u0), tap(row0, u1)
         t10, t11 = tap(row1, u0), tap(row1, u1)
@@ -303,19 +345,23 @@ def _sample_mips(mips: jax.Array, size: int, cls: jax.Array, uv0: jax.Array, lod
     return c0 + frac * (c1 - c0)
 
 
-def _sample_clamped(grid: jax.Array, uv: jax.Array) -> jax.Array:
-    """Bilinear sample of a (rows, cols, D) grid at (col, row) coords, clamped at the edges."""
-    rows, cols = grid.shape[:2]
-    u = jnp.clip(uv[..., 0], 0.0, cols - 1.0)
-    v = jnp.clip(uv[..., 1], 0.0, rows - 1.0)
+def _sample_light(light_map: jax.Array, u: jax.Array, v: jax.Array) -> tuple[jax.Array, jax.Array]:
+    """Bilinear (shadow, albedo) of the (rows, cols, 2) light map at (col, row) coords, clamped
+    at the edges (`_sample_clamped` with one flat gather per corner)."""
+    rows, cols = light_map.shape[:2]
+    u = jnp.clip(u, 0.0, cols - 1.0)
+    v = jnp.clip(v, 0.0, rows - 1.0)
     u0 = jnp.minimum(jnp.floor(u).astype(jnp.int32), cols - 2)
     v0 = jnp.minimum(jnp.floor(v).astype(jnp.int32), rows - 2)
     fu, fv = (u - u0)[..., None], (v - v0)[..., None]
-    g00, g01 = grid[v0, u0], grid[v0, u0 + 1]
-    g10, g11 = grid[v0 + 1, u0], grid[v0 + 1, u0 + 1]
+    flat = light_map.reshape(rows * cols, 2)
+    i00 = v0 * cols + u0
+    g00, g01 = _take(flat, i00), _take(flat, i00 + 1)
+    g10, g11 = _take(flat, i00 + cols), _take(flat, i00 + cols + 1)
     top = g00 + fu * (g01 - g00)
     bottom = g10 + fu * (g11 - g10)
-    return top + fv * (bottom - top)
+    light = top + fv * (bottom - top)
+    return light[..., 0], light[..., 1]
 
 
 # --------------------------------------------------------------------------- obstacles
@@ -361,73 +407,168 @@ def visible_obstacles(world: World, origin_xy: jax.Array, heading: jax.Array, be
     return slots, jnp.isfinite(values)
 
 
-def _obstacle_hits(world: World, origin: jax.Array, dirs: jax.Array, heading: jax.Array, bearings: jax.Array,
-                   columns: int, spec: RenderSpec):
+def _obstacle_hits(world: World, rays: CameraRays, pose: jax.Array, spec: RenderSpec):
     """Nearest obstacle hit per ray: distance (H, W) (inf: none) and shaded colour (H, W, 3).
 
-    The image is cut into vertical strips of `columns` columns; each strip tests only the few
-    obstacles that can appear in it (`visible_obstacles`), nearest first.
+    The image is cut into vertical strips of `strip_columns` columns; each strip tests only the
+    few obstacles that can appear in it (`visible_obstacles`), nearest first. The tests run in
+    the base frame, on the fixed rays, with each strip's candidates (and the sun) moved into it;
+    per ray they keep only the nearest hit's distance, its cosine to the sun and what it was
+    (slot k, or K + k for slot k's canopy), so shading happens once at the end.
     """
-    H, W = dirs.shape[:2]
+    H, W = rays.dirs.shape[:2]
+    columns = rays.strip_columns
     S = W // columns
-    strip_dirs = dirs.reshape(H, S, columns, 3).transpose(1, 0, 2, 3)  # (S, H, columns, 3)
     K = world.max_obstacles
+    cos_t, sin_t = jnp.cos(pose[2]), jnp.sin(pose[2])
+    cam_x, cam_y = _rotate(rays.origin[0], rays.origin[1], cos_t, sin_t)
+    cam_xy = jnp.stack([cam_x + pose[0], cam_y + pose[1]])
+    heading = pose[2] + rays.view_azimuth
+    centre_x, centre_y = _rotate(world.obstacle_xy[:, 0] - pose[0], world.obstacle_xy[:, 1] - pose[1], cos_t, -sin_t)
+    sun_x, sun_y = _rotate(world.sun_dir[0], world.sun_dir[1], cos_t, -sin_t)
+    sun = (sun_x, sun_y, world.sun_dir[2])
+    yaw = world.obstacle_yaw - pose[2]
+    o = rays.origin
+    ray = _StripRays.of(rays.dirs, S, columns)
 
-    # The scans keep only the nearest hit's distance, normal and what it was (slot k, or K + k
-    # for slot k's canopy); shading happens once at the end, not per candidate.
-    def keep_nearest(carry, t, n, code):
-        best_t, best_n, best_code = carry
+    def candidates(kind, count):
+        """Per candidate j (leading axis) and strip, the slot to test and whether it is in view, shaped
+        (J, 1, S, 1) to broadcast over the strip's rays."""
+        slots, valid = visible_obstacles(world, cam_xy, heading, rays.strip_bearings, kind, min(count, K))
+        return slots.T[:, None, :, None], valid.T[:, None, :, None]
+
+    def keep_nearest(best, t, cos_sun, code):
+        best_t, best_cos, best_code = best
         closer = t < best_t
-        return (jnp.where(closer, t, best_t), jnp.where(closer[..., None], n, best_n),
-                jnp.where(closer, code, best_code))
+        return jnp.where(closer, t, best_t), jnp.where(closer, cos_sun, best_cos), jnp.where(closer, code, best_code)
 
-    def one_strip(d, cyl_slots, cyl_ok, box_slots, box_ok):
-        def cylinder(carry, p):
-            ok, k = p
-            xy = world.obstacle_xy[k]
-            t, n = _ray_cylinder(origin, d, xy, world.obstacle_size[k, 0], world.obstacle_height[k])
-            carry = keep_nearest(carry, jnp.where(ok, t, jnp.inf), n, k)
-            if spec.canopies:
-                c_radius = world.canopy_radius[k]
-                t_can, n_can = _ray_spheroid(origin, d, xy, c_radius, world.canopy_z[k])
-                carry = keep_nearest(carry, jnp.where(ok & (c_radius > 0), t_can, jnp.inf), n_can, K + k)
-            return carry, None
+    # One lax.scan step per candidate: the loop keeps XLA from fusing all candidates' tests into
+    # each of the three running minima (which recomputes them several times over).
+    def cylinder_step(best, slot_valid):
+        k, valid = slot_valid
+        cx, cy = _take(centre_x, k), _take(centre_y, k)
+        t, cos_sun = _cylinder_hit(o, ray, cx, cy, _take(world.obstacle_size[:, 0], k),
+                                   _take(world.obstacle_height, k), sun)
+        best = keep_nearest(best, jnp.where(valid, t, jnp.inf), cos_sun, k)
+        if spec.canopies:
+            radius = _take(world.canopy_radius, k)
+            t, cos_sun = _spheroid_hit(o, ray, cx, cy, radius, _take(world.canopy_z[:, 0], k),
+                                       _take(world.canopy_z[:, 1], k), sun)
+            best = keep_nearest(best, jnp.where(valid & (radius > 0), t, jnp.inf), cos_sun, K + k)
+        return best, None
 
-        def box(carry, p):
-            ok, k = p
-            t, n = _ray_box(origin, d, world.obstacle_xy[k], world.obstacle_size[k], world.obstacle_yaw[k],
-                            world.obstacle_height[k])
-            return keep_nearest(carry, jnp.where(ok, t, jnp.inf), n, k), None
+    def box_step(best, slot_valid):
+        k, valid = slot_valid
+        t, cos_sun = _box_hit(o, ray, _take(centre_x, k), _take(centre_y, k), _take(world.obstacle_size[:, 0], k),
+                              _take(world.obstacle_size[:, 1], k), _take(yaw, k), _take(world.obstacle_height, k), sun)
+        return keep_nearest(best, jnp.where(valid, t, jnp.inf), cos_sun, k), None
 
-        carry = (jnp.full(d.shape[:-1], jnp.inf, jnp.float32), jnp.zeros(d.shape, jnp.float32),
-                 jnp.zeros(d.shape[:-1], jnp.int32))
-        if cyl_slots is not None:
-            carry, _ = jax.lax.scan(cylinder, carry, (cyl_ok, cyl_slots))
-        if box_slots is not None:
-            carry, _ = jax.lax.scan(box, carry, (box_ok, box_slots))
-        return carry
-
-    def select(kind, count):
-        if count <= 0:
-            return None, None
-        return visible_obstacles(world, origin[:2], heading, bearings, kind, min(count, K))
-
-    cyl_slots, cyl_ok = select(CYLINDER, spec.max_visible_cylinders)
-    box_slots, box_ok = select(BOX, spec.max_visible_boxes)
-    in_axes = (0, *(None if a is None else 0 for a in (cyl_slots, cyl_ok, box_slots, box_ok)))
-    t, n, code = jax.vmap(one_strip, in_axes=in_axes)(strip_dirs, cyl_slots, cyl_ok, box_slots, box_ok)
-    t = t.transpose(1, 0, 2).reshape(H, W)
-    n = n.transpose(1, 0, 2, 3).reshape(H, W, 3)
-    code = code.transpose(1, 0, 2).reshape(H, W)
+    best = (jnp.full((H, S, columns), jnp.inf, jnp.float32), jnp.zeros((H, S, columns), jnp.float32),
+            jnp.zeros((H, S, columns), jnp.int32))
+    if spec.max_visible_cylinders > 0:
+        best, _ = jax.lax.scan(cylinder_step, best, candidates(CYLINDER, spec.max_visible_cylinders))
+    if spec.max_visible_boxes > 0:
+        best, _ = jax.lax.scan(box_step, best, candidates(BOX, spec.max_visible_boxes))
+    t, cos_sun, code = (a.reshape(H, W) for a in best)
 
     # Lambert from the sun plus ambient; trunks and boxes darker near the ground (occlusion).
-    lit = spec.ambient + (1 - spec.ambient) * jnp.maximum(jnp.sum(n * world.sun_dir, -1), 0.0)
-    z = origin[2] + jnp.where(jnp.isfinite(t), t, 0.0) * dirs[..., 2]
+    lit = spec.ambient + (1 - spec.ambient) * jnp.maximum(cos_sun, 0.0)
+    z = o[2] + jnp.where(jnp.isfinite(t), t, 0.0) * rays.dirs[..., 2]
     is_canopy = code >= K
     occlusion = jnp.where(is_canopy, 1.0, 0.7 + 0.3 * jnp.clip(z / 0.4, 0.0, 1.0))
     base = jnp.where(is_canopy[..., None], jnp.asarray(spec.canopy_rgb, jnp.float32),
-                     world.obstacle_rgb[jnp.where(is_canopy, code - K, code)])
+                     _take(world.obstacle_rgb, jnp.where(is_canopy, code - K, code)))
     return t, base * (lit * occlusion)[..., None]
+
+
+@struct.dataclass
+class _StripRays:
+    """The fixed base-frame rays cut into culling strips, (H, S, columns) per component, with
+    the per-ray terms the shape tests share (so each test is a few multiply-adds per ray)."""
+
+    dx: jax.Array
+    dy: jax.Array
+    dz: jax.Array
+    a_xy: jax.Array  # dx^2 + dy^2, at least 1e-12
+    inv_a_xy: jax.Array
+    inv_dz_cap: jax.Array  # 1 / dz, dz near 0 taken as -1e-9 (top caps are seen from above)
+    inv_dz_slab: jax.Array  # 1 / dz, dz near 0 taken as +-1e-9 with dz's sign (box slabs)
+
+    @classmethod
+    def of(cls, dirs: jax.Array, strips: int, columns: int) -> _StripRays:
+        H = dirs.shape[0]
+        dx, dy, dz = (dirs[..., i].reshape(H, strips, columns) for i in range(3))
+        a_xy = jnp.maximum(dx * dx + dy * dy, 1e-12)
+        return cls(dx=dx, dy=dy, dz=dz, a_xy=a_xy, inv_a_xy=1.0 / a_xy,
+                   inv_dz_cap=1.0 / jnp.where(jnp.abs(dz) > 1e-9, dz, -1e-9), inv_dz_slab=1.0 / _away_from_zero(dz))
+
+
+def _away_from_zero(d: jax.Array) -> jax.Array:
+    return jnp.where(jnp.abs(d) > 1e-9, d, jnp.where(d >= 0, 1e-9, -1e-9))
+
+
+def _cylinder_hit(o, ray: _StripRays, cx, cy, radius, height, sun):
+    """`_ray_cylinder` on strip rays from o (3,) in the base frame: (t, cosine of the hit normal to
+    the sun); t inf on a miss."""
+    ox, oy = o[0] - cx, o[1] - cy
+    b = ox * ray.dx + oy * ray.dy
+    c = ox * ox + oy * oy - radius * radius
+    disc = b * b - ray.a_xy * c
+    t_side = (-b - jnp.sqrt(jnp.maximum(disc, 0.0))) * ray.inv_a_xy
+    z_side = o[2] + t_side * ray.dz
+    side_ok = (disc >= 0) & (t_side > MIN_HIT_M) & (z_side >= 0) & (z_side <= height)
+    t_cap = (height - o[2]) * ray.inv_dz_cap
+    qx, qy = ox + t_cap * ray.dx, oy + t_cap * ray.dy
+    cap_ok = (o[2] > height) & (t_cap > MIN_HIT_M) & (qx * qx + qy * qy <= radius * radius)
+    t_side = jnp.where(side_ok, t_side, jnp.inf)
+    t_cap = jnp.where(cap_ok, t_cap, jnp.inf)
+    side_cos = ((ox + t_side * ray.dx) * sun[0] + (oy + t_side * ray.dy) * sun[1]) / radius
+    return jnp.minimum(t_side, t_cap), jnp.where(t_cap < t_side, sun[2], side_cos)
+
+
+def _spheroid_hit(o, ray: _StripRays, cx, cy, radius, z_bottom, z_top, sun):
+    """`_ray_spheroid` on strip rays: (t, cosine of the hit normal to the sun); t inf on a miss."""
+    zc = 0.5 * (z_bottom + z_top)
+    inv_r = 1.0 / jnp.maximum(radius, 1e-3)
+    inv_rz = 1.0 / jnp.maximum(0.5 * (z_top - z_bottom), 1e-3)
+    ocx, ocy, ocz = (o[0] - cx) * inv_r, (o[1] - cy) * inv_r, (o[2] - zc) * inv_rz
+    dsx, dsy, dsz = ray.dx * inv_r, ray.dy * inv_r, ray.dz * inv_rz
+    a = dsx * dsx + dsy * dsy + dsz * dsz
+    b = dsx * ocx + dsy * ocy + dsz * ocz
+    c = ocx * ocx + ocy * ocy + ocz * ocz - 1.0
+    disc = b * b - a * c
+    t = (-b - jnp.sqrt(jnp.maximum(disc, 0.0))) / a
+    ok = (disc >= 0) & (t > MIN_HIT_M)
+    px, py, pz = (ocx + t * dsx) * inv_r, (ocy + t * dsy) * inv_r, (ocz + t * dsz) * inv_rz  # ~ the normal
+    cos_sun = (px * sun[0] + py * sun[1] + pz * sun[2]) / jnp.maximum(jnp.sqrt(px * px + py * py + pz * pz), 1e-9)
+    return jnp.where(ok, t, jnp.inf), cos_sun
+
+
+def _box_hit(o, ray: _StripRays, cx, cy, half_x, half_y, yaw, height, sun):
+    """`_ray_box` on strip rays (yaw in the base frame): (t, cosine of the hit face's normal to the
+    sun); t inf on a miss."""
+    c, s = jnp.cos(yaw), jnp.sin(yaw)
+    px, py = o[0] - cx, o[1] - cy
+    lox, loy = c * px + s * py, -s * px + c * py
+    ldx = c * ray.dx + s * ray.dy
+    ldy = -s * ray.dx + c * ray.dy
+
+    def slab(lo, inv, a, b):
+        t0, t1 = (a - lo) * inv, (b - lo) * inv
+        return jnp.minimum(t0, t1), jnp.maximum(t0, t1)
+
+    nx, fx = slab(lox, 1.0 / _away_from_zero(ldx), -half_x, half_x)
+    ny, fy = slab(loy, 1.0 / _away_from_zero(ldy), -half_y, half_y)
+    nz, fz = slab(o[2], ray.inv_dz_slab, 0.0, height)
+    t_near = jnp.maximum(jnp.maximum(nx, ny), nz)
+    t_far = jnp.minimum(jnp.minimum(fx, fy), fz)
+    hit = (t_near <= t_far) & (t_near > MIN_HIT_M)
+    # The face hit last among the three entering slabs; its normal faces the ray.
+    on_x = nx >= jnp.maximum(ny, nz)
+    on_y = ~on_x & (ny >= nz)
+    cos_sun = jnp.where(on_x, -jnp.sign(ldx) * (c * sun[0] + s * sun[1]),
+                        jnp.where(on_y, -jnp.sign(ldy) * (-s * sun[0] + c * sun[1]), -jnp.sign(ray.dz) * sun[2]))
+    return jnp.where(hit, t_near, jnp.inf), cos_sun
 
 
 def _ray_cylinder(o, d, centre, radius, height):
