@@ -312,7 +312,6 @@ def _sample_mips(mips: jax.Array, size: int, cls: jax.Array, uv0: jax.Array, lod
     l0 = jnp.floor(lod).astype(jnp.int32)
     l1 = jnp.minimum(l0 + 1, levels - 1)
     frac = (lod - l0)[..., None]
-    offsets = jnp.asarray(tex.mip_offsets(size))
     C, M = mips.shape[0], mips.shape[1]
     flat = mips.reshape(C * M, 3)
     base = cls * M
@@ -320,7 +319,10 @@ def _sample_mips(mips: jax.Array, size: int, cls: jax.Array, uv0: jax.Array, lod
     def level(lv):
         n = jnp.right_shift(jnp.int32(size), lv)
         mask = n - 1  # sizes are powers of two: wrapping is a bitwise and
-        scale = jnp.ldexp(jnp.float32(1.0), -lv)
+        # 2^-lv from its exponent bits, and the level's start in closed form (the sum of the
+        # larger levels' n^2 is 4 (size^2 - n^2) / 3): no per-pixel table lookups or ldexp.
+        scale = jax.lax.bitcast_convert_type(jnp.left_shift(127 - lv, 23), jnp.float32)
+        start = base + 4 * (size * size - n * n) // 3
         u = uv0[..., 0] * scale - 0.5
         v = uv0[..., 1] * scale - 0.5
         u0f, v0f = jnp.floor(u), jnp.floor(v)
@@ -328,7 +330,6 @@ def _sample_mips(mips: jax.Array, size: int, cls: jax.Array, uv0: jax.Array, lod
         u0, v0 = u0f.astype(jnp.int32), v0f.astype(jnp.int32)
         u1, v1 = (u0 + 1) & mask, (v0 + 1) & mask
         u0, v0 = u0 & mask, v0 & mask
-        start = base + _take(offsets, lv)
         row0, row1 = start + v0 * n, start + v1 * n
 
         def tap(row, uu):
