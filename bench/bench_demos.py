@@ -14,12 +14,19 @@ own noise), so 4096 robots do not need 4096 generated worlds.
 
     python bench/bench_demos.py                                  # CPU default: short, 1 and 4 robots
     python bench/bench_demos.py --worlds 1 64 512 4096 --seconds 20 --out bench/demos_gpu.json
+    python bench/bench_demos.py --scales 0.25 0.5 --worlds 1 --no-disk --compare-reference
+
+--compare-reference runs every setting twice, with the frozen renderer of before the fast path
+(tests/render_reference.py) and with sim/render.py, one after the other in the same process, and
+prints the ratio of the two rates (on shared cores, wall-clock rates alone say little).
 """
 
 from __future__ import annotations
 
 import argparse
+import contextlib
 import dataclasses
+import itertools
 import json
 import math
 import platform
@@ -33,6 +40,8 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 import jax
 
+import sim.env
+import sim.generate
 from sim.demonstrator import choose_episodes, cost_grid
 from sim.generate import DemoTask, Plan, batch_runner, generate_to_disk, padded_batch, world_options
 from sim.worlds import make_world
@@ -58,6 +67,26 @@ def make_plan(config, robots: int, distinct_worlds: int, episodes_per_world: int
                               episode=episodes[w][k % len(episodes[w])]))
     return Plan(config=config, seed=seed, calibration=calibration_from_config(config.camera),
                 batches=((tuple(worlds), tuple(tasks)),))
+
+
+@contextlib.contextmanager
+def renderer(name: str):
+    """Demo generation renders with `name`: "fast" (sim/render.py) or "reference" (the frozen
+    tests/render_reference.py, same CameraRays fields)."""
+    sim.generate._cached_runner.cache_clear()  # a runner compiled with the other renderer
+    if name == "fast":
+        yield
+        return
+    sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tests"))
+    import render_reference
+
+    fast = sim.env.render_rays
+    sim.env.render_rays = render_reference.render_rays
+    try:
+        yield
+    finally:
+        sim.env.render_rays = fast
+        sim.generate._cached_runner.cache_clear()
 
 
 def time_memory(plan: Plan, num_frames: int) -> tuple[float, float, float]:
@@ -111,6 +140,8 @@ def main(argv=None) -> int:
     p.add_argument("--no-disk", action="store_true", help="skip the disk-write measurement")
     p.add_argument("--chunk-gb", type=float, default=8.0,
                    help="cap on one chunk's frames in device memory (sets frames per chunk; default 8 GB)")
+    p.add_argument("--compare-reference", action="store_true",
+                   help="also run every setting with the renderer of before the fast path (tests/render_reference.py)")
     p.add_argument("--out", type=Path, help="write the results as JSON here")
     args = p.parse_args(argv)
 
@@ -119,11 +150,12 @@ def main(argv=None) -> int:
     print(f"devices: {len(jax.devices())} x {jax.devices()[0].device_kind} ({jax.devices()[0].platform}); "
           f"physics 100 Hz, camera 10 Hz, {args.seconds:g} s per robot in memory, {args.episode:g} s demos to disk",
           flush=True)
-    header = f"{'image':>10} {'robots':>6} {'compile s':>9} {'memory sim-s/s':>15} {'sim-s/CPU-s':>12} " \
-             f"{'disk sim-s/s':>13} {'x real time/robot':>17}"
+    renderers = ("reference", "fast") if args.compare_reference else ("fast",)
+    header = f"{'renderer':>9} {'image':>10} {'robots':>6} {'compile s':>9} {'memory sim-s/s':>15} " \
+             f"{'sim-s/CPU-s':>12} {'disk sim-s/s':>13} {'x real time/robot':>17}"
     print(header)
-    for scale in args.scales:
-        for robots in args.worlds:
+    for scale, robots, name in itertools.product(args.scales, args.worlds, renderers):
+        with renderer(name):
             frames = round(args.seconds * 10)
             width, height = round(1280 * scale), round(720 * scale)
             chunk = max(1, min(20, frames, int(args.chunk_gb * 1e9 // (robots * width * height * 3))))
@@ -141,7 +173,8 @@ def main(argv=None) -> int:
                 wall, written = time_disk(plan)
                 disk_rate = written / wall
             cal = plan.calibration
-            row = {"width": cal.width, "height": cal.height, "robots": robots, "devices": len(jax.devices()),
+            row = {"renderer": name, "width": cal.width, "height": cal.height, "robots": robots,
+                   "devices": len(jax.devices()),
                    "compile_and_first_run_s": round(first, 2), "memory_sim_s_per_s": round(memory_rate, 3),
                    "memory_sim_s_per_cpu_s": round(simulated / cpu, 3),
                    "disk_sim_s_per_s": None if disk_rate is None else round(disk_rate, 3),
@@ -149,11 +182,18 @@ def main(argv=None) -> int:
                    "episode_s": args.episode, "physics_hz": sim.physics_hz, "camera_hz": sim.camera_hz}
             rows.append(row)
             disk = "-" if disk_rate is None else f"{disk_rate:.2f}"
-            print(f"{cal.width:>5}x{cal.height:<4} {robots:>6} {first:>9.1f} {memory_rate:>15.2f} "
+            print(f"{name:>9} {cal.width:>5}x{cal.height:<4} {robots:>6} {first:>9.1f} {memory_rate:>15.2f} "
                   f"{simulated / cpu:>12.2f} {disk:>13} "
                   f"{memory_rate / robots:>17.2f}", flush=True)
+    if args.compare_reference:
+        for old, new in zip(rows[::2], rows[1::2], strict=True):
+            print(f"fast / reference at {new['width']}x{new['height']}, {new['robots']} robots: "
+                  f"{new['memory_sim_s_per_s'] / old['memory_sim_s_per_s']:.2f}x wall, "
+                  f"{new['memory_sim_s_per_cpu_s'] / old['memory_sim_s_per_cpu_s']:.2f}x CPU time")
+    load = Path("/proc/loadavg").read_text().split()[:3] if Path("/proc/loadavg").exists() else None
+    print(f"load average at the end: {load}")
     doc = {"benchmark": "demo generation", "machine": platform.node(), "platform": jax.devices()[0].platform,
-           "device_kind": jax.devices()[0].device_kind, "jax": jax.__version__, "rows": rows}
+           "device_kind": jax.devices()[0].device_kind, "jax": jax.__version__, "load_average": load, "rows": rows}
     if args.out:
         args.out.parent.mkdir(parents=True, exist_ok=True)
         args.out.write_text(json.dumps(doc, indent=2))
