@@ -348,12 +348,13 @@ def _sample_mips(mips: jax.Array, size: int, cls: jax.Array, uv0: jax.Array, lod
 
 def _sample_light(light_map: jax.Array, u: jax.Array, v: jax.Array) -> tuple[jax.Array, jax.Array]:
     """Bilinear (shadow, albedo) of the (rows, cols, 2) light map at (col, row) coords, clamped
-    at the edges (`_sample_clamped` with one flat gather per corner)."""
+    at the edges; one flat gather per corner."""
     rows, cols = light_map.shape[:2]
     u = jnp.clip(u, 0.0, cols - 1.0)
     v = jnp.clip(v, 0.0, rows - 1.0)
-    u0 = jnp.minimum(jnp.floor(u).astype(jnp.int32), cols - 2)
-    v0 = jnp.minimum(jnp.floor(v).astype(jnp.int32), rows - 2)
+    # Clipped after the conversion too: a NaN coordinate must not index outside the map.
+    u0 = jnp.clip(jnp.floor(u).astype(jnp.int32), 0, cols - 2)
+    v0 = jnp.clip(jnp.floor(v).astype(jnp.int32), 0, rows - 2)
     fu, fv = (u - u0)[..., None], (v - v0)[..., None]
     flat = light_map.reshape(rows * cols, 2)
     i00 = v0 * cols + u0
