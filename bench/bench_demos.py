@@ -138,7 +138,8 @@ def main(argv=None) -> int:
     p.add_argument("--chunk-gb", type=float, default=8.0,
                    help="cap on one chunk's frames in device memory (sets frames per chunk; default 8 GB)")
     p.add_argument("--compare-reference", action="store_true",
-                   help="also run every setting with the renderer of before the fast path (sim/world/render_reference.py)")
+                   help="also run every setting with the renderer of before the fast path "
+                        "(sim/world/render_reference.py)")
     p.add_argument("--out", type=Path, help="write the results as JSON here")
     args = p.parse_args(argv)
 
