@@ -25,6 +25,7 @@ from sim.worlds import World, obstacle_distance, terrain_at, world_bounds
 from vrlpap_jax.camera import Camera
 from vrlpap_jax.models import ModelConfig, VisualEmbedding
 from vrlpap_jax.projection import PatchSpec, base_to_world, extract_patches
+from vrlpap_jax.validate import above, at_least, checked
 
 # What a person annotating the map would draw as "the paths" of each kind of world.
 ANNOTATED_PATH_CLASSES = {"campus": ("pavers", "concrete", "brick"), "park": ("dirt",)}
@@ -33,6 +34,8 @@ ANNOTATED_PATH_CLASSES = {"campus": ("pavers", "concrete", "brick"), "park": ("d
 # --------------------------------------------------------------------------- segmentation
 
 
+@checked(at_least(1, "steps", "batch_size", "purity_points"),
+         above(0, "learning_rate"))
 @dataclasses.dataclass(frozen=True)
 class SegmentationConfig:
     steps: int = 600  # optimiser steps

@@ -12,9 +12,18 @@ import numpy as np
 
 from sim.odometry import OdometryNoise
 from sim.render import RenderSpec
+from sim.worlds import WORLD_NAMES
 from vrlpap_jax.lidar import LidarSpec
+from vrlpap_jax.validate import Relation, Rule, above, at_least, checked, one_of, within
 
 
+@checked(within(0, 2, "cruise_speed_mps", low_open=True),
+         at_least(0.0, "speed_variation", "wobble_amplitude_m", "lateral_noise_m", "obstacle_margin_m", "min_detour_m"),
+         above(0, "speed_correlation_s", "wobble_period_s", "lookahead_m", "max_lateral_accel_mps2",
+               "goal_tolerance_m", "route_spacing_m", "min_straight_m"),
+         within(0, 1, "max_route_fraction", low_open=True),
+         at_least(1.0, "min_cost_ratio"),
+         at_least(1, "pair_attempts"))
 @dataclasses.dataclass(frozen=True)
 class DemonstratorConfig:
     """The hidden-preference driver: route choice and how imperfectly a person tracks it."""
@@ -37,6 +46,16 @@ class DemonstratorConfig:
     pair_attempts: int = 400  # random start/goal pairs tried per episode before giving up
 
 
+@checked(one_of(WORLD_NAMES, "world"),
+         above(0, "world_size_m"),
+         at_least(0, "max_obstacles", "box_slots", "cylinder_slots"),
+         Rule(("texture_px",), lambda n: n >= 8 and n & (n - 1) == 0, "a power of two >= 8"),
+         at_least(100, "physics_hz"),
+         at_least(1, "camera_hz", "num_worlds", "episodes_per_world", "frames_per_chunk"),
+         Relation("physics_hz", lambda s: s.physics_hz % s.camera_hz == 0,
+                  lambda s: f"a whole multiple of camera_hz ({s.camera_hz})"),
+         above(0, "episode_s"),
+         one_of(("png", "jpg"), "frame_format"))
 @dataclasses.dataclass(frozen=True)
 class SimConfig:
     """Simulated worlds and demo generation (sim/)."""

@@ -33,11 +33,11 @@ import jax
 import jax.numpy as jnp
 import mujoco
 from flax import struct
-from mujoco import mjx
 
 from sim.jackal import PARK_HALF_SIZE, ModelIds, constants, load_model, park_position
 from sim.lidar import lidar_scan
 from sim.odometry import OdometryNoise, odometry_step, relative_pose
+from sim.quiet_mjx import mjx
 from sim.render import CameraRays, RenderSpec, base_from_camera_of, camera_rays, render_rays
 from sim.worlds import BOX, CYLINDER, World, blend_at, obstacle_sdf, terrain_at, world_in_axes
 from vrlpap_jax.camera import Calibration

@@ -49,18 +49,24 @@ from sim.episode import EpisodeSpec, episode_inputs, episode_summary, run_episod
 from sim.generate import generate_in_memory, plan_demos, world_options
 from sim.metrics import avoided_classes, distance_cdf, hausdorff, off_path_seconds, path_length_m, within_fraction
 from sim.operator import OperatorConfig
-from sim.worlds import DEFAULT_COSTS, World, make_world, terrain_at
+from sim.worlds import DEFAULT_COSTS, WORLD_NAMES, World, make_world, terrain_at
 from vrlpap_jax.calibration import calibration_from_config
 from vrlpap_jax.config import save_config
 from vrlpap_jax.errors import VrlpapError
 from vrlpap_jax.io.atomic import atomic_write_text
 from vrlpap_jax.planner import make_planner
 from vrlpap_jax.projection import TileSpec, tile_frame
+from vrlpap_jax.validate import above, at_least, checked, each, one_of
 
 PLANNERS = ("vrlpap", "segmentation", "annotated_geometric", "pure_geometric")
 TABLE_METRICS = ("hausdorff_m", "hausdorff_max_m", "off_path_s", "interventions")
 
 
+@checked(each(one_of(WORLD_NAMES, "train_worlds"), non_empty=True),
+         one_of(WORLD_NAMES, "adapt_world"),
+         at_least(1, "train_demos", "trajectories", "trials", "park_trajectories", "adapt_demos", "adapt_steps",
+                  "adapt_trajectories", "extended_goals"),
+         above(0, "trajectory_s", "carrot_m", "adapt_demo_s", "extended_world_size_m", "extended_s", "within_m"))
 @dataclasses.dataclass(frozen=True)
 class EvalConfig:
     """The closed-loop evaluation (`vrlpap eval`)."""

@@ -63,6 +63,7 @@ from vrlpap_jax.config import config_to_dict
 from vrlpap_jax.errors import ConfigError, VrlpapError
 from vrlpap_jax.io.demo import InMemoryDemo, write_demo
 from vrlpap_jax.io.images import encode_image
+from vrlpap_jax.validate import validate_config
 
 # World seeds are run_seed * WORLD_SEED_STRIDE + world index, so runs with different seeds never share worlds.
 WORLD_SEED_STRIDE = 100_003
@@ -105,15 +106,8 @@ def frames_per_episode(sim: SimConfig) -> int:
 
 
 def validate_sim_config(sim: SimConfig) -> None:
-    """Raises ConfigError for settings that cannot work (names the field and the expected form)."""
-    if sim.physics_hz < 100 or sim.camera_hz <= 0 or sim.physics_hz % sim.camera_hz:
-        raise ConfigError(f"sim.physics_hz={sim.physics_hz}, sim.camera_hz={sim.camera_hz}: physics must run at "
-                          ">= 100 Hz and at a whole multiple of the camera rate")
-    if sim.episode_s <= 0 or sim.num_worlds < 1 or sim.episodes_per_world < 1 or sim.frames_per_chunk < 1:
-        raise ConfigError("sim.episode_s must be > 0 and sim.num_worlds, sim.episodes_per_world, "
-                          "sim.frames_per_chunk >= 1")
-    if sim.frame_format not in ("png", "jpg"):
-        raise ConfigError(f"sim.frame_format={sim.frame_format!r}: expected png or jpg")
+    """Raises ConfigError for settings that cannot work (the rules on SimConfig: field, value, range)."""
+    validate_config(sim, "sim")
 
 
 def world_options(sim: SimConfig) -> dict:

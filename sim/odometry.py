@@ -18,7 +18,12 @@ import dataclasses
 import jax
 import jax.numpy as jnp
 
+from vrlpap_jax.validate import above, at_least, checked
 
+
+@checked(at_least(0.0, "translation_std_per_sqrt_m", "lateral_std_per_sqrt_m", "heading_std_per_sqrt_m",
+                  "heading_std_per_sqrt_rad"),
+         above(-1, "scale_bias"))
 @dataclasses.dataclass(frozen=True)
 class OdometryNoise:
     """Drift model of wheel odometry (all zero: odometry equals the true pose)."""

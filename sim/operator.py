@@ -15,10 +15,14 @@ from typing import NamedTuple
 import jax
 import jax.numpy as jnp
 
+from vrlpap_jax.validate import above, at_least, checked
+
 NO_INTERVENTION, COLLISION, UNSAFE_TERRAIN, NO_PROGRESS = 0, 1, 2, 3
 REASONS = ("none", "collision", "unsafe terrain", "no progress")
 
 
+@checked(above(0, "stuck_s", "progress_m"),
+         at_least(0.0, "recovery_ahead_m"))
 @dataclasses.dataclass(frozen=True)
 class OperatorConfig:
     stuck_s: float = 10.0  # seconds without progress before the operator steps in

@@ -29,6 +29,7 @@ from flax import struct
 from sim import textures as tex
 from sim.worlds import BOX, CYLINDER, World, blend_at
 from vrlpap_jax.camera import Camera, normalized_from_pixels, undistort_normalized
+from vrlpap_jax.validate import above, at_least, checked, each, within
 
 # Ground hits farther than this (metres) are clamped: they only see the coarsest mip and haze,
 # and the clamp keeps texel indices far inside int32.
@@ -39,6 +40,12 @@ HORIZON_DZ = -1e-6
 MIN_HIT_M = 1e-3
 
 
+@checked(at_least(1, "max_visible_cylinders", "max_visible_boxes", "strip_columns", "aniso_taps"),
+         at_least(1.0, "max_anisotropy"),
+         above(0, "haze_m"),
+         within(0, 1, "shadow_strength", "ambient"),
+         each(within(0, 255, "sky_horizon_rgb", "sky_zenith_rgb", "canopy_rgb")),
+         at_least(0.0, "exposure_std", "shadow_strength_std", "noise_std"))
 @dataclasses.dataclass(frozen=True)
 class RenderSpec:
     """Static renderer settings (hashable: a jit static argument or closed over)."""

@@ -59,6 +59,7 @@ from vrlpap_jax.camera import (
 )
 from vrlpap_jax.errors import CalibrationError
 from vrlpap_jax.io.atomic import atomic_write_text
+from vrlpap_jax.validate import checked, within
 
 
 def _matrix(node, field: str, shape: tuple[int, int], where: str) -> np.ndarray:
@@ -411,6 +412,7 @@ def calibration_from_camera_info(msg, *, base_from_camera: np.ndarray | None = N
                        image_points=None if image_points is None else np.asarray(image_points, float), name=name)
 
 
+@checked(within(0, 4, "image_scale", low_open=True))
 @dataclasses.dataclass(frozen=True)
 class CameraConfig:
     """Which camera: a calibration file, or the built-in Jackal one, optionally resized."""

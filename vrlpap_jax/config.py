@@ -20,6 +20,7 @@ import yaml
 
 from vrlpap_jax.errors import ConfigError
 from vrlpap_jax.io.atomic import atomic_write_text
+from vrlpap_jax.validate import validate_config
 
 CONFIG_DIR = Path(__file__).resolve().parent.parent / "configs"
 
@@ -88,7 +89,7 @@ def apply_overrides(config, overrides: typing.Sequence[str]):
             raise ConfigError(f"override {item!r}: expected field.path=value")
         key, value = item.split("=", 1)
         config = _replace_path(config, key.strip().split("."), value.strip(), item)
-    return config
+    return validate_config(config)  # every field's type and range, once the config is resolved
 
 
 def config_to_dict(config) -> dict:

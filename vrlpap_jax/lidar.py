@@ -8,7 +8,13 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from vrlpap_jax.validate import Relation, above, at_least, checked
 
+
+@checked(at_least(1, "num_beams"),
+         above(0, "range_max_m"),
+         Relation("angle_max_rad", lambda s: s.num_beams == 1 or s.angle_min_rad < s.angle_max_rad,
+                  "a number > angle_min_rad (beams run counter-clockwise)"))
 @dataclasses.dataclass(frozen=True)
 class LidarSpec:
     """Beam geometry of a 2-D scan in the robot base frame (like sensor_msgs/LaserScan)."""

@@ -24,9 +24,13 @@ import jax
 import jax.numpy as jnp
 from flax import nnx
 
+from vrlpap_jax.validate import at_least, checked, each
+
 Params = dict[str, Any]  # {"vis": nested dict of arrays, "cost": nested dict of arrays}
 
 
+@checked(each(at_least(1, "conv_features", "dense_features", "cost_features"), non_empty=True),
+         at_least(1, "kernel_size", "embedding_dim"))
 @dataclasses.dataclass(frozen=True)
 class ModelConfig:
     """Network dimensions (the reference values are the defaults)."""

@@ -25,8 +25,12 @@ import numpy as np
 
 from vrlpap_jax.camera import Camera, distort_normalized, normalized_from_pixels, pixels_from_normalized, project_ground
 from vrlpap_jax.errors import CalibrationError
+from vrlpap_jax.validate import Relation, above, at_least, checked, increasing, within
 
 
+@checked(increasing("x_range_m", "y_range_m"),
+         above(0, "resolution_m"),
+         Relation("resolution_m", lambda b: b.shape[0] * b.shape[1] <= 64e6, "a raster of at most 64 M pixels"))
 @dataclasses.dataclass(frozen=True)
 class BevSpec:
     """A bird's-eye-view raster of the ground in the robot base frame."""
@@ -49,6 +53,9 @@ class BevSpec:
                          [0.0, 0.0, 1.0]])
 
 
+@checked(at_least(1, "size_px", "supersample"),
+         above(0, "resolution_m"),
+         within(0, 1, "min_validity", low_open=True))
 @dataclasses.dataclass(frozen=True)
 class PatchSpec:
     """The square ground patch cut by P(s1, s2)."""
@@ -64,6 +71,9 @@ class PatchSpec:
         return self.size_px * self.resolution_m
 
 
+@checked(increasing("x_range_m", "y_range_m"),
+         Relation("x_range_m", lambda t: min(t.grid_shape) >= 1,
+                  lambda t: f"ranges that hold at least one {t.patch.size_m:g} m patch (patch.size_px x resolution_m)"))
 @dataclasses.dataclass(frozen=True)
 class TileSpec:
     """A grid of patches over the ground in front of the robot (one frame's "whole image")."""

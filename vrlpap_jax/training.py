@@ -52,12 +52,21 @@ from vrlpap_jax.models import (
 )
 from vrlpap_jax.projection import PatchSpec, project_patches_from_frames
 from vrlpap_jax.triplets import TripletDataset
+from vrlpap_jax.validate import Relation, above, at_least, checked, one_of
 
 PHASES = ("vis", "cost", "joint")
 TRAINABLE = {"vis": ("vis",), "cost": ("cost",), "joint": ("vis", "cost")}
 DISTANCE_EPS = 1e-12  # squared distances are floored here so the gradient of sqrt stays finite at 0
 
 
+@checked(at_least(1, "batch_size", "steps_per_call", "checkpoint_every_steps", "keep_checkpoints"),
+         at_least(0, "vis_steps", "cost_steps", "joint_steps", "warmup_steps"),
+         Relation("vis_steps", lambda t: t.vis_steps + t.cost_steps + t.joint_steps >= 1,
+                  "at least one training step over vis_steps, cost_steps and joint_steps"),
+         above(0, "learning_rate", "grad_clip_norm", "margin_vis", "margin_cost", "frame_scale"),
+         at_least(0.0, "weight_decay", "cost_weight"),
+         one_of(("cosine", "constant"), "schedule"),
+         one_of(("float32", "bfloat16"), "compute_dtype"))
 @dataclasses.dataclass(frozen=True)
 class TrainConfig:
     """How f_vis and J_c are trained."""

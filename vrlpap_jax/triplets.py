@@ -39,6 +39,7 @@ from vrlpap_jax.camera import Calibration, Camera, project_ground
 from vrlpap_jax.errors import DemoFormatError, VrlpapError
 from vrlpap_jax.io.demo import validate_poses
 from vrlpap_jax.projection import PatchSpec, base_to_world, patch_offsets, world_to_base
+from vrlpap_jax.validate import above, at_least, checked
 
 log = logging.getLogger(__name__)
 
@@ -47,6 +48,9 @@ class NoTripletsError(VrlpapError):
     """No demonstration yielded a single valid triplet (every demo was discarded)."""
 
 
+@checked(above(0, "separation_m", "path_step_m", "max_length_ratio", "max_view_distance_m"),
+         at_least(2, "max_frames_back"),
+         at_least(1, "max_triples_per_demo", "dissimilars_per_triple"))
 @dataclasses.dataclass(frozen=True)
 class TripletConfig:
     """How triplets are mined from each demo."""

@@ -16,6 +16,8 @@ import dataclasses
 
 import numpy as np
 
+from vrlpap_jax.validate import above, at_least, checked
+
 # Below this |rotation| (radians) the SE(2) exp/log use Taylor series: sin(w)/w is 0/0 at w = 0.
 SMALL_ANGLE_RAD = 1e-6
 
@@ -123,6 +125,9 @@ def rate_limit(times_s: np.ndarray, max_rate_hz: float | None) -> np.ndarray:
     return np.asarray(keep, dtype=int)
 
 
+@checked(above(0, "max_frame_gap_s", "max_pose_gap_s", "max_pose_speed_mps", "min_stop_s", "max_duration_s"),
+         at_least(0.0, "stop_speed_mps", "stop_turn_rate_rps", "min_length_m"),
+         at_least(2, "min_frames"))
 @dataclasses.dataclass(frozen=True)
 class SplitConfig:
     """How a recording is cut into demonstrations (vrlpap import-bag)."""

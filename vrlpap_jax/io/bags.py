@@ -39,6 +39,7 @@ import numpy as np
 from vrlpap_jax.camera import Calibration
 from vrlpap_jax.errors import VrlpapError
 from vrlpap_jax.io.align import SplitConfig, interpolate_poses, rate_limit, split_segments, yaw_from_quaternion
+from vrlpap_jax.validate import at_least, checked, one_of
 
 IMAGE_TYPES = ("sensor_msgs/msg/Image", "sensor_msgs/msg/CompressedImage")
 CAMERA_INFO_TYPES = ("sensor_msgs/msg/CameraInfo",)
@@ -56,6 +57,8 @@ class FrameError(Exception):
     """One camera frame that cannot be used (skipped and counted, not fatal)."""
 
 
+@checked(at_least(0.0, "max_rate_hz"),
+         one_of(("header", "bag"), "time_source"))
 @dataclasses.dataclass(frozen=True)
 class BagImportConfig:
     """Settings of `vrlpap import-bag` (the command-line options override them)."""

@@ -4,10 +4,23 @@ from __future__ import annotations
 
 import dataclasses
 
-from vrlpap_jax.errors import ConfigError
 from vrlpap_jax.lidar import LidarSpec
+from vrlpap_jax.validate import Relation, above, at_least, checked, each, validate_config, within
 
 
+@checked(at_least(1, "num_arcs", "samples_per_arc"),
+         at_least(0.0, "max_curvature", "footprint_margin_m", "goal_tolerance_m", "uncertainty_cost"),
+         above(0, "horizon_m", "horizon_s", "clearance_max_m", "min_free_length_m", "footprint_length_m",
+               "footprint_width_m", "max_speed_mps", "max_accel_mps2", "max_decel_mps2", "max_angular_speed_radps",
+               "control_period_s", "costmap_resolution_m"),
+         each(within(0, 1, "speed_options", low_open=True), non_empty=True),
+         within(0, 1, "discount", low_open=True),  # a discount that never turns negative
+         within(0, 0.5, "arc_blur"),  # a convex blend of neighbours
+         at_least(0.0, "weight_progress", "weight_free_path", "weight_clearance", "weight_preference"),
+         Relation("costmap_size_m", lambda c: c.costmap_size_m >= 2 * c.horizon_m + c.footprint_length_m,
+                  lambda c: f"a number >= 2 * horizon_m + footprint_length_m = "
+                            f"{2 * c.horizon_m + c.footprint_length_m:g} m (the arcs must fit)"),
+         within(0, 1, "map_blend", low_open=True))
 @dataclasses.dataclass(frozen=True)
 class PlannerConfig:
     """Arcs, cost weights, robot limits and the local cost map. Lengths in metres, angles in radians."""
@@ -63,29 +76,5 @@ class PlannerConfig:
 
 
 def validate_planner_config(c: PlannerConfig) -> None:
-    """Raises ConfigError naming the field for settings the planner cannot run with."""
-
-    def need(ok: bool, field: str, expected: str):
-        if not ok:
-            raise ConfigError(f"planner.{field}: expected {expected}, got {getattr(c, field)!r}")
-
-    need(c.num_arcs >= 1, "num_arcs", "an integer >= 1")
-    need(c.samples_per_arc >= 1, "samples_per_arc", "an integer >= 1")
-    need(c.max_curvature >= 0, "max_curvature", ">= 0 (1/m)")
-    need(c.horizon_m > 0 and c.horizon_s > 0, "horizon_m", "horizon_m > 0 and horizon_s > 0")
-    need(len(c.speed_options) >= 1 and all(0 < f <= 1 for f in c.speed_options), "speed_options",
-         "a non-empty list of fractions in (0, 1]")
-    need(0 < c.discount <= 1, "discount", "0 < gamma <= 1 (a discount that never turns negative)")
-    need(0 <= c.arc_blur <= 0.5, "arc_blur", "0 <= arc_blur <= 0.5 (a convex blend of neighbours)")
-    for f in ("weight_progress", "weight_free_path", "weight_clearance", "weight_preference"):
-        need(getattr(c, f) >= 0, f, ">= 0")
-    need(c.clearance_max_m > 0, "clearance_max_m", "> 0")
-    need(min(c.footprint_length_m, c.footprint_width_m) > 0 and c.footprint_margin_m >= 0, "footprint_length_m",
-         "positive footprint length and width, margin >= 0")
-    for f in ("max_speed_mps", "max_accel_mps2", "max_decel_mps2", "max_angular_speed_radps", "control_period_s",
-              "costmap_resolution_m"):
-        need(getattr(c, f) > 0, f, "> 0")
-    need(c.costmap_size_m >= 2 * c.horizon_m + c.footprint_length_m, "costmap_size_m",
-         f">= 2 * horizon_m + footprint length = {2 * c.horizon_m + c.footprint_length_m} m (the arcs must fit)")
-    need(0 < c.map_blend <= 1, "map_blend", "0 < map_blend <= 1")
-    need(c.uncertainty_cost >= 0, "uncertainty_cost", ">= 0")
+    """Raises ConfigError naming the field for settings the planner cannot run with (the rules above)."""
+    validate_config(c, "planner")
