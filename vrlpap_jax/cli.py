@@ -7,12 +7,14 @@ import argparse
 import sys
 from importlib.metadata import entry_points
 
+from vrlpap_jax.arguments import OneLineParser
 from vrlpap_jax.errors import VrlpapError
+from vrlpap_jax.interrupt import terminate_as_interrupt
 
 
 def build_parser() -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(prog="vrlpap", description=__doc__)
-    sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
+    parser = OneLineParser(prog="vrlpap", description=__doc__)
+    sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND", parser_class=OneLineParser)
     for ep in sorted(entry_points(group="vrlpap.commands"), key=lambda e: e.name):
         ep.load()(sub)
     return parser
@@ -21,8 +23,12 @@ def build_parser() -> argparse.ArgumentParser:
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     try:
-        return int(args.run(args) or 0)
+        with terminate_as_interrupt():  # SIGTERM unwinds like Ctrl-C: staging folders are removed
+            return int(args.run(args) or 0)
     except VrlpapError as e:
+        print(f"vrlpap {args.command}: error: {e}", file=sys.stderr)
+        return 2
+    except OSError as e:  # a path the user gave that cannot be read or written (permissions, a full disk)
         print(f"vrlpap {args.command}: error: {e}", file=sys.stderr)
         return 2
     except KeyboardInterrupt:

@@ -6,8 +6,11 @@ register_* only declare arguments (no JAX import); run_* do the work.
 from __future__ import annotations
 
 import argparse
+import shlex
+import sys
 from pathlib import Path
 
+from vrlpap_jax.arguments import add_overwrite_argument, check_output, positive_int
 from vrlpap_jax.commands import add_config_arguments, config_from_args
 
 IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg", ".bmp")
@@ -21,21 +24,44 @@ def register_train(sub) -> None:
                    help="demo directories, or directories holding demos (vrlpap_jax.io.demo format)")
     p.add_argument("--out", type=Path, required=True, metavar="RUN", help="run directory to write")
     p.add_argument("--resume", action="store_true", help="continue RUN from its latest checkpoint")
+    p.add_argument("--overwrite", action="store_true",
+                   help="start RUN afresh: remove its checkpoints, metrics and records first")
     p.add_argument("--init", type=Path, metavar="RUN", help="start from another run's params (fine-tuning)")
     add_config_arguments(p)
     p.set_defaults(run=run_train)
 
 
 def run_train(args: argparse.Namespace) -> int:
-    from vrlpap_jax.training import load_demos, train
+    from vrlpap_jax.errors import VrlpapError
+    from vrlpap_jax.training import clear_run_dir, load_demos, train
 
     config = config_from_args(args)
+    if args.resume and args.overwrite:
+        raise VrlpapError("pass only one of --resume (continue RUN) and --overwrite (start RUN afresh)")
     demos = load_demos(args.demos)
-    result = train(config, demos, args.out, resume=args.resume, init_run=args.init)
+    if args.overwrite:
+        clear_run_dir(args.out)
+    try:
+        result = train(config, demos, args.out, resume=args.resume, init_run=args.init)
+    except KeyboardInterrupt:
+        print(interrupted_message(args), file=sys.stderr, flush=True)
+        raise
     last = result.metrics[-1] if result.metrics else {}
     summary = ", ".join(f"{k} {last[k]:.4f}" for k in ("loss_vis", "loss_cost", "cost_order") if k in last)
     print(f"trained {result.step} steps into {result.run_dir}" + (f" ({summary})" if summary else ""))
     return 0
+
+
+def interrupted_message(args: argparse.Namespace) -> str:
+    """What was saved, and the command line that continues the run."""
+    from vrlpap_jax.checkpoint import latest_step
+
+    step = latest_step(args.out)
+    if step is None:
+        return f"interrupted before the first checkpoint: nothing to resume in {args.out}; run the same command again"
+    again = ["vrlpap", "train", "--demos", *map(str, args.demos), "--out", str(args.out), "--config", args.config,
+             *(f"--set={o}" for o in args.overrides), *(["--init", str(args.init)] if args.init else []), "--resume"]
+    return f"interrupted: {args.out} holds checkpoint {step}; continue with: {shlex.join(again)}"
 
 
 def register_cost(sub) -> None:
@@ -46,7 +72,8 @@ def register_cost(sub) -> None:
                    help="training run directory (from vrlpap train)")
     p.add_argument("--images", type=Path, required=True, help="folder of top-down patch photos (PNG/JPEG)")
     p.add_argument("--out", type=Path, required=True, help="output JSON file")
-    p.add_argument("--batch-size", type=int, default=256, help="patches per forward pass (default 256)")
+    add_overwrite_argument(p)
+    p.add_argument("--batch-size", type=positive_int, default=256, help="patches per forward pass (default 256)")
     p.set_defaults(run=run_cost)
 
 
@@ -61,6 +88,7 @@ def run_cost(args: argparse.Namespace) -> int:
     from vrlpap_jax.io.atomic import atomic_write_text
     from vrlpap_jax.io.images import read_image
 
+    check_output(args.out, args.overwrite)
     if not args.images.is_dir():
         raise VrlpapError(f"{args.images}: no such directory (expected a folder of patch photos)")
     files = sorted(p for p in args.images.iterdir() if p.suffix.lower() in IMAGE_SUFFIXES)

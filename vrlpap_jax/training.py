@@ -366,6 +366,46 @@ def load_demos(roots: Sequence[str | os.PathLike]) -> list:
     return [load_demo(p) for p in find_demos(roots)]
 
 
+RUN_OUTPUTS = ("checkpoints", "metrics.jsonl", "run.json", "config.json", ckpt.SAVED_RECORD)  # what train writes
+
+
+def clear_run_dir(run_dir: str | os.PathLike) -> None:
+    """`--overwrite`: removes what `train` writes into run_dir, and nothing else."""
+    import shutil
+
+    for name in RUN_OUTPUTS:
+        path = Path(run_dir) / name
+        if path.is_dir():
+            shutil.rmtree(path)
+        elif path.exists():
+            path.unlink()
+
+
+def _check_same_demos(run_dir: Path, demo_names: list[str]) -> None:
+    """--resume with other demos would carry on training on data the run does not record."""
+    from vrlpap_jax.inference import read_run_info
+
+    if not (run_dir / "run.json").is_file():
+        return
+    recorded = read_run_info(run_dir).get("demos", [])
+    if sorted(recorded) != sorted(demo_names):
+        added, dropped = sorted(set(demo_names) - set(recorded)), sorted(set(recorded) - set(demo_names))
+        raise VrlpapError(f"{run_dir / 'run.json'}: --resume with other demos than the run was trained on "
+                          f"(new: {added[:3]}{'...' if len(added) > 3 else ''}, missing: {dropped[:3]}"
+                          f"{'...' if len(dropped) > 3 else ''}); resume with the same --demos or start a new --out")
+
+
+def _check_model_fits_patch(spec: PatchSpec, model) -> None:
+    """Each conv block (kernel_size VALID, then a 2x2 max-pool) must leave at least one pixel."""
+    side = spec.size_px
+    for _ in model.conv_features:
+        side = (side - model.kernel_size + 1) // 2
+    if side < 1:
+        raise ConfigError(f"config field tiles.patch.size_px = {spec.size_px}: too small for model.conv_features "
+                          f"{list(model.conv_features)} with kernel_size {model.kernel_size} (each block: "
+                          "kernel_size - 1 pixels less, then halved); use a larger patch or fewer conv blocks")
+
+
 def _prepare_run_dir(run_dir: Path, resume: bool) -> int | None:
     step = ckpt.latest_step(run_dir) if run_dir.exists() else None
     if run_dir.exists() and any(run_dir.iterdir()) and not resume:
@@ -373,6 +413,16 @@ def _prepare_run_dir(run_dir: Path, resume: bool) -> int | None:
                           "or choose another --out")
     run_dir.mkdir(parents=True, exist_ok=True)
     return step
+
+
+def _set_aside_newer_checkpoints(run_dir: Path, step: int) -> None:
+    """Moves damaged checkpoints newer than the one resumed from to RUN/damaged-checkpoints/ (the
+    resumed run saves those steps again; the damaged files are kept for a look, not deleted)."""
+    for newer in [s for s in ckpt.all_steps(run_dir) if s > step]:
+        target = run_dir / "damaged-checkpoints" / str(newer)
+        target.parent.mkdir(exist_ok=True)
+        os.replace(ckpt.checkpoint_dir(run_dir) / str(newer), target)
+        print(f"moved the damaged checkpoint {newer} to {target}", file=sys.stderr, flush=True)
 
 
 def _truncate_metrics(path: Path, step: int) -> None:
@@ -405,6 +455,10 @@ def train(config, demos: Sequence, run_dir: str | os.PathLike, *, resume: bool =
     is_main = jax.process_index() == 0
     spec: PatchSpec = config.tiles.patch
     run_dir = Path(run_dir)
+    _check_model_fits_patch(spec, config.model)
+    names = list(demo_names or [str(getattr(d, "path", d.name)) for d in demos])
+    if resume:
+        _check_same_demos(run_dir, names)
     start_step = _prepare_run_dir(run_dir, resume)
 
     mesh = make_mesh(devices)
@@ -425,7 +479,7 @@ def train(config, demos: Sequence, run_dir: str | os.PathLike, *, resume: bool =
     if is_main:
         save_config(config, run_dir / "config.json")
         run_info = {"architecture": arch, "patch": dataclasses.asdict(spec), "init_run": str(init_run or ""),
-                    "demos": list(demo_names or [str(getattr(d, "path", d.name)) for d in demos]),
+                    "demos": names,
                     "num_triplets": int(dataset.triplets.size), "num_frames": int(len(dataset.frames)),
                     "devices": [str(d) for d in mesh.devices.ravel()],
                     "mining": [dataclasses.asdict(r) for r in dataset.reports]}
@@ -439,18 +493,23 @@ def train(config, demos: Sequence, run_dir: str | os.PathLike, *, resume: bool =
     opt_phase = None
     opt_state = None
     if start_step is not None:
-        step, meta = ckpt.read_meta(run_dir, start_step)
-        ckpt.check_architecture(run_dir, meta["architecture"], arch)
-        opt_phase = meta["phase"]
-        abstract_params = ckpt.abstract_like(params, NamedSharding(mesh, P()))
-        abstract_opt = None
-        if opt_phase in TRAINABLE:
-            phase_len = next(e - s for p, s, e in plan if p == opt_phase)
-            opt = make_optimizer(tcfg, phase_len)
-            abstract_opt = jax.tree.map(
-                lambda x: jax.ShapeDtypeStruct(x.shape, x.dtype, sharding=NamedSharding(mesh, P())),
-                jax.eval_shape(opt.init, trainable_part(params, opt_phase)))
-        params, opt_state = ckpt.restore(run_dir, step, abstract_params, abstract_opt)
+
+        def load(s: int):
+            _, meta = ckpt.read_meta(run_dir, s)
+            ckpt.check_architecture(run_dir, meta["architecture"], arch)
+            abstract_params = ckpt.abstract_like(params, NamedSharding(mesh, P()))
+            abstract_opt = None
+            if meta["phase"] in TRAINABLE:
+                phase_len = next(e - s for p, s, e in plan if p == meta["phase"])
+                opt = make_optimizer(tcfg, phase_len)
+                abstract_opt = jax.tree.map(
+                    lambda x: jax.ShapeDtypeStruct(x.shape, x.dtype, sharding=NamedSharding(mesh, P())),
+                    jax.eval_shape(opt.init, trainable_part(params, meta["phase"])))
+            return meta["phase"], ckpt.restore(run_dir, s, abstract_params, abstract_opt)
+
+        # A damaged newest checkpoint: resume from the one before (it only repeats steps).
+        step, (opt_phase, (params, opt_state)) = ckpt.newest_usable(run_dir, load, allow_older=True)
+        _set_aside_newer_checkpoints(run_dir, step)
         _truncate_metrics(run_dir / "metrics.jsonl", step)
 
     progress = Progress(total, tcfg.batch_size, tcfg.progress and is_main)
@@ -460,6 +519,8 @@ def train(config, demos: Sequence, run_dir: str | os.PathLike, *, resume: bool =
     def save(phase_name):
         ckpt.save(mngr, step, params, opt_state if opt_state is not None else {},
                   {"phase": phase_name, "step": step, "architecture": arch})
+        if is_main:
+            ckpt.record_saved(run_dir, step, phase_name)
 
     last_saved = step
     current_phase = opt_phase
