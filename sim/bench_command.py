@@ -18,6 +18,7 @@ import tempfile
 import time
 from pathlib import Path
 
+from vrlpap_jax.arguments import add_overwrite_argument, check_output, positive_float
 from vrlpap_jax.errors import VrlpapError
 
 BENCH_DIR = Path(__file__).resolve().parents[1] / "bench"
@@ -43,13 +44,15 @@ def register_bench(sub) -> None:
     p.add_argument("--out", type=Path, default=Path("bench/out/bench.json"), help="combined JSON (default %(default)s)")
     p.add_argument("--only", nargs="+", choices=sorted(BENCHMARKS), help="run only these benchmarks")
     p.add_argument("--gpu-sizes", action="store_true", help="use the GPU sizes even on a CPU")
-    p.add_argument("--timeout-s", type=float, default=1800.0, help="give up on one benchmark after this long")
+    add_overwrite_argument(p)
+    p.add_argument("--timeout-s", type=positive_float, default=1800.0, help="give up on one benchmark after this long")
     p.set_defaults(run=run_bench)
 
 
 def run_bench(args: argparse.Namespace) -> int:
     import jax
 
+    check_output(args.out, args.overwrite)
     if not BENCH_DIR.is_dir():
         raise VrlpapError(f"{BENCH_DIR}: no bench/ folder; `vrlpap bench` runs from a source checkout of vrlpap_jax")
     on_gpu = args.gpu_sizes or jax.devices()[0].platform != "cpu"

@@ -8,6 +8,7 @@ import json
 import time
 from pathlib import Path
 
+from vrlpap_jax.arguments import check_output, non_negative_int, positive_float, positive_int
 from vrlpap_jax.commands import add_config_arguments, config_from_args
 from vrlpap_jax.errors import VrlpapError
 
@@ -22,15 +23,21 @@ def register_demos(sub) -> None:
                     "calibration, provenance; ground truth as evaluation-only metadata), a picture per demo, "
                     "and the resolved config next to them.")
     p.add_argument("--world", help=f"world kind: {', '.join(WORLD_CHOICES)} (default: the config's sim.world)")
-    p.add_argument("--num", type=int, default=16, help="number of demos (default 16)")
-    p.add_argument("--seconds", type=float, help="episode length in seconds (default: the config's sim.episode_s)")
+    p.add_argument("--num", type=positive_int, default=16, help="number of demos (default 16)")
+    p.add_argument("--seconds", type=positive_float,
+                   help="episode length in seconds (default: the config's sim.episode_s)")
     p.add_argument("--out", type=Path, required=True, help="output directory (one sub-directory per demo)")
-    p.add_argument("--seed", type=int, help="run seed: worlds, routes and noise derive from it (default: config seed)")
+    p.add_argument("--seed", type=non_negative_int,
+                   help="run seed: worlds, routes and noise derive from it (default: config seed)")
     p.add_argument("--terrain", action="append", default=[], metavar="NAME=FOLDER",
                    help="texture of terrain class NAME from a folder of top-down photos (repeatable)")
     p.add_argument("--cost", action="append", default=[], metavar="NAME=VALUE",
                    help="hidden cost per metre of terrain class NAME for the demonstrator (repeatable)")
-    p.add_argument("--overwrite", action="store_true", help="replace demos that already exist in --out")
+    p.add_argument("--overwrite", action="store_true", help="write into an --out that holds files already, "
+                                                            "replacing demos that exist there")
+    p.add_argument("--resume", action="store_true",
+                   help="continue an interrupted run into the same --out (same config): keep the demos it wrote, "
+                        "simulate the rest")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
     add_config_arguments(p)
     p.set_defaults(run=run_demos)
@@ -54,13 +61,45 @@ def demos_config(args: argparse.Namespace):
     config = dataclasses.replace(config, sim=dataclasses.replace(sim, **changes))
     if args.seed is not None:
         config = dataclasses.replace(config, seed=int(args.seed))
-    return config
+    from vrlpap_jax.validate import validate_config
+
+    return validate_config(config)  # the flags are config fields too
+
+
+def check_same_config(path: Path, config) -> None:
+    """--resume: the interrupted run's resolved config must be this one (else the demos would mix)."""
+    from vrlpap_jax.config import config_to_dict
+
+    if not path.is_file():
+        raise VrlpapError(f"{path}: missing; --resume continues a `vrlpap demos` run into the same --out")
+    try:
+        saved = json.loads(path.read_text())["config"]
+    except (ValueError, KeyError, TypeError) as e:
+        raise VrlpapError(f"{path}: damaged (expected the config JSON `vrlpap demos` writes: {e})") from e
+    current = json.loads(json.dumps(config_to_dict(config), default=str))
+    diffs = _differences(saved, current)
+    if diffs:
+        raise VrlpapError(f"{path}: --resume with another config than the interrupted run "
+                          f"({'; '.join(diffs[:4])}); pass the same --config/--set/flags, or choose another --out")
+
+
+def _differences(saved, current, where: str = "") -> list[str]:
+    if isinstance(saved, dict) and isinstance(current, dict):
+        return [d for k in sorted(set(saved) | set(current))
+                for d in _differences(saved.get(k), current.get(k), f"{where}.{k}" if where else k)]
+    return [] if saved == current else [f"{where}: run {saved!r}, now {current!r}"]
 
 
 def run_demos(args: argparse.Namespace) -> int:
     config = demos_config(args)
     if args.num < 1:
         raise VrlpapError(f"--num {args.num}: expected at least one demo")
+    if args.resume and args.overwrite:
+        raise VrlpapError("pass only one of --resume (keep the demos written) and --overwrite (replace them)")
+    if args.resume:
+        check_same_config(args.out / "config.json", config)
+    elif not args.overwrite:
+        check_output(args.out, False)
 
     from sim.generate import generate_to_disk, plan_demos, world_options
     from vrlpap_jax.config import save_config
@@ -76,7 +115,7 @@ def run_demos(args: argparse.Namespace) -> int:
     args.out.mkdir(parents=True, exist_ok=True)
     save_config(config, args.out / "config.json")
     sim_start = time.perf_counter()
-    paths = generate_to_disk(plan, args.out, progress=show, overwrite=args.overwrite)
+    paths = generate_to_disk(plan, args.out, progress=show, overwrite=args.overwrite, resume=args.resume)
     wall = time.perf_counter() - sim_start
     from vrlpap_jax.io.demo import load_demo
 

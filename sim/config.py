@@ -12,7 +12,6 @@ import numpy as np
 
 from sim.odometry import OdometryNoise
 from sim.render import RenderSpec
-from sim.worlds import WORLD_NAMES
 from vrlpap_jax.lidar import LidarSpec
 from vrlpap_jax.validate import Relation, Rule, above, at_least, checked, one_of, within
 
@@ -46,8 +45,7 @@ class DemonstratorConfig:
     pair_attempts: int = 400  # random start/goal pairs tried per episode before giving up
 
 
-@checked(one_of(WORLD_NAMES, "world"),
-         above(0, "world_size_m"),
+@checked(above(0, "world_size_m"),  # world: checked by sim.worlds.world_class_names before any work
          at_least(0, "max_obstacles", "box_slots", "cylinder_slots"),
          Rule(("texture_px",), lambda n: n >= 8 and n & (n - 1) == 0, "a power of two >= 8"),
          at_least(100, "physics_hz"),

@@ -5,6 +5,7 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
+from vrlpap_jax.arguments import add_overwrite_argument, check_output
 from vrlpap_jax.commands import add_config_arguments, config_from_args
 
 
@@ -14,6 +15,7 @@ def register_eval(sub) -> None:
                                    "planner closed loop in unseen worlds and writes REPORT/report.md, "
                                    "REPORT/results.json and figures.")
     p.add_argument("--out", type=Path, required=True, help="report directory (created)")
+    add_overwrite_argument(p)
     add_config_arguments(p)
     p.set_defaults(run=run_eval)
 
@@ -21,5 +23,7 @@ def register_eval(sub) -> None:
 def run_eval(args: argparse.Namespace) -> int:
     from sim.evaluation import run_evaluation
 
-    run_evaluation(config_from_args(args), args.out)
+    config = config_from_args(args)
+    check_output(args.out, args.overwrite)
+    run_evaluation(config, args.out)
     return 0

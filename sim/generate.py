@@ -441,13 +441,16 @@ class _Collector:
         self.parts = [{} for _ in self.tasks]
 
 
-def _simulate(plan: Plan, make_emit, progress_enabled: bool, frame_sink=None) -> None:
+def _simulate(plan: Plan, make_emit, progress_enabled: bool, frame_sink=None, done: frozenset = frozenset()) -> None:
+    """done: indices of demos already written (resume); batches made only of them are skipped.
+    The others are simulated whole, so every demo sees the same batch (and the same result)."""
     sim = plan.config.sim
     largest = max(len(tasks) for _, tasks in plan.batches)
     runner = batch_runner(plan.config, padded_batch(largest))
-    progress = Progress(len(plan.tasks) * plan.frames_per_demo, sim.camera_hz, enabled=progress_enabled)
+    todo = [(w, t) for w, t in plan.batches if not all(task.index in done for task in t)]
+    progress = Progress(sum(len(t) for _, t in todo) * plan.frames_per_demo, sim.camera_hz, enabled=progress_enabled)
     try:
-        for worlds, tasks in plan.batches:
+        for worlds, tasks in todo:
             collector = _Collector(plan, worlds, tasks, make_emit, progress, frame_sink)
             carry, frames = runner.run(worlds, tasks, plan.seed, collector.on_chunk)
             progress.total -= (plan.frames_per_demo - frames) * len(tasks)
@@ -488,29 +491,52 @@ class _StagedFrames(Sequence):
         return (self.folder / f"{i:06d}{self.ext}").read_bytes(), self.ext
 
 
+def written_demos(plan: Plan, out_dir: Path) -> frozenset:
+    """Indices of the plan's demos complete in out_dir (written atomically, picture included)."""
+    done = set()
+    for task in plan.tasks:
+        target = Path(out_dir) / demo_name(task, plan.config.sim.world)
+        if (target / "demo.json").is_file() and (not plan.config.sim.pictures or (target / "picture.png").is_file()):
+            done.add(task.index)
+    return frozenset(done)
+
+
 def generate_to_disk(plan: Plan, out_dir: str | os.PathLike, progress: bool = True, overwrite: bool = False,
-                     workers: int | None = None) -> list[Path]:
+                     workers: int | None = None, resume: bool = False) -> list[Path]:
     """Simulates the plan and writes each demo under out_dir (`vrlpap_jax.io.demo.write_demo`), with
     ground truth and provenance, plus a picture per demo when sim.pictures. Frames are encoded by a
-    thread pool as chunks arrive and staged in out_dir/.staging, so memory holds one chunk."""
+    thread pool as chunks arrive and staged in out_dir/.staging-PID, so memory holds one chunk; the
+    staging folder is removed on exit (Ctrl-C and SIGTERM included), and stale ones of killed runs
+    on start. resume: keep the demos already complete in out_dir and simulate the rest (the same
+    demos an uninterrupted run writes: every key derives from the run seed and the demo's world)."""
     from sim.pictures import demo_picture
+    from vrlpap_jax.interrupt import staging_dir
 
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     sim = plan.config.sim
     ext = "." + sim.frame_format
+    done = written_demos(plan, out) if resume else frozenset()
     for task in plan.tasks:
         world_name = sim.world
         target = out / demo_name(task, world_name)
-        if target.exists() and not overwrite:
-            raise VrlpapError(f"{target}: already exists (choose another --out or remove it)")
-    staging = out / f".staging-{os.getpid()}"
-    staging.mkdir(exist_ok=True)
+        if target.exists() and not overwrite and task.index not in done:
+            raise VrlpapError(f"{target}: already exists (choose another --out, pass --resume to continue an "
+                              "interrupted run, or --overwrite to replace it)")
+    paths: dict[int, Path] = {t.index: out / demo_name(t, world_name) for t in plan.tasks if t.index in done}
+    with staging_dir(out) as staging:
+        _generate_into(plan, out, staging, ext, progress, overwrite or resume, workers, done, paths, demo_picture)
+    return [paths[i] for i in sorted(paths)]
+
+
+def _generate_into(plan, out, staging, ext, progress, overwrite, workers, done, paths, demo_picture) -> None:
+    sim = plan.config.sim
     pool = concurrent.futures.ThreadPoolExecutor(max_workers=workers or min(8, os.cpu_count() or 2))
     pending: list[concurrent.futures.Future] = []
-    paths: dict[int, Path] = {}
 
     def stage(task: DemoTask, first: int, frames: np.ndarray) -> None:
+        if task.index in done:
+            return
         folder = staging / str(task.index)
         folder.mkdir(exist_ok=True)
         for j, image in enumerate(frames):
@@ -520,6 +546,8 @@ def generate_to_disk(plan: Plan, out_dir: str | os.PathLike, progress: bool = Tr
         for f in pending:
             f.result()
         pending.clear()
+        if task.index in done:
+            return
         folder = staging / str(task.index)
         path = write_demo(out / demo_name(task, world.name), None, arrays["time_s"][:keep],
                           arrays["odom_pose"][:keep], plan.calibration,
@@ -535,11 +563,9 @@ def generate_to_disk(plan: Plan, out_dir: str | os.PathLike, progress: bool = Tr
         paths[task.index] = path
 
     try:
-        _simulate(plan, emit, progress, frame_sink=stage)
+        _simulate(plan, emit, progress, frame_sink=stage, done=done)
     finally:
         pool.shutdown(wait=True)
-        shutil.rmtree(staging, ignore_errors=True)
-    return [paths[i] for i in sorted(paths)]
 
 
 def _write_encoded(path: Path, image: np.ndarray, ext: str) -> None:

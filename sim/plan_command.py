@@ -6,6 +6,7 @@ import argparse
 from pathlib import Path
 
 from sim.commands import WORLD_CHOICES
+from vrlpap_jax.arguments import add_overwrite_argument, check_output, finite_float, non_negative_int, positive_float
 from vrlpap_jax.commands import add_config_arguments, config_from_args
 from vrlpap_jax.errors import VrlpapError
 
@@ -21,12 +22,14 @@ def register_plan(sub) -> None:
     p.add_argument("--run", dest="run_dir", type=Path, metavar="RUN",
                    help="training run directory (made by `vrlpap train`); needed unless --geometric")
     p.add_argument("--out", type=Path, required=True, help="output directory (created)")
-    p.add_argument("--start", type=float, nargs=2, metavar=("X", "Y"), help="start in world metres "
+    add_overwrite_argument(p)
+    p.add_argument("--start", type=finite_float, nargs=2, metavar=("X", "Y"), help="start in world metres "
                    "(default: a start/goal pair whose straight line crosses costly terrain)")
-    p.add_argument("--goal", type=float, nargs=2, metavar=("X", "Y"), help="goal in world metres")
+    p.add_argument("--goal", type=finite_float, nargs=2, metavar=("X", "Y"), help="goal in world metres")
     p.add_argument("--geometric", action="store_true", help="pure geometric planner (no learned cost, no --run)")
-    p.add_argument("--seconds", type=float, default=60.0, help="longest drive in simulated seconds (default 60)")
-    p.add_argument("--seed", type=int, help="world seed and sensor noise (default: the config's seed)")
+    p.add_argument("--seconds", type=positive_float, default=60.0,
+                   help="longest drive in simulated seconds (default 60)")
+    p.add_argument("--seed", type=non_negative_int, help="world seed and sensor noise (default: the config's seed)")
     p.add_argument("--no-progress", action="store_true", help="no progress lines")
     add_config_arguments(p)
     p.set_defaults(run=run_plan)
@@ -47,6 +50,7 @@ def run_plan(args: argparse.Namespace) -> int:
     from vrlpap_jax.planner import make_planner
 
     config = config_from_args(args)
+    check_output(args.out, args.overwrite)
     if not args.geometric and args.run_dir is None:
         raise VrlpapError("--run RUN is needed (a training run directory), or --geometric for the planner without "
                           "the learned cost")

@@ -21,7 +21,10 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def main(argv: list[str] | None = None) -> int:
-    args = build_parser().parse_args(argv)
+    try:
+        args = build_parser().parse_args(argv)
+    except SystemExit as e:  # --help (0) or a refused argument (2, one line already printed)
+        return e.code if isinstance(e.code, int) else 2
     try:
         with terminate_as_interrupt():  # SIGTERM unwinds like Ctrl-C: staging folders are removed
             return int(args.run(args) or 0)

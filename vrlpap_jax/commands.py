@@ -10,6 +10,7 @@ import dataclasses
 import json
 from pathlib import Path
 
+from vrlpap_jax.arguments import add_overwrite_argument, check_output, finite_float, positive_float
 from vrlpap_jax.errors import VrlpapError
 
 
@@ -36,10 +37,11 @@ def register_bev(sub) -> None:
     p.add_argument("--image", type=Path, help="camera image (PNG/JPEG); default: a synthetic ground scene")
     p.add_argument("--out", type=Path, required=True, help="output BEV image (.png or .jpg)")
     p.add_argument("--calibration", type=Path, help="calibration YAML (default: the built-in Jackal camera)")
-    p.add_argument("--resolution", type=float, default=0.01, help="metres per BEV pixel (default 0.01)")
-    p.add_argument("--x-range", type=float, nargs=2, default=(0.5, 4.0), metavar=("NEAR", "FAR"),
+    add_overwrite_argument(p)
+    p.add_argument("--resolution", type=positive_float, default=0.01, help="metres per BEV pixel (default 0.01)")
+    p.add_argument("--x-range", type=finite_float, nargs=2, default=(0.5, 4.0), metavar=("NEAR", "FAR"),
                    help="forward extent in metres (default 0.5 4.0)")
-    p.add_argument("--y-range", type=float, nargs=2, default=(-2.0, 2.0), metavar=("RIGHT", "LEFT"),
+    p.add_argument("--y-range", type=finite_float, nargs=2, default=(-2.0, 2.0), metavar=("RIGHT", "LEFT"),
                    help="lateral extent in metres, left positive (default -2.0 2.0)")
     p.add_argument("--grid", action="store_true", help="draw a metric grid and the patch tiles")
     add_config_arguments(p, default="full")  # the full-resolution camera unless told otherwise
@@ -61,6 +63,9 @@ def run_bev(args: argparse.Namespace) -> int:
     config = config_from_args(args)
     if args.x_range[0] >= args.x_range[1] or args.y_range[0] >= args.y_range[1] or args.resolution <= 0:
         raise VrlpapError("--x-range and --y-range must be increasing (NEAR FAR, RIGHT LEFT), --resolution > 0")
+    camera_path = args.out.with_name(args.out.stem + "_camera.png")
+    check_output(args.out, args.overwrite,
+                 also=(args.out.with_suffix(".json"), *((camera_path,) if args.image is None else ())))
     calibration = load_calibration(args.calibration) if args.calibration else calibration_from_config(config.camera)
     camera = calibration.camera()
     bev = BevSpec(tuple(args.x_range), tuple(args.y_range), args.resolution)
@@ -70,7 +75,6 @@ def run_bev(args: argparse.Namespace) -> int:
     if args.image is None:
         texture = jnp.asarray(sample_texture_image())
         image = np.asarray(render_ground(camera, texture, jnp.array([-1.0, -5.0]), 0.01, jnp.zeros(3)))
-        camera_path = args.out.with_name(args.out.stem + "_camera.png")
         write_image(camera_path, image)
         print(f"rendered a synthetic camera image: {camera_path}")
     else:

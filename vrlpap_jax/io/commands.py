@@ -12,6 +12,13 @@ import sys
 import time
 from pathlib import Path
 
+from vrlpap_jax.arguments import (
+    add_overwrite_argument,
+    check_output,
+    finite_float,
+    non_negative_float,
+    positive_float,
+)
 from vrlpap_jax.commands import add_config_arguments, config_from_args
 from vrlpap_jax.errors import VrlpapError
 
@@ -54,12 +61,22 @@ def register_bag_reindex(sub) -> None:
     p.add_argument("bag", type=Path, help="the damaged .bag or .mcap file")
     p.add_argument("--out", type=Path, required=True,
                    help="the new bag: a .bag file (ROS 1), or a ROS 2 bag directory (MCAP)")
+    add_overwrite_argument(p)
     p.set_defaults(run=run_bag_reindex)
 
 
 def run_bag_reindex(args: argparse.Namespace) -> int:
     from vrlpap_jax.io.reindex import reindex_bag
 
+    check_output(args.out, args.overwrite)
+    if args.out.resolve() == args.bag.resolve():
+        raise VrlpapError(f"--out {args.out} is the damaged bag itself; choose another path")
+    if args.overwrite and args.out.is_dir():
+        import shutil
+
+        shutil.rmtree(args.out)
+    elif args.overwrite and args.out.exists():
+        args.out.unlink()
     stats = reindex_bag(args.bag, args.out)
     print(f"wrote {args.out}: {stats['messages']} messages on {stats['connections']} connections from "
           f"{stats['chunks']} chunks of {args.bag}")
@@ -112,14 +129,16 @@ def register_import_bag(sub) -> None:
                         "(metres, degrees; positive pitch looks down); replaces the extrinsics of --calibration")
     p.add_argument("--rectified", action="store_true",
                    help="the image topic is rectified (image_rect): intrinsics from camera_info's P, no distortion")
-    p.add_argument("--start", type=float, help="start of the window, seconds after the bag's first message")
-    p.add_argument("--end", type=float, help="end of the window, seconds after the bag's first message")
-    p.add_argument("--max-rate", type=float, help="keep at most this many frames per second "
+    p.add_argument("--start", type=non_negative_float,
+                   help="start of the window, seconds after the bag's first message")
+    p.add_argument("--end", type=positive_float, help="end of the window, seconds after the bag's first message")
+    p.add_argument("--max-rate", type=non_negative_float, help="keep at most this many frames per second "
                                                   "(default: the config's bag_import.max_rate_hz)")
     p.add_argument("--time-source", choices=("header", "bag"),
                    help="stamp frames and poses by header stamps or by the bag's receive times")
     p.add_argument("--name", help="demo name prefix (default: the bag's file name)")
-    p.add_argument("--overwrite", action="store_true", help="replace demos that already exist")
+    p.add_argument("--overwrite", action="store_true",
+                   help="write into an --out that holds files already, replacing demos of the same name")
     add_config_arguments(p)
     p.set_defaults(run=run_import_bag)
 
@@ -145,6 +164,7 @@ def run_import_bag(args: argparse.Namespace) -> int:
     from vrlpap_jax.io.bags import import_bag
 
     config = config_from_args(args)
+    check_output(args.out, args.overwrite)
     settings = config.bag_import
     if args.max_rate is not None:
         settings = dataclasses.replace(settings, max_rate_hz=args.max_rate)
@@ -193,15 +213,16 @@ def register_export_costmap(sub) -> None:
     p.add_argument("cost", type=Path, help="2-D float .npy cost map")
     p.add_argument("--out", type=Path, required=True,
                    help="output stem (STEM.png/.pgm, STEM.yaml, STEM.npy, STEM.json)")
-    p.add_argument("--resolution", type=float, required=True, help="metres per cell")
-    p.add_argument("--origin", type=float, nargs=3, default=(0.0, 0.0, 0.0), metavar=("X", "Y", "YAW"),
+    p.add_argument("--resolution", type=positive_float, required=True, help="metres per cell")
+    p.add_argument("--origin", type=finite_float, nargs=3, default=(0.0, 0.0, 0.0), metavar=("X", "Y", "YAW"),
                    help="map-frame pose of cell [0, 0]'s lower-left corner (metres, radians; default 0 0 0)")
-    p.add_argument("--max-cost", type=float, help="learned cost mapped to 252 (default: the map's largest)")
-    p.add_argument("--lethal-cost", type=float, help="learned costs at or above this become lethal (254)")
-    p.add_argument("--unknown-value", type=float,
+    p.add_argument("--max-cost", type=positive_float, help="learned cost mapped to 252 (default: the map's largest)")
+    p.add_argument("--lethal-cost", type=finite_float, help="learned costs at or above this become lethal (254)")
+    p.add_argument("--unknown-value", type=finite_float,
                    help="cells holding exactly this value are unknown too (e.g. the planner's uncertainty_cost)")
     p.add_argument("--format", choices=("png", "pgm"), default="png", help="image format (default png: keeps "
                                                                              "unknown cells unknown via alpha)")
+    add_overwrite_argument(p)
     p.set_defaults(run=run_export_costmap)
 
 
@@ -216,6 +237,8 @@ def run_export_costmap(args: argparse.Namespace) -> int:
         raise VrlpapError(f"{args.cost}: not a readable .npy array ({e})") from e
     if args.out.with_suffix(".npy").resolve() == args.cost.resolve():
         raise VrlpapError(f"--out {args.out} would overwrite the input {args.cost}; choose another stem")
+    check_output(args.out, args.overwrite, also=tuple(args.out.with_suffix(s) for s in
+                                                      (f".{args.format}", ".yaml", ".npy", ".json")))
     if cost.ndim != 2 or not np.issubdtype(cost.dtype, np.number):
         raise VrlpapError(f"{args.cost}: expected a 2-D numeric array, got {cost.dtype} of shape {cost.shape}")
     unknown = None if args.unknown_value is None else cost == np.asarray(args.unknown_value, cost.dtype)
