@@ -99,7 +99,7 @@ def run_demos(args: argparse.Namespace) -> int:
     if args.resume:
         check_same_config(args.out / "config.json", config)
     elif not args.overwrite:
-        check_output(args.out, False)
+        check_output(args.out, False, other_choice=", --resume to continue an interrupted run,")
 
     from sim.generate import generate_to_disk, plan_demos, world_options
     from vrlpap_jax.config import save_config

@@ -47,7 +47,7 @@ class DemonstratorConfig:
 
 @checked(above(0, "world_size_m"),  # world: checked by sim.worlds.world_class_names before any work
          at_least(0, "max_obstacles", "box_slots", "cylinder_slots"),
-         Rule(("texture_px",), lambda n: n >= 8 and n & (n - 1) == 0, "a power of two >= 8"),
+         Rule(("texture_px",), lambda n: n >= 8 and n & (n - 1) == 0, "a power of two >= 8", refused=100),
          at_least(100, "physics_hz"),
          at_least(1, "camera_hz", "num_worlds", "episodes_per_world", "frames_per_chunk"),
          Relation("physics_hz", lambda s: s.physics_hz % s.camera_hz == 0,

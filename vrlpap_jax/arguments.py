@@ -60,13 +60,14 @@ def output_exists(path: Path) -> bool:
     return path.exists()
 
 
-def check_output(path: Path, overwrite: bool, flag: str = "--out", also: tuple[Path, ...] = ()) -> None:
+def check_output(path: Path, overwrite: bool, flag: str = "--out", also: tuple[Path, ...] = (),
+                 other_choice: str = "") -> None:
     """Refuses an existing output (or one of the files written beside it) unless overwrite."""
     if overwrite:
         return
     for p in (Path(path), *also):
         if output_exists(p):
             kind = "directory" if p.is_dir() else "file"
-            raise VrlpapError(f"{flag} {p}: this {kind} already exists; pass --overwrite to replace it "
+            raise VrlpapError(f"{flag} {p}: this {kind} already exists; pass --overwrite to replace it{other_choice} "
                               "or choose another path")
 

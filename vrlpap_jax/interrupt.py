@@ -2,8 +2,9 @@
 
 `terminate_as_interrupt()` turns SIGTERM into KeyboardInterrupt for the duration of a command, so
 the `finally` blocks that remove staging folders run for `kill PID` as they do for Ctrl-C.
-SIGKILL cannot be caught: `staging_dir` also removes, when it starts, the staging folders left by
-earlier runs whose process is gone (their name carries the PID).
+SIGKILL cannot be caught: `remove_stale` (called by `staging_dir` and by `import-bag` on start)
+removes the staging folders and atomic-write temps left by earlier runs whose process is gone
+(their names carry the PID).
 """
 
 from __future__ import annotations
@@ -46,27 +47,33 @@ def _process_alive(pid: int) -> bool:
     return True
 
 
-def remove_stale_staging(parent: Path, prefix: str) -> list[Path]:
-    """Removes `parent/{prefix}PID*` folders of processes that no longer run; returns them."""
-    pattern = re.compile(re.escape(prefix) + r"(\d+)")
+# What interrupted runs leave: staging folders (.staging-PID) and atomic-write temps (.NAME.pidPID.XXXX.tmp).
+STALE = re.compile(r"^\.(?:staging-(\d+)|.+\.pid(\d+)\..*\.tmp)$")
+
+
+def remove_stale(parent: Path) -> list[Path]:
+    """Removes the staging folders and temp files in `parent` of processes that no longer run."""
     removed = []
-    if not parent.is_dir():
+    if not Path(parent).is_dir():
         return removed
-    for path in parent.iterdir():
-        m = pattern.match(path.name)
-        if m and path.is_dir() and not _process_alive(int(m.group(1))):
-            shutil.rmtree(path, ignore_errors=True)
+    for path in Path(parent).iterdir():
+        m = STALE.match(path.name)
+        if m and not _process_alive(int(m.group(1) or m.group(2))):
+            if path.is_dir():
+                shutil.rmtree(path, ignore_errors=True)
+            else:
+                path.unlink(missing_ok=True)
             removed.append(path)
     return removed
 
 
 @contextlib.contextmanager
-def staging_dir(parent: Path, prefix: str = ".staging-") -> Iterator[Path]:
-    """`parent/{prefix}PID`: made empty on entry (stale ones of dead runs removed), removed on exit."""
+def staging_dir(parent: Path) -> Iterator[Path]:
+    """`parent/.staging-PID`: made empty on entry (what dead runs left in parent removed), removed on exit."""
     parent = Path(parent)
     parent.mkdir(parents=True, exist_ok=True)
-    remove_stale_staging(parent, prefix)
-    path = parent / f"{prefix}{os.getpid()}"
+    remove_stale(parent)
+    path = parent / f".staging-{os.getpid()}"
     shutil.rmtree(path, ignore_errors=True)
     path.mkdir()
     try:

@@ -38,6 +38,8 @@ def run_train(args: argparse.Namespace) -> int:
     config = config_from_args(args)
     if args.resume and args.overwrite:
         raise VrlpapError("pass only one of --resume (continue RUN) and --overwrite (start RUN afresh)")
+    if not (args.resume or args.overwrite):
+        check_output(args.out, False, other_choice=", --resume to continue it,")  # before loading any demo
     demos = load_demos(args.demos)
     if args.overwrite:
         clear_run_dir(args.out)

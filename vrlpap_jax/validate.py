@@ -33,6 +33,7 @@ class Rule:
     fields: tuple[str, ...]
     ok: Callable[[Any], bool]
     expected: str
+    refused: Any = None  # an example value the rule refuses (tests/test_cli_fuzz.py types it in)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -60,11 +61,11 @@ def _number(value) -> str:
 
 def at_least(low, *fields: str) -> Rule:
     kind = "an integer" if isinstance(low, int) else "a number"
-    return Rule(fields, lambda v: v >= low, f"{kind} >= {_number(low)}")
+    return Rule(fields, lambda v: v >= low, f"{kind} >= {_number(low)}", refused=low - 1)
 
 
 def above(low, *fields: str) -> Rule:
-    return Rule(fields, lambda v: v > low, f"a number > {_number(low)}")
+    return Rule(fields, lambda v: v > low, f"a number > {_number(low)}", refused=low)
 
 
 def within(low, high, *fields: str, low_open: bool = False, high_open: bool = False) -> Rule:
@@ -72,22 +73,24 @@ def within(low, high, *fields: str, low_open: bool = False, high_open: bool = Fa
         return (v > low if low_open else v >= low) and (v < high if high_open else v <= high)
 
     brackets = ("(" if low_open else "[", ")" if high_open else "]")
-    return Rule(fields, ok, f"a number in {brackets[0]}{_number(low)}, {_number(high)}{brackets[1]}")
+    return Rule(fields, ok, f"a number in {brackets[0]}{_number(low)}, {_number(high)}{brackets[1]}",
+                refused=high + 1)
 
 
 def one_of(choices: Sequence[str], *fields: str) -> Rule:
-    return Rule(fields, lambda v: v in choices, f"one of {', '.join(map(str, choices))}")
+    return Rule(fields, lambda v: v in choices, f"one of {', '.join(map(str, choices))}", refused="no-such-choice")
 
 
 def each(rule: Rule, non_empty: bool = False) -> Rule:
     """The rule applied to every entry of a tuple field (optionally: at least one entry)."""
     return Rule(rule.fields, lambda v: (len(v) > 0 or not non_empty) and all(rule.ok(x) for x in v),
-                ("a non-empty list, " if non_empty else "a list, ") + f"each entry {rule.expected}")
+                ("a non-empty list, " if non_empty else "a list, ") + f"each entry {rule.expected}",
+                refused=None if rule.refused is None else (rule.refused,))
 
 
 def increasing(*fields: str) -> Rule:
     """A (low, high) pair with low < high (a metric range)."""
-    return Rule(fields, lambda v: v[0] < v[1], "a pair [low, high] with low < high")
+    return Rule(fields, lambda v: v[0] < v[1], "a pair [low, high] with low < high", refused=(2.0, 1.0))
 
 
 def seed_field(name: str) -> bool:

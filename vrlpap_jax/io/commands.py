@@ -161,9 +161,11 @@ def _load_calibration_for_bag(path: Path, bags: list[Path], image_topic: str):
 def run_import_bag(args: argparse.Namespace) -> int:
     from vrlpap_jax.calibration import extrinsics_from_mounting, load_extrinsics
     from vrlpap_jax.config import save_config
+    from vrlpap_jax.interrupt import remove_stale
     from vrlpap_jax.io.bags import import_bag
 
     config = config_from_args(args)
+    remove_stale(args.out)  # what an import killed before it finished left behind
     check_output(args.out, args.overwrite)
     settings = config.bag_import
     if args.max_rate is not None:

@@ -1,0 +1,339 @@
+"""Bad input never crashes and never passes silently; interrupted work cleans up after itself.
+
+The fuzz tests drive every `vrlpap` subcommand in-process (vrlpap_jax.cli.main) with generated bad
+values of every config field (walking the config dataclasses and their declared rules) and of every
+numeric flag, and assert: exit status 2, one line on stderr, no traceback, nothing written. The
+kill tests SIGKILL `demos` and `import-bag` mid-run in a subprocess, then continue: no staging
+folder or temp file is left, and the result equals an uninterrupted run's.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+import types
+import typing
+from pathlib import Path
+
+import numpy as np
+
+from configs.base import Config
+from vrlpap_jax.cli import build_parser, main
+
+REPO = Path(__file__).resolve().parents[1]
+CONFIG_COMMANDS = ("bev", "train", "demos", "plan", "eval", "import-bag")  # the commands that take --config
+
+
+def subcommands() -> set[str]:
+    parser = build_parser()
+    action = next(a for a in parser._actions if a.dest == "command")
+    return set(action.choices)
+
+
+def config_command_argv(command: str, out: Path) -> list[str]:
+    """A command line whose only problem will be the config (dummy inputs, checked later)."""
+    base = {
+        "bev": ["bev", "--out", str(out / "bev.png")],
+        "train": ["train", "--demos", str(out / "no-demos"), "--out", str(out / "run")],
+        "demos": ["demos", "--num", "1", "--out", str(out / "demos"), "--no-progress"],
+        "plan": ["plan", "--geometric", "--out", str(out / "plan"), "--no-progress"],
+        "eval": ["eval", "--out", str(out / "eval")],
+        "import-bag": ["import-bag", str(out / "no.bag"), "--out", str(out / "imported"), "--image-topic", "/image",
+                       "--odom-topic", "/odom"],
+    }[command]
+    return [*base, "--config", "tiny"]
+
+
+def _yaml(value) -> str:
+    return json.dumps(list(value) if isinstance(value, tuple) else value)
+
+
+def bad_values(hint, section, name: str) -> list[str]:
+    """Values `--set` must refuse for this field: of the wrong type, and each declared rule's example."""
+    origin, args = typing.get_origin(hint), typing.get_args(hint)
+    kinds = set(args) if origin in (typing.Union, types.UnionType) else {hint}
+    values = []
+    if int in kinds and float not in kinds:
+        values += ["1.5", "abc"]
+    if float in kinds:
+        values += ["abc", ".nan"]
+    if bool in kinds:
+        values += ["maybe"]
+    if str in kinds:
+        values += ["[1, 2]"]
+    if origin is tuple:
+        values += ["notalist"]
+    for rule in getattr(type(section), "__config_rules__", ()):
+        if name in getattr(rule, "fields", ()) and rule.refused is not None:
+            values.append(_yaml(rule.refused))
+    if name == "seed" or name.endswith("_seed"):
+        values.append("-1")
+    return values
+
+
+def config_cases() -> list[tuple[str, str]]:
+    """(field.path, bad value) for every leaf field of the top-level Config."""
+    cases = []
+
+    def walk(section, prefix):
+        hints = typing.get_type_hints(type(section))
+        for f in dataclasses.fields(section):
+            value = getattr(section, f.name)
+            path = f"{prefix}{f.name}"
+            if dataclasses.is_dataclass(value):
+                walk(value, path + ".")
+            else:
+                cases.extend((path, v) for v in bad_values(hints[f.name], section, f.name))
+
+    walk(Config(), "")
+    return cases
+
+
+def assert_refused(argv: list[str], capsys, out: Path) -> str:
+    code = main(argv)
+    captured = capsys.readouterr()
+    err = captured.err.strip()
+    assert code == 2, f"{argv}: exit {code}, stderr {err!r}"
+    assert len(err.splitlines()) == 1 and "Traceback" not in err, f"{argv}: stderr {err!r}"
+    assert not any(out.iterdir()), f"{argv}: wrote {sorted(p.name for p in out.iterdir())}"
+    return err
+
+
+def test_the_fuzz_covers_every_subcommand():
+    assert subcommands() == {"bag-info", "bag-reindex", "bench", "bev", "cost", "demos", "eval", "export-costmap",
+                             "import-bag", "plan", "train"} | set(CONFIG_COMMANDS)
+
+
+def test_every_config_field_refuses_bad_values_on_every_command(tmp_path, capsys):
+    out = tmp_path / "out"
+    out.mkdir()
+    cases = config_cases()
+    assert len(cases) > 300  # every section's fields, with their rules
+    for i, (field, value) in enumerate(cases):
+        command = CONFIG_COMMANDS[i % len(CONFIG_COMMANDS)]  # each command sees a share of every kind
+        err = assert_refused([*config_command_argv(command, out), "--set", f"{field}={value}"], capsys, out)
+        assert field in err, f"{command} --set {field}={value}: {err!r} does not name the field"
+
+
+def test_config_files_that_return_the_wrong_thing_are_refused(tmp_path, capsys):
+    out = tmp_path / "out"
+    out.mkdir()
+    wrong = tmp_path / "wrong.py"
+    wrong.write_text("def get_config():\n    return 42\n")
+    bad_section = tmp_path / "bad_section.py"
+    bad_section.write_text("import dataclasses\nfrom configs.base import Config\n\n"
+                           "def get_config():\n    return dataclasses.replace(Config(), train=5)\n")
+    for path, message in ((wrong, "expected a config dataclass"), (bad_section, "train = 5")):
+        for command in CONFIG_COMMANDS:
+            argv = [*config_command_argv(command, out)[:-2], "--config", str(path)]
+            assert message in assert_refused(argv, capsys, out)
+
+
+FLAG_CASES = {
+    "demos": [["--num", "0"], ["--num", "-3"], ["--num", "abc"], ["--num", "1.5"], ["--seconds", "0"],
+              ["--seconds", "-1"], ["--seconds", "nan"], ["--seconds", "inf"], ["--seed", "-1"], ["--seed", "x"],
+              ["--resume", "--overwrite"]],
+    "plan": [["--seconds", "0"], ["--seconds", "nan"], ["--seed", "-2"], ["--start", "1", "nan", "--goal", "1", "2"],
+             ["--goal", "x", "1"]],
+    "bev": [["--resolution", "0"], ["--resolution", "-1"], ["--resolution", "nan"], ["--x-range", "1", "nan"],
+            ["--y-range", "a", "b"], ["--x-range", "4", "1"]],
+    "import-bag": [["--start", "-1"], ["--end", "0"], ["--max-rate", "-1"], ["--max-rate", "nan"]],
+    "train": [["--resume", "--overwrite"]],
+    "eval": [["--no-such-flag"]],
+}
+
+
+def test_every_numeric_flag_refuses_bad_values(tmp_path, capsys):
+    out = tmp_path / "out"
+    out.mkdir()
+    for command, cases in FLAG_CASES.items():
+        for extra in cases:
+            assert_refused([*config_command_argv(command, out), *extra], capsys, out)
+    np.save(tmp_path / "cost.npy", np.zeros((4, 4), np.float32))
+    cost_argv = ["cost", "--run", str(tmp_path / "no-run"), "--images", str(tmp_path), "--out", str(out / "c.json")]
+    export_argv = ["export-costmap", str(tmp_path / "cost.npy"), "--out", str(out / "map"), "--resolution", "0.1"]
+    others = [
+        *([*cost_argv, "--batch-size", v] for v in ("0", "-5", "x")),
+        *([*export_argv, *extra] for extra in (["--resolution", "0"], ["--resolution", "nan"],
+                                                ["--origin", "0", "0", "nan"], ["--max-cost", "0"],
+                                                ["--lethal-cost", "nan"], ["--unknown-value", "inf"])),
+        *(["bench", "--out", str(out / "b.json"), "--timeout-s", v] for v in ("0", "-1", "nan")),
+        ["bag-info", str(tmp_path / "no.bag")],
+        ["bag-reindex", str(tmp_path / "no.bag"), "--out", str(out / "fixed.bag")],
+        *([c] for c in subcommands()),  # required arguments missing
+        ["no-such-command"],
+    ]
+    for argv in others:
+        assert_refused(argv, capsys, out)
+
+
+def test_an_existing_output_is_refused_by_every_command_unless_overwrite(tmp_path, capsys):
+    inputs = tmp_path / "inputs"
+    inputs.mkdir()
+    np.save(inputs / "cost.npy", np.zeros((4, 4), np.float32))
+    outputs = {
+        "bev": ["bev", "--out", "{out}", "--config", "tiny"],
+        "cost": ["cost", "--run", str(inputs / "no-run"), "--images", str(inputs), "--out", "{out}"],
+        "plan": ["plan", "--geometric", "--out", "{out}", "--config", "tiny"],
+        "eval": ["eval", "--out", "{out}", "--config", "tiny"],
+        "demos": ["demos", "--out", "{out}", "--config", "tiny"],
+        "train": ["train", "--demos", str(inputs), "--out", "{out}", "--config", "tiny"],
+        "import-bag": ["import-bag", str(inputs / "no.bag"), "--out", "{out}", "--image-topic", "/i",
+                       "--odom-topic", "/o", "--config", "tiny"],
+        "export-costmap": ["export-costmap", str(inputs / "cost.npy"), "--out", "{out}", "--resolution", "0.1"],
+        "bag-reindex": ["bag-reindex", str(inputs / "no.bag"), "--out", "{out}"],
+        "bench": ["bench", "--out", "{out}"],
+    }
+    assert set(outputs) == subcommands() - {"bag-info"}  # bag-info writes nothing
+    for command, argv in outputs.items():
+        for kind in ("file", "dir"):
+            out = tmp_path / command / kind / ("map.png" if command == "export-costmap" else "output")
+            out.parent.mkdir(parents=True)
+            if kind == "file":
+                out.write_text("keep me")
+            else:
+                out.mkdir()
+                (out / "keep.txt").write_text("keep me")
+            code = main([a.format(out=out) for a in argv])
+            err = capsys.readouterr().err.strip()
+            assert code == 2 and "already exists" in err and "--overwrite" in err and len(err.splitlines()) == 1, \
+                (command, kind, err)
+            kept = out if kind == "file" else out / "keep.txt"
+            assert kept.read_text() == "keep me" and sorted(p.name for p in out.parent.iterdir()) == [out.name]
+
+
+# --------------------------------------------------------------------------- kill tests
+
+
+def _wait_for(predicate, proc: subprocess.Popen, timeout_s: float) -> None:
+    end = time.monotonic() + timeout_s
+    while time.monotonic() < end:
+        if predicate():
+            return
+        if proc.poll() is not None:
+            raise AssertionError(f"the run ended (exit {proc.returncode}) before it could be killed: "
+                                 f"{proc.stderr.read().decode()[-2000:]}")
+        time.sleep(0.05)
+    proc.kill()
+    raise AssertionError("the run never reached the point where it is killed")
+
+
+def _leftovers(folder: Path) -> list[str]:
+    return sorted(p.name for p in folder.rglob("*") if p.name.startswith(".staging-") or p.name.endswith(".tmp"))
+
+
+DEMOS_ARGV = ["-m", "vrlpap_jax.cli", "demos", "--config", "tiny", "--num", "2", "--seconds", "1.5", "--seed", "3",
+              "--no-progress", "--set", "sim.num_worlds=1", "--set", "camera.image_scale=0.125",
+              "--set", "sim.frames_per_chunk=5", "--set", "sim.texture_px=32"]
+
+
+def test_demos_killed_mid_run_resumes_to_the_uninterrupted_result(tmp_path):
+    from vrlpap_jax.io.demo import find_demos, load_demo
+
+    out = tmp_path / "demos"
+    env = dict(os.environ, PYTHONPATH=str(REPO))
+    proc = subprocess.Popen([sys.executable, *DEMOS_ARGV, "--out", str(out)], cwd=REPO, env=env,
+                            stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
+    # Kill once the first batch (one demo) is written and the second is being staged.
+    _wait_for(lambda: len(list(out.glob("*/demo.json"))) == 1 and any(out.glob(".staging-*/*/*")), proc, 240)
+    proc.send_signal(signal.SIGKILL)
+    proc.wait()
+    assert any(p.name.startswith(".staging-") for p in out.iterdir())  # what SIGKILL leaves behind
+    again = subprocess.run([sys.executable, *DEMOS_ARGV, "--out", str(out)], cwd=REPO, env=env,
+                           capture_output=True, text=True)
+    assert again.returncode == 2 and "--resume" in again.stderr  # a rerun without --resume refuses
+    resumed = subprocess.run([sys.executable, *DEMOS_ARGV, "--out", str(out), "--resume"], cwd=REPO, env=env,
+                             capture_output=True, text=True)
+    assert resumed.returncode == 0, resumed.stderr[-2000:]
+    assert "Failed to import" not in resumed.stdout + resumed.stderr
+    assert _leftovers(out) == []
+    reference = tmp_path / "reference"
+    whole = subprocess.run([sys.executable, *DEMOS_ARGV, "--out", str(reference)], cwd=REPO, env=env,
+                           capture_output=True, text=True)
+    assert whole.returncode == 0, whole.stderr[-2000:]
+    got = [load_demo(p) for p in find_demos([out])]
+    want = [load_demo(p) for p in find_demos([reference])]
+    assert [d.name for d in got] == [d.name for d in want] and len(got) == 2
+    for a, b in zip(got, want, strict=True):
+        np.testing.assert_array_equal(a.odom_poses, b.odom_poses)
+        np.testing.assert_array_equal(a.timestamps_s, b.timestamps_s)
+        np.testing.assert_array_equal(a.frames(), b.frames())
+
+
+BAG_SCRIPT = """
+import sys
+import numpy as np
+from pathlib import Path
+from rosbags.rosbag1 import Writer
+from rosbags.typesys import Stores, get_typestore
+import cv2
+
+store = get_typestore(Stores.ROS1_NOETIC)
+Image, Odom = store.types["sensor_msgs/msg/CompressedImage"], store.types["nav_msgs/msg/Odometry"]
+Header, Time = store.types["std_msgs/msg/Header"], store.types["builtin_interfaces/msg/Time"]
+geo = "geometry_msgs/msg/"
+Pose, PoseCov, Point, Quat = (store.types[geo + n] for n in ("Pose", "PoseWithCovariance", "Point", "Quaternion"))
+Twist, TwistCov, Vec = (store.types[geo + n] for n in ("Twist", "TwistWithCovariance", "Vector3"))
+rng = np.random.default_rng(0)
+t0 = 1_700_000_000
+with Writer(Path(sys.argv[1])) as w:
+    cam = w.add_connection("/camera/image/compressed", Image.__msgtype__, typestore=store)
+    odom = w.add_connection("/odom", Odom.__msgtype__, typestore=store)
+    for i in range(int(sys.argv[2])):
+        t = t0 + i * 0.05
+        stamp = Time(sec=int(t), nanosec=int(round((t % 1) * 1e9)))
+        ns = int(round(t * 1e9))
+        x = 0.5 * i * 0.05
+        pose = PoseCov(pose=Pose(position=Point(x=x, y=0.0, z=0.0), orientation=Quat(x=0.0, y=0.0, z=0.0, w=1.0)),
+                       covariance=np.zeros(36))
+        twist = TwistCov(twist=Twist(linear=Vec(x=0.5, y=0.0, z=0.0), angular=Vec(x=0.0, y=0.0, z=0.0)),
+                         covariance=np.zeros(36))
+        msg = Odom(header=Header(seq=i, stamp=stamp, frame_id="odom"), child_frame_id="base_link", pose=pose,
+                   twist=twist)
+        w.write(odom, ns, store.serialize_ros1(msg, Odom.__msgtype__))
+        image = rng.integers(0, 256, (90, 160, 3), dtype=np.uint8)
+        data = np.frombuffer(cv2.imencode(".png", image)[1].tobytes(), np.uint8)
+        msg = Image(header=Header(seq=i, stamp=stamp, frame_id="camera"), format="png", data=data)
+        w.write(cam, ns, store.serialize_ros1(msg, Image.__msgtype__))
+"""
+
+
+def test_import_bag_killed_mid_run_leaves_nothing_and_a_rerun_gives_the_same_demos(tmp_path):
+    from vrlpap_jax.calibration import save_calibration
+    from vrlpap_jax.camera import jackal_calibration, scaled_calibration
+    from vrlpap_jax.io.demo import find_demos, load_demo
+
+    bag = tmp_path / "drive.bag"
+    subprocess.run([sys.executable, "-c", BAG_SCRIPT, str(bag), "1200"], check=True, cwd=REPO)
+    calibration = tmp_path / "camera.yaml"
+    save_calibration(scaled_calibration(jackal_calibration(), 0.125), calibration)
+    argv = ["-m", "vrlpap_jax.cli", "import-bag", str(bag), "--image-topic", "/camera/image/compressed",
+            "--odom-topic", "/odom", "--calibration", str(calibration), "--config", "tiny", "--max-rate", "0"]
+    out = tmp_path / "imported"
+    env = dict(os.environ, PYTHONPATH=str(REPO))
+    proc = subprocess.Popen([sys.executable, *argv, "--out", str(out)], cwd=REPO, env=env,
+                            stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
+    _wait_for(lambda: out.is_dir() and any(p.name.endswith(".tmp") and any(p.rglob("*.png")) for p in out.iterdir()),
+              proc, 120)
+    proc.send_signal(signal.SIGKILL)
+    proc.wait()
+    assert _leftovers(out) != []  # SIGKILL left a half-written demo behind
+    rerun = subprocess.run([sys.executable, *argv, "--out", str(out)], cwd=REPO, env=env, capture_output=True,
+                           text=True)
+    assert rerun.returncode == 0, rerun.stderr[-2000:]
+    assert _leftovers(out) == []
+    reference = tmp_path / "reference"
+    whole = subprocess.run([sys.executable, *argv, "--out", str(reference)], cwd=REPO, env=env, capture_output=True,
+                           text=True)
+    assert whole.returncode == 0, whole.stderr[-2000:]
+    got = [load_demo(p) for p in find_demos([out])]
+    want = [load_demo(p) for p in find_demos([reference])]
+    assert [d.name for d in got] == [d.name for d in want] and got
+    for a, b in zip(got, want, strict=True):
+        np.testing.assert_array_equal(a.odom_poses, b.odom_poses)
+        np.testing.assert_array_equal(a.frames(), b.frames())
