@@ -69,7 +69,10 @@ def _matrix(node, field: str, shape: tuple[int, int], where: str) -> np.ndarray:
         data = np.asarray(node["data"], dtype=float)
     except (TypeError, ValueError) as e:
         raise CalibrationError(f"{where}: field {field}.data must be a list of numbers") from e
-    rows, cols = int(node.get("rows", shape[0] if shape[0] > 0 else -1)), int(node.get("cols", shape[1]))
+    try:
+        rows, cols = int(node.get("rows", shape[0] if shape[0] > 0 else -1)), int(node.get("cols", shape[1]))
+    except (TypeError, ValueError) as e:
+        raise CalibrationError(f"{where}: field {field}.rows and .cols must be integers ({e})") from e
     if data.size != rows * cols or (shape[0] > 0 and (rows, cols) != shape and data.size != shape[0] * shape[1]):
         raise CalibrationError(f"{where}: field {field} must hold {shape[0]}x{shape[1]} numbers, got {data.size}")
     return data.reshape(shape if shape[0] > 0 else (rows, cols))
@@ -106,6 +109,10 @@ def calibration_from_ros_dict(doc, where: str = "calibration") -> Calibration:
     model = doc.get("distortion_model", "plumb_bob")
     if model not in ("plumb_bob", "rational_polynomial") or (model == "rational_polynomial" and np.any(D[5:])):
         raise CalibrationError(f"{where}: field distortion_model must be plumb_bob (k1 k2 p1 p2 k3), got {model}")
+    if np.any(D[5:]):  # k4 k5 k6 (OpenCV's rational model): cutting them would silently change the lens
+        raise CalibrationError(f"{where}: field distortion_coefficients holds {D.size} coefficients with non-zero "
+                               f"k4 k5 k6 ({D[5:8].tolist()}), the rational model; this camera model has plumb_bob's "
+                               "5 (k1 k2 p1 p2 k3): recalibrate with plumb_bob")
     if D.size < 5:
         D = np.pad(D, (0, 5 - D.size))
     try:
@@ -223,6 +230,8 @@ def load_calibration(path: str | os.PathLike, image_size: tuple[int, int] | None
             return _read_opencv(path, image_size)
         except cv2.error as e:
             raise CalibrationError(f"{path}: OpenCV could not parse the file ({e.msg.strip()})") from e
+        except SystemError as e:  # cv2.FileStorage's binding raises this for some malformed files
+            raise CalibrationError(f"{path}: OpenCV could not parse the file (malformed FileStorage YAML)") from e
     try:
         doc = yaml.safe_load(text)
     except yaml.YAMLError as e:

@@ -174,6 +174,9 @@ def scaled_calibration(calibration: Calibration, scale: float) -> Calibration:
 
 # --------------------------------------------------------------------------- validation
 
+# A rotation written to 4 decimals is off by up to ~3e-4 in R R^T; 1e-3 still means < 0.1 % scale error.
+ROTATION_TOL = 1e-3
+
 
 def validate_intrinsics(K, dist, width, height) -> None:
     K = np.asarray(K, dtype=float)
@@ -197,10 +200,13 @@ def validate_rigid_transform(T: np.ndarray, field: str) -> None:
     if T.shape != (4, 4) or not np.all(np.isfinite(T)):
         raise CalibrationError(f"calibration field {field}: expected a finite 4x4 transform")
     R = T[:3, :3]
-    if not np.allclose(R @ R.T, np.eye(3), atol=1e-6) or np.linalg.det(R) < 0 or not np.allclose(T[3], [0, 0, 0, 1]):
+    error = float(np.max(np.abs(R @ R.T - np.eye(3))))
+    if error > ROTATION_TOL or np.linalg.det(R) < 0:
         raise CalibrationError(
-            f"calibration field {field}: the rotation part is not a proper rotation, or the last row is not 0 0 0 1"
-        )
+            f"calibration field {field}: the rotation part is not a proper rotation (max |R R^T - I| = {error:.1e}, "
+            f"tolerance {ROTATION_TOL:g}; det {np.linalg.det(R):.3f}, expected +1)")
+    if not np.allclose(T[3], [0, 0, 0, 1]):
+        raise CalibrationError(f"calibration field {field}: the last row must be 0 0 0 1, got {T[3].tolist()}")
 
 
 def check_sees_ground(H: np.ndarray, width: int, height: int) -> None:
