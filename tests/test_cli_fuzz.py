@@ -227,16 +227,24 @@ def _leftovers(folder: Path) -> list[str]:
     return sorted(p.name for p in folder.rglob("*") if p.name.startswith(".staging-") or p.name.endswith(".tmp"))
 
 
-DEMOS_ARGV = ["-m", "vrlpap_jax.cli", "demos", "--config", "tiny", "--num", "2", "--seconds", "1.5", "--seed", "3",
+# Two demos in two batches of one world each, small and short (a 2.5 m start-goal line, 160x90 frames).
+DEMOS_ARGV = ["-m", "vrlpap_jax.cli", "demos", "--config", "tiny", "--num", "2", "--seconds", "8", "--seed", "3",
               "--no-progress", "--set", "sim.num_worlds=1", "--set", "camera.image_scale=0.125",
-              "--set", "sim.frames_per_chunk=5", "--set", "sim.texture_px=32"]
+              "--set", "sim.frames_per_chunk=5", "--set", "sim.texture_px=32",
+              "--set", "sim.demonstrator.min_straight_m=2.5"]
+
+
+def _subprocess_env(cache: Path) -> dict:
+    """The three runs compile the same functions: a shared persistent cache compiles them once."""
+    return dict(os.environ, PYTHONPATH=str(REPO), JAX_COMPILATION_CACHE_DIR=str(cache),
+                JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS="0")
 
 
 def test_demos_killed_mid_run_resumes_to_the_uninterrupted_result(tmp_path):
     from vrlpap_jax.io.demo import find_demos, load_demo
 
     out = tmp_path / "demos"
-    env = dict(os.environ, PYTHONPATH=str(REPO))
+    env = _subprocess_env(tmp_path / "jax-cache")
     proc = subprocess.Popen([sys.executable, *DEMOS_ARGV, "--out", str(out)], cwd=REPO, env=env,
                             stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
     # Kill once the first batch (one demo) is written and the second is being staged.
@@ -315,7 +323,7 @@ def test_import_bag_killed_mid_run_leaves_nothing_and_a_rerun_gives_the_same_dem
     argv = ["-m", "vrlpap_jax.cli", "import-bag", str(bag), "--image-topic", "/camera/image/compressed",
             "--odom-topic", "/odom", "--calibration", str(calibration), "--config", "tiny", "--max-rate", "0"]
     out = tmp_path / "imported"
-    env = dict(os.environ, PYTHONPATH=str(REPO))
+    env = _subprocess_env(tmp_path / "jax-cache")
     proc = subprocess.Popen([sys.executable, *argv, "--out", str(out)], cwd=REPO, env=env,
                             stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
     _wait_for(lambda: out.is_dir() and any(p.name.endswith(".tmp") and any(p.rglob("*.png")) for p in out.iterdir()),

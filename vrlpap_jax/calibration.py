@@ -235,7 +235,7 @@ def load_calibration(path: str | os.PathLike, image_size: tuple[int, int] | None
     try:
         doc = yaml.safe_load(text)
     except yaml.YAMLError as e:
-        raise CalibrationError(f"{path}: not valid YAML ({e})") from e
+        raise CalibrationError(f"{path}: not valid YAML ({' '.join(str(e).split())})") from e
     return calibration_from_ros_dict(doc, str(path))
 
 
@@ -348,7 +348,7 @@ def load_extrinsics(path: str | os.PathLike) -> np.ndarray:
         try:
             doc = yaml.safe_load(text)
         except yaml.YAMLError as e:
-            raise CalibrationError(f"{path}: not valid YAML ({e})") from e
+            raise CalibrationError(f"{path}: not valid YAML ({' '.join(str(e).split())})") from e
         if isinstance(doc, dict) and "camera_matrix" not in doc:
             return extrinsics_from_mounting(doc.get("extrinsics", doc), str(path))
     cal = load_calibration(path, image_size=(1, 1))

@@ -84,6 +84,10 @@ class Calibration:
             )
         if self.base_from_camera is not None:
             validate_rigid_transform(np.asarray(self.base_from_camera), "base_from_camera")
+            if not float(self.base_from_camera[2][3]) > 0:
+                raise CalibrationError(
+                    f"calibration field base_from_camera: the camera is at height {self.base_from_camera[2][3]:g} m; "
+                    "it must be above the ground (z > 0 in the base frame, whose ground is z = 0)")
 
     def ground_homography(self) -> np.ndarray:
         """(3, 3) homography from base-frame ground points to undistorted pixels."""

@@ -54,6 +54,7 @@ def run_bev(args: argparse.Namespace) -> int:
     import numpy as np
 
     from vrlpap_jax.calibration import calibration_from_config, load_calibration
+    from vrlpap_jax.errors import CalibrationError
     from vrlpap_jax.io.atomic import atomic_write_text
     from vrlpap_jax.io.images import read_image, write_image
     from vrlpap_jax.projection import BevSpec, tile_frame, warp_to_bev
@@ -86,6 +87,11 @@ def run_bev(args: argparse.Namespace) -> int:
             )
     bev_image, visible = jax.jit(warp_to_bev, static_argnums=2)(camera, jnp.asarray(image), bev)
     out = np.asarray(bev_image)
+    if not np.any(np.asarray(visible)):
+        raise CalibrationError(
+            f"{args.calibration or 'the built-in camera'}: sees none of the ground in the BEV range (x "
+            f"{bev.x_range_m[0]:g}..{bev.x_range_m[1]:g} m, y {bev.y_range_m[0]:g}..{bev.y_range_m[1]:g} m): the "
+            "picture would be black (check the mounting's height_m and pitch_deg, or --x-range/--y-range)")
     summary = {"image": str(args.image or camera_path), "calibration": str(args.calibration or calibration.name),
                "bev": dataclasses.asdict(bev), "visible_fraction": float(np.mean(np.asarray(visible)))}
     if args.grid:

@@ -43,6 +43,7 @@ from vrlpap_jax.validate import at_least, checked, one_of
 
 IMAGE_TYPES = ("sensor_msgs/msg/Image", "sensor_msgs/msg/CompressedImage")
 CAMERA_INFO_TYPES = ("sensor_msgs/msg/CameraInfo",)
+MAX_FILE_GAP_S = 60.0  # split files of one ROS 1 session follow each other; a longer gap means other sessions
 TF_TYPE = "tf2_msgs/msg/TFMessage"  # /tf: poses of one parent -> child frame pair (tf_frames)
 POSE_TYPES = ("nav_msgs/msg/Odometry", "geometry_msgs/msg/PoseStamped", "geometry_msgs/msg/PoseWithCovarianceStamped",
               TF_TYPE)
@@ -161,17 +162,29 @@ class BagSummary:
     end_s: float
     message_count: int
     topics: tuple[TopicSummary, ...]
+    file_spans: tuple[tuple[str, float, float], ...] = ()  # (path, start_s, end_s) of each ROS 1 file
 
     @property
     def duration_s(self) -> float:
         return max(self.end_s - self.start_s, 0.0)
+
+    def file_gaps(self) -> list[str]:
+        """Gaps longer than MAX_FILE_GAP_S between the files of one ROS 1 recording: files that far
+        apart are not one session, and their images and poses would never line up."""
+        spans = sorted(self.file_spans, key=lambda s: s[1])
+        end, gaps = None, []
+        for i, (path, start, stop) in enumerate(spans):
+            if end is not None and start - end > MAX_FILE_GAP_S:
+                gaps.append(f"{spans[i - 1][0]} ends {_span(start - end)} before {path} starts")
+            end = stop if end is None else max(end, stop)
+        return gaps
 
     def of_types(self, types: Sequence[str]) -> list[TopicSummary]:
         return [t for t in self.topics if t.msgtype in types and t.count > 0]
 
     @property
     def ready(self) -> bool:
-        return bool(self.of_types(IMAGE_TYPES)) and bool(self.of_types(POSE_TYPES))
+        return bool(self.of_types(IMAGE_TYPES)) and bool(self.of_types(POSE_TYPES)) and not self.file_gaps()
 
     def verdict(self) -> str:
         images, poses = self.of_types(IMAGE_TYPES), self.of_types(POSE_TYPES)
@@ -185,7 +198,11 @@ class BagSummary:
         parts = [f"images: {', '.join(t.name for t in images) or 'none'}",
                  f"poses: {', '.join(t.name for t in poses) or 'none'}",
                  f"camera_info: {', '.join(t.name for t in infos) or 'none (pass --calibration FILE)'}"]
-        head = "yes" if not missing else "no, it lacks " + " and ".join(missing)
+        problems = ["it lacks " + " and ".join(missing)] if missing else []
+        gaps = self.file_gaps()
+        if gaps:
+            problems.append(f"its files are not one recording ({'; '.join(gaps)}): pass the files of one session")
+        head = "yes" if not problems else "no, " + "; ".join(problems)
         return f"holds what a demo needs: {head}\n  " + "\n  ".join(parts)
 
 
@@ -203,8 +220,24 @@ def bag_info(paths: Sequence[str | os.PathLike]) -> BagSummary:
                        for (n, t), k in sorted(counts.items()))
         count = int(reader.message_count)
         start, end = (reader.start_time * 1e-9, reader.end_time * 1e-9) if count else (0.0, 0.0)
-        return BagSummary(paths=tuple(map(str, groups[0])), ros_version=2 if reader.is2 else 1,
-                          start_s=float(start), end_s=float(end), message_count=count, topics=topics)
+        is2 = reader.is2
+    spans = () if is2 or len(groups[0]) < 2 else tuple(_file_span(p) for p in groups[0])
+    return BagSummary(paths=tuple(map(str, groups[0])), ros_version=2 if is2 else 1, start_s=float(start),
+                      end_s=float(end), message_count=count, topics=topics, file_spans=spans)
+
+
+def _file_span(path: Path) -> tuple[str, float, float]:
+    with open_bag([path]) as reader:
+        if not reader.message_count:
+            return str(path), float("inf"), float("-inf")
+        return str(path), reader.start_time * 1e-9, reader.end_time * 1e-9
+
+
+def _span(seconds: float) -> str:
+    for unit, size in (("days", 86400.0), ("h", 3600.0), ("min", 60.0)):
+        if seconds >= size:
+            return f"{seconds / size:.1f} {unit}"
+    return f"{seconds:.1f} s"
 
 
 def _first_message_detail(reader, topic: str, msgtype: str) -> str:

@@ -23,6 +23,7 @@ from __future__ import annotations
 import dataclasses
 import json
 import os
+import zipfile
 from collections.abc import Sequence
 from pathlib import Path
 
@@ -92,8 +93,11 @@ class Demo(_Timeline):
         path = self.path / "ground_truth.npz"
         if not path.exists():
             return {}
-        with np.load(path, allow_pickle=False) as f:
-            return {k: f[k] for k in f.files}
+        try:
+            with np.load(path, allow_pickle=False) as f:
+                return {k: f[k] for k in f.files}
+        except NPZ_ERRORS as e:
+            _fail(path, f"damaged or not an .npz archive ({type(e).__name__}: {e})")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -132,7 +136,11 @@ class InMemoryDemo(_Timeline):
 
 
 def _fail(path: Path, message: str):
-    raise DemoFormatError(f"{path}: {message}")
+    raise DemoFormatError(f"{path}: {' '.join(message.split())}")  # one line, whatever the cause said
+
+
+# What np.load raises for a truncated, empty or foreign .npz (object arrays: ValueError).
+NPZ_ERRORS = (zipfile.BadZipFile, EOFError, ValueError, OSError)
 
 
 def validate_poses(timestamps_s: np.ndarray, odom_poses: np.ndarray, where: str) -> None:
@@ -212,12 +220,15 @@ def load_demo(path: str | os.PathLike) -> Demo:
         meta = json.loads(meta_path.read_text())
     except json.JSONDecodeError as e:
         _fail(meta_path, f"not valid JSON ({e})")
+    if not isinstance(meta, dict):
+        _fail(meta_path, f"expected a JSON object with format, version, num_frames, ..., got {type(meta).__name__}")
     if meta.get("format") != FORMAT or meta.get("version") != VERSION:
         _fail(meta_path, f"field format/version must be {FORMAT!r}/{VERSION}, "
                          f"got {meta.get('format')!r}/{meta.get('version')!r}")
     for field in ("num_frames", "image_size", "frame_pattern"):
         if field not in meta:
             _fail(meta_path, f"missing field {field}")
+    _check_meta_types(meta, meta_path)
     try:
         with np.load(path / "poses.npz", allow_pickle=False) as f:
             timestamps_s, odom_poses = f["timestamps_s"].astype(np.float64), f["odom_poses"].astype(np.float64)
@@ -225,6 +236,8 @@ def load_demo(path: str | os.PathLike) -> Demo:
         _fail(path / "poses.npz", "missing (expected timestamps_s (T,) and odom_poses (T, 3))")
     except KeyError as e:
         _fail(path / "poses.npz", f"missing field {e.args[0]}")
+    except NPZ_ERRORS as e:
+        _fail(path / "poses.npz", f"damaged or not an .npz archive of numbers ({type(e).__name__}: {e})")
     validate_poses(timestamps_s, odom_poses, str(path / "poses.npz"))
     if len(timestamps_s) != int(meta["num_frames"]):
         _fail(path, f"demo.json num_frames is {meta['num_frames']} but poses.npz holds {len(timestamps_s)} poses")
@@ -242,6 +255,20 @@ def load_demo(path: str | os.PathLike) -> Demo:
     return Demo(path=path, name=str(meta.get("name", path.name)), timestamps_s=timestamps_s, odom_poses=odom_poses,
                 calibration=calibration, frame_pattern=meta["frame_pattern"], image_size=size,
                 provenance=dict(meta.get("provenance", {})))
+
+
+def _check_meta_types(meta: dict, meta_path: Path) -> None:
+    n, size, pattern = meta["num_frames"], meta["image_size"], meta["frame_pattern"]
+    if not isinstance(n, int) or isinstance(n, bool) or n < 0:
+        _fail(meta_path, f"field num_frames must be an integer >= 0, got {n!r}")
+    if not (isinstance(size, list) and len(size) == 2 and all(isinstance(v, int) and v > 0 for v in size)):
+        _fail(meta_path, f"field image_size must be [width, height] in pixels, got {size!r}")
+    try:
+        ok = isinstance(pattern, str) and pattern.format(0) != pattern.format(1)
+    except (IndexError, KeyError, ValueError):
+        ok = False
+    if not ok:
+        _fail(meta_path, f"field frame_pattern must be a file pattern like 'frames/{{:06d}}.png', got {pattern!r}")
 
 
 def find_demos(roots: Sequence[str | os.PathLike]) -> list[Path]:

@@ -21,7 +21,7 @@ import numpy as np
 from flax import struct
 
 from vrlpap_jax.camera import Camera
-from vrlpap_jax.errors import VrlpapError
+from vrlpap_jax.errors import CalibrationError, VrlpapError
 from vrlpap_jax.lidar import scan_to_points
 from vrlpap_jax.planner.arcs import arc_length, arc_pose, arc_samples, candidates
 from vrlpap_jax.planner.config import PlannerConfig, validate_planner_config
@@ -218,6 +218,11 @@ def make_planner(config, camera: Camera | None, cost_fn: CostFn | None = None,
     validate_planner_config(config)
     tiles = tiles or TileSpec()
     visible = None if camera is None else visible_tile_ids(camera, tiles)
+    if cost_fn is not None and not config.geometric and not visible:
+        raise CalibrationError(
+            f"the camera sees none of the {tiles.grid_shape[0]}x{tiles.grid_shape[1]} cost tiles (x {tiles.x_range_m} "
+            f"m, y {tiles.y_range_m} m) with validity >= {tiles.patch.min_validity}: the learned cost would never be "
+            "read (check the camera's height_m and pitch_deg, or the tiles section of the config)")
     return Planner(config=config, camera=camera, cost_fn=cost_fn, tiles=tiles, visible_tiles=visible)
 
 
