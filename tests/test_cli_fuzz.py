@@ -21,6 +21,7 @@ import typing
 from pathlib import Path
 
 import numpy as np
+from fake_bag import IMAGE_TOPIC, ODOM_TOPIC, write_drive_bag
 
 from configs.base import Config
 from vrlpap_jax.cli import build_parser, main
@@ -273,55 +274,16 @@ def test_demos_killed_mid_run_resumes_to_the_uninterrupted_result(tmp_path):
         np.testing.assert_array_equal(a.frames(), b.frames())
 
 
-BAG_SCRIPT = """
-import sys
-import numpy as np
-from pathlib import Path
-from rosbags.rosbag1 import Writer
-from rosbags.typesys import Stores, get_typestore
-import cv2
-
-store = get_typestore(Stores.ROS1_NOETIC)
-Image, Odom = store.types["sensor_msgs/msg/CompressedImage"], store.types["nav_msgs/msg/Odometry"]
-Header, Time = store.types["std_msgs/msg/Header"], store.types["builtin_interfaces/msg/Time"]
-geo = "geometry_msgs/msg/"
-Pose, PoseCov, Point, Quat = (store.types[geo + n] for n in ("Pose", "PoseWithCovariance", "Point", "Quaternion"))
-Twist, TwistCov, Vec = (store.types[geo + n] for n in ("Twist", "TwistWithCovariance", "Vector3"))
-rng = np.random.default_rng(0)
-t0 = 1_700_000_000
-with Writer(Path(sys.argv[1])) as w:
-    cam = w.add_connection("/camera/image/compressed", Image.__msgtype__, typestore=store)
-    odom = w.add_connection("/odom", Odom.__msgtype__, typestore=store)
-    for i in range(int(sys.argv[2])):
-        t = t0 + i * 0.05
-        stamp = Time(sec=int(t), nanosec=int(round((t % 1) * 1e9)))
-        ns = int(round(t * 1e9))
-        x = 0.5 * i * 0.05
-        pose = PoseCov(pose=Pose(position=Point(x=x, y=0.0, z=0.0), orientation=Quat(x=0.0, y=0.0, z=0.0, w=1.0)),
-                       covariance=np.zeros(36))
-        twist = TwistCov(twist=Twist(linear=Vec(x=0.5, y=0.0, z=0.0), angular=Vec(x=0.0, y=0.0, z=0.0)),
-                         covariance=np.zeros(36))
-        msg = Odom(header=Header(seq=i, stamp=stamp, frame_id="odom"), child_frame_id="base_link", pose=pose,
-                   twist=twist)
-        w.write(odom, ns, store.serialize_ros1(msg, Odom.__msgtype__))
-        image = rng.integers(0, 256, (90, 160, 3), dtype=np.uint8)
-        data = np.frombuffer(cv2.imencode(".png", image)[1].tobytes(), np.uint8)
-        msg = Image(header=Header(seq=i, stamp=stamp, frame_id="camera"), format="png", data=data)
-        w.write(cam, ns, store.serialize_ros1(msg, Image.__msgtype__))
-"""
-
-
 def test_import_bag_killed_mid_run_leaves_nothing_and_a_rerun_gives_the_same_demos(tmp_path):
     from vrlpap_jax.calibration import save_calibration
     from vrlpap_jax.camera import jackal_calibration, scaled_calibration
     from vrlpap_jax.io.demo import find_demos, load_demo
 
-    bag = tmp_path / "drive.bag"
-    subprocess.run([sys.executable, "-c", BAG_SCRIPT, str(bag), "1200"], check=True, cwd=REPO)
+    bag = write_drive_bag(tmp_path / "drive.bag", 1200)
     calibration = tmp_path / "camera.yaml"
     save_calibration(scaled_calibration(jackal_calibration(), 0.125), calibration)
-    argv = ["-m", "vrlpap_jax.cli", "import-bag", str(bag), "--image-topic", "/camera/image/compressed",
-            "--odom-topic", "/odom", "--calibration", str(calibration), "--config", "tiny", "--max-rate", "0"]
+    argv = ["-m", "vrlpap_jax.cli", "import-bag", str(bag), "--image-topic", IMAGE_TOPIC, "--odom-topic", ODOM_TOPIC,
+            "--calibration", str(calibration), "--config", "tiny", "--max-rate", "0"]
     out = tmp_path / "imported"
     env = _subprocess_env(tmp_path / "jax-cache")
     proc = subprocess.Popen([sys.executable, *argv, "--out", str(out)], cwd=REPO, env=env,
