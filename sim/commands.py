@@ -96,6 +96,9 @@ def run_demos(args: argparse.Namespace) -> int:
         raise VrlpapError(f"--num {args.num}: expected at least one demo")
     if args.resume and args.overwrite:
         raise VrlpapError("pass only one of --resume (keep the demos written) and --overwrite (replace them)")
+    from vrlpap_jax.interrupt import remove_stale
+
+    remove_stale(args.out)  # what a killed run left (staging folders, temps) is not an output
     if args.resume:
         check_same_config(args.out / "config.json", config)
     elif not args.overwrite:

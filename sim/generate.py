@@ -520,7 +520,7 @@ def generate_to_disk(plan: Plan, out_dir: str | os.PathLike, progress: bool = Tr
     for task in plan.tasks:
         world_name = sim.world
         target = out / demo_name(task, world_name)
-        if target.exists() and not overwrite and task.index not in done:
+        if target.exists() and not overwrite and not resume:  # resume: this run's, redone unless complete
             raise VrlpapError(f"{target}: already exists (choose another --out, pass --resume to continue an "
                               "interrupted run, or --overwrite to replace it)")
     paths: dict[int, Path] = {t.index: out / demo_name(t, world_name) for t in plan.tasks if t.index in done}

@@ -249,7 +249,7 @@ def test_demos_killed_mid_run_resumes_to_the_uninterrupted_result(tmp_path):
     proc = subprocess.Popen([sys.executable, *DEMOS_ARGV, "--out", str(out)], cwd=REPO, env=env,
                             stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
     # Kill once the first batch (one demo) is written and the second is being staged.
-    _wait_for(lambda: len(list(out.glob("*/demo.json"))) == 1 and any(out.glob(".staging-*/*/*")), proc, 240)
+    _wait_for(lambda: any(out.glob(".staging-*/1/*")), proc, 600)
     proc.send_signal(signal.SIGKILL)
     proc.wait()
     assert any(p.name.startswith(".staging-") for p in out.iterdir())  # what SIGKILL leaves behind

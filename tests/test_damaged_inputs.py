@@ -156,6 +156,21 @@ def test_resume_over_a_damaged_newest_checkpoint_repeats_its_steps(tiny_run, tmp
     assert load_run(run).step == 8
 
 
+def test_an_interrupted_train_says_what_it_saved_and_how_to_resume(tiny_run, tmp_path):
+    import argparse
+
+    from vrlpap_jax.train_commands import interrupted_message
+
+    run = _copy(tiny_run[2], tmp_path)
+    args = argparse.Namespace(out=run, demos=[tmp_path / "demos"], config="tiny", overrides=["train.vis_steps=4"],
+                              init=None)
+    message = interrupted_message(args)
+    assert message == (f"interrupted: {run} holds checkpoint 8; continue with: vrlpap train --demos "
+                       f"{tmp_path / 'demos'} --out {run} --config tiny --set=train.vis_steps=4 --resume")
+    args.out = tmp_path / "empty"
+    assert "nothing to resume" in interrupted_message(args)
+
+
 def test_resume_with_other_demos_is_refused(tiny_run, tmp_path):
     from vrlpap_jax.training import train
 
