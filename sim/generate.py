@@ -510,7 +510,7 @@ def generate_to_disk(plan: Plan, out_dir: str | os.PathLike, progress: bool = Tr
     on start. resume: keep the demos already complete in out_dir and simulate the rest (the same
     demos an uninterrupted run writes: every key derives from the run seed and the demo's world)."""
     from sim.pictures import demo_picture
-    from vrlpap_jax.interrupt import staging_dir
+    from vrlpap_jax.interrupt import fresh_staging_dir
 
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
@@ -523,14 +523,9 @@ def generate_to_disk(plan: Plan, out_dir: str | os.PathLike, progress: bool = Tr
         if target.exists() and not overwrite and not resume:  # resume: this run's, redone unless complete
             raise VrlpapError(f"{target}: already exists (choose another --out, pass --resume to continue an "
                               "interrupted run, or --overwrite to replace it)")
-    paths: dict[int, Path] = {t.index: out / demo_name(t, world_name) for t in plan.tasks if t.index in done}
-    with staging_dir(out) as staging:
-        _generate_into(plan, out, staging, ext, progress, overwrite or resume, workers, done, paths, demo_picture)
-    return [paths[i] for i in sorted(paths)]
-
-
-def _generate_into(plan, out, staging, ext, progress, overwrite, workers, done, paths, demo_picture) -> None:
-    sim = plan.config.sim
+    paths: dict[int, Path] = {t.index: out / demo_name(t, sim.world) for t in plan.tasks if t.index in done}
+    overwrite = overwrite or resume  # resume: an incomplete demo of the interrupted run is written again
+    staging = fresh_staging_dir(out)
     pool = concurrent.futures.ThreadPoolExecutor(max_workers=workers or min(8, os.cpu_count() or 2))
     pending: list[concurrent.futures.Future] = []
 
@@ -566,6 +561,8 @@ def _generate_into(plan, out, staging, ext, progress, overwrite, workers, done, 
         _simulate(plan, emit, progress, frame_sink=stage, done=done)
     finally:
         pool.shutdown(wait=True)
+        shutil.rmtree(staging, ignore_errors=True)
+    return [paths[i] for i in sorted(paths)]
 
 
 def _write_encoded(path: Path, image: np.ndarray, ext: str) -> None:

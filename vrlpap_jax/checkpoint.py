@@ -15,6 +15,7 @@ should exist (using a model: an older checkpoint may predate the cost head's tra
 
 from __future__ import annotations
 
+import contextlib
 import json
 import os
 import sys
@@ -74,7 +75,8 @@ def all_steps(run_dir: str | os.PathLike) -> list[int]:
     """Every finished checkpoint's step, newest first."""
     if not checkpoint_dir(run_dir).is_dir():
         return []
-    return sorted(manager(run_dir, read_only=True).all_steps(), reverse=True)
+    with contextlib.closing(manager(run_dir, read_only=True)) as mngr:
+        return sorted(mngr.all_steps(), reverse=True)
 
 
 def record_saved(run_dir: str | os.PathLike, step: int, phase: str | None) -> None:
@@ -146,6 +148,8 @@ def read_meta(run_dir: str | os.PathLike, step: int | None = None) -> tuple[int,
     except READ_ERRORS as e:
         raise CheckpointError(f"{checkpoint_dir(run_dir) / str(step)}/meta: damaged or unreadable "
                               f"({_first_line(e)})") from e
+    finally:
+        mngr.close()
     return step, meta
 
 
@@ -179,6 +183,8 @@ def restore(run_dir, step: int, abstract_params: Any, abstract_opt_state: Any | 
     except READ_ERRORS as e:
         raise CheckpointError(f"{checkpoint_dir(run_dir) / str(step)}: damaged or unreadable "
                               f"({_first_line(e)})") from e
+    finally:
+        mngr.close()
     return out["params"], out.get("opt_state") if abstract_opt_state is not None else None
 
 

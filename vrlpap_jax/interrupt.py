@@ -2,7 +2,7 @@
 
 `terminate_as_interrupt()` turns SIGTERM into KeyboardInterrupt for the duration of a command, so
 the `finally` blocks that remove staging folders run for `kill PID` as they do for Ctrl-C.
-SIGKILL cannot be caught: `remove_stale` (called by `staging_dir` and by `import-bag` on start)
+SIGKILL cannot be caught: `remove_stale` (called by `demos` and `import-bag` on start)
 removes the staging folders and atomic-write temps left by earlier runs whose process is gone
 (their names carry the PID).
 """
@@ -67,16 +67,13 @@ def remove_stale(parent: Path) -> list[Path]:
     return removed
 
 
-@contextlib.contextmanager
-def staging_dir(parent: Path) -> Iterator[Path]:
-    """`parent/.staging-PID`: made empty on entry (what dead runs left in parent removed), removed on exit."""
+def fresh_staging_dir(parent: Path) -> Path:
+    """An empty `parent/.staging-PID` (what dead runs left in parent removed first); the caller
+    removes it in a `finally` (which Ctrl-C and, under terminate_as_interrupt, SIGTERM run)."""
     parent = Path(parent)
     parent.mkdir(parents=True, exist_ok=True)
     remove_stale(parent)
     path = parent / f".staging-{os.getpid()}"
     shutil.rmtree(path, ignore_errors=True)
     path.mkdir()
-    try:
-        yield path
-    finally:
-        shutil.rmtree(path, ignore_errors=True)
+    return path

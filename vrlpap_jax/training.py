@@ -415,14 +415,16 @@ def _prepare_run_dir(run_dir: Path, resume: bool) -> int | None:
     return step
 
 
-def _set_aside_newer_checkpoints(run_dir: Path, step: int) -> None:
+def _set_aside_newer_checkpoints(run_dir: Path, step: int) -> list[int]:
     """Moves damaged checkpoints newer than the one resumed from to RUN/damaged-checkpoints/ (the
     resumed run saves those steps again; the damaged files are kept for a look, not deleted)."""
-    for newer in [s for s in ckpt.all_steps(run_dir) if s > step]:
+    newer_steps = [s for s in ckpt.all_steps(run_dir) if s > step]
+    for newer in newer_steps:
         target = run_dir / "damaged-checkpoints" / str(newer)
         target.parent.mkdir(exist_ok=True)
         os.replace(ckpt.checkpoint_dir(run_dir) / str(newer), target)
         print(f"moved the damaged checkpoint {newer} to {target}", file=sys.stderr, flush=True)
+    return newer_steps
 
 
 def _truncate_metrics(path: Path, step: int) -> None:
@@ -509,7 +511,9 @@ def train(config, demos: Sequence, run_dir: str | os.PathLike, *, resume: bool =
 
         # A damaged newest checkpoint: resume from the one before (it only repeats steps).
         step, (opt_phase, (params, opt_state)) = ckpt.newest_usable(run_dir, load, allow_older=True)
-        _set_aside_newer_checkpoints(run_dir, step)
+        if _set_aside_newer_checkpoints(run_dir, step):
+            mngr.close()  # it listed the damaged steps: open it again on what is left
+            mngr = ckpt.manager(run_dir, tcfg.keep_checkpoints)
         _truncate_metrics(run_dir / "metrics.jsonl", step)
 
     progress = Progress(total, tcfg.batch_size, tcfg.progress and is_main)
