@@ -52,7 +52,7 @@ def register_bench(sub) -> None:
 def run_bench(args: argparse.Namespace) -> int:
     import jax
 
-    check_output(args.out, args.overwrite)
+    check_output(args.out, args.overwrite, file=True)
     if not BENCH_DIR.is_dir():
         raise VrlpapError(f"{BENCH_DIR}: no bench/ folder; `vrlpap bench` runs from a source checkout of vrlpap_jax")
     on_gpu = args.gpu_sizes or jax.devices()[0].platform != "cpu"

@@ -173,6 +173,24 @@ def test_every_numeric_flag_refuses_bad_values(tmp_path, capsys):
         assert_refused(argv, capsys, out)
 
 
+FILE_OUTPUTS = ("bev", "cost", "export-costmap", "bench")  # a directory there is refused, even empty
+
+
+def test_a_directory_where_a_file_is_written_is_refused(tmp_path, capsys):
+    inputs = tmp_path / "inputs"
+    inputs.mkdir()
+    np.save(inputs / "cost.npy", np.zeros((4, 4), np.float32))
+    empty = tmp_path / "empty.png"
+    empty.mkdir()
+    for argv in (["bev", "--out", str(empty), "--config", "tiny", "--overwrite"],
+                 ["cost", "--run", str(inputs), "--images", str(inputs), "--out", str(empty)],
+                 ["export-costmap", str(inputs / "cost.npy"), "--out", str(empty), "--resolution", "0.1"],
+                 ["bench", "--out", str(empty), "--overwrite"]):
+        assert main(argv) == 2
+        err = capsys.readouterr().err.strip()
+        assert "is a directory; expected the path of the file" in err and len(err.splitlines()) == 1, err
+
+
 def test_an_existing_output_is_refused_by_every_command_unless_overwrite(tmp_path, capsys):
     inputs = tmp_path / "inputs"
     inputs.mkdir()
@@ -202,8 +220,9 @@ def test_an_existing_output_is_refused_by_every_command_unless_overwrite(tmp_pat
                 (out / "keep.txt").write_text("keep me")
             code = main([a.format(out=out) for a in argv])
             err = capsys.readouterr().err.strip()
-            assert code == 2 and "already exists" in err and "--overwrite" in err and len(err.splitlines()) == 1, \
-                (command, kind, err)
+            refused = ("already exists" in err and "--overwrite" in err) or (
+                kind == "dir" and command in FILE_OUTPUTS and "is a directory" in err)
+            assert code == 2 and refused and len(err.splitlines()) == 1, (command, kind, err)
             kept = out if kind == "file" else out / "keep.txt"
             assert kept.read_text() == "keep me" and sorted(p.name for p in out.parent.iterdir()) == [out.name]
 

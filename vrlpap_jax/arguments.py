@@ -61,8 +61,11 @@ def output_exists(path: Path) -> bool:
 
 
 def check_output(path: Path, overwrite: bool, flag: str = "--out", also: tuple[Path, ...] = (),
-                 other_choice: str = "") -> None:
-    """Refuses an existing output (or one of the files written beside it) unless overwrite."""
+                 other_choice: str = "", file: bool = False) -> None:
+    """Refuses an existing output (or one of the files written beside it) unless overwrite;
+    file: the output is a file, so a directory there is refused even with overwrite."""
+    if file and Path(path).is_dir():
+        raise VrlpapError(f"{flag} {path}: is a directory; expected the path of the file to write")
     if overwrite:
         return
     for p in (Path(path), *also):

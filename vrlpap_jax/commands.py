@@ -65,7 +65,7 @@ def run_bev(args: argparse.Namespace) -> int:
     if args.x_range[0] >= args.x_range[1] or args.y_range[0] >= args.y_range[1] or args.resolution <= 0:
         raise VrlpapError("--x-range and --y-range must be increasing (NEAR FAR, RIGHT LEFT), --resolution > 0")
     camera_path = args.out.with_name(args.out.stem + "_camera.png")
-    check_output(args.out, args.overwrite,
+    check_output(args.out, args.overwrite, file=True,
                  also=(args.out.with_suffix(".json"), *((camera_path,) if args.image is None else ())))
     calibration = load_calibration(args.calibration) if args.calibration else calibration_from_config(config.camera)
     camera = calibration.camera()

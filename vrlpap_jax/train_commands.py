@@ -90,7 +90,7 @@ def run_cost(args: argparse.Namespace) -> int:
     from vrlpap_jax.io.atomic import atomic_write_text
     from vrlpap_jax.io.images import read_image
 
-    check_output(args.out, args.overwrite)
+    check_output(args.out, args.overwrite, file=True)
     if not args.images.is_dir():
         raise VrlpapError(f"{args.images}: no such directory (expected a folder of patch photos)")
     files = sorted(p for p in args.images.iterdir() if p.suffix.lower() in IMAGE_SUFFIXES)

@@ -239,7 +239,7 @@ def run_export_costmap(args: argparse.Namespace) -> int:
         raise VrlpapError(f"{args.cost}: not a readable .npy array ({e})") from e
     if args.out.with_suffix(".npy").resolve() == args.cost.resolve():
         raise VrlpapError(f"--out {args.out} would overwrite the input {args.cost}; choose another stem")
-    check_output(args.out, args.overwrite, also=tuple(args.out.with_suffix(s) for s in
+    check_output(args.out, args.overwrite, file=True, also=tuple(args.out.with_suffix(s) for s in
                                                       (f".{args.format}", ".yaml", ".npy", ".json")))
     if cost.ndim != 2 or not np.issubdtype(cost.dtype, np.number):
         raise VrlpapError(f"{args.cost}: expected a 2-D numeric array, got {cost.dtype} of shape {cost.shape}")
