@@ -84,7 +84,7 @@ class Calibration:
             )
         if self.base_from_camera is not None:
             validate_rigid_transform(np.asarray(self.base_from_camera), "base_from_camera")
-            if not float(self.base_from_camera[2][3]) > 0:
+            if float(self.base_from_camera[2][3]) < 0:  # at 0 the homography is singular (refused in camera())
                 raise CalibrationError(
                     f"calibration field base_from_camera: the camera is at height {self.base_from_camera[2][3]:g} m; "
                     "it must be above the ground (z > 0 in the base frame, whose ground is z = 0)")
