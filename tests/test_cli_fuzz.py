@@ -326,3 +326,14 @@ def test_import_bag_killed_mid_run_leaves_nothing_and_a_rerun_gives_the_same_dem
     for a, b in zip(got, want, strict=True):
         np.testing.assert_array_equal(a.odom_poses, b.odom_poses)
         np.testing.assert_array_equal(a.frames(), b.frames())
+
+
+def test_overwrite_replaces_an_output(tmp_path, capsys):
+    np.save(tmp_path / "cost.npy", np.arange(16, dtype=np.float32).reshape(4, 4))
+    argv = ["export-costmap", str(tmp_path / "cost.npy"), "--out", str(tmp_path / "nav2" / "map"), "--resolution",
+            "0.1"]
+    assert main(argv) == 0
+    assert main(argv) == 2 and "already exists" in capsys.readouterr().err
+    (tmp_path / "nav2" / "map.yaml").write_text("stale")
+    assert main([*argv, "--overwrite"]) == 0
+    assert "stale" not in (tmp_path / "nav2" / "map.yaml").read_text()
