@@ -18,7 +18,7 @@ import tempfile
 import time
 from pathlib import Path
 
-from vrlpap_jax.arguments import add_overwrite_argument, check_output, positive_float
+from vrlpap_jax.arguments import add_overwrite_argument, check_output, duration_s
 from vrlpap_jax.errors import VrlpapError
 
 BENCH_DIR = Path(__file__).resolve().parents[1] / "bench"
@@ -45,7 +45,7 @@ def register_bench(sub) -> None:
     p.add_argument("--only", nargs="+", choices=sorted(BENCHMARKS), help="run only these benchmarks")
     p.add_argument("--gpu-sizes", action="store_true", help="use the GPU sizes even on a CPU")
     add_overwrite_argument(p)
-    p.add_argument("--timeout-s", type=positive_float, default=1800.0, help="give up on one benchmark after this long")
+    p.add_argument("--timeout-s", type=duration_s, default=1800.0, help="give up on one benchmark after this long")
     p.set_defaults(run=run_bench)
 
 

@@ -8,7 +8,7 @@ import json
 import time
 from pathlib import Path
 
-from vrlpap_jax.arguments import check_output, non_negative_int, positive_float, positive_int
+from vrlpap_jax.arguments import check_output, duration_s, non_negative_int, positive_int
 from vrlpap_jax.commands import add_config_arguments, config_from_args
 from vrlpap_jax.errors import VrlpapError
 
@@ -24,7 +24,7 @@ def register_demos(sub) -> None:
                     "and the resolved config next to them.")
     p.add_argument("--world", help=f"world kind: {', '.join(WORLD_CHOICES)} (default: the config's sim.world)")
     p.add_argument("--num", type=positive_int, default=16, help="number of demos (default 16)")
-    p.add_argument("--seconds", type=positive_float,
+    p.add_argument("--seconds", type=duration_s,
                    help="episode length in seconds (default: the config's sim.episode_s)")
     p.add_argument("--out", type=Path, required=True, help="output directory (one sub-directory per demo)")
     p.add_argument("--seed", type=non_negative_int,

@@ -6,7 +6,7 @@ import argparse
 from pathlib import Path
 
 from sim.commands import WORLD_CHOICES
-from vrlpap_jax.arguments import add_overwrite_argument, check_output, finite_float, non_negative_int, positive_float
+from vrlpap_jax.arguments import add_overwrite_argument, check_output, duration_s, finite_float, non_negative_int
 from vrlpap_jax.commands import add_config_arguments, config_from_args
 from vrlpap_jax.errors import VrlpapError
 
@@ -27,7 +27,7 @@ def register_plan(sub) -> None:
                    "(default: a start/goal pair whose straight line crosses costly terrain)")
     p.add_argument("--goal", type=finite_float, nargs=2, metavar=("X", "Y"), help="goal in world metres")
     p.add_argument("--geometric", action="store_true", help="pure geometric planner (no learned cost, no --run)")
-    p.add_argument("--seconds", type=positive_float, default=60.0,
+    p.add_argument("--seconds", type=duration_s, default=60.0,
                    help="longest drive in simulated seconds (default 60)")
     p.add_argument("--seed", type=non_negative_int, help="world seed and sensor noise (default: the config's seed)")
     p.add_argument("--no-progress", action="store_true", help="no progress lines")

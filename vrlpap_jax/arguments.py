@@ -42,6 +42,7 @@ non_negative_int = _number_type(int, "an integer >= 0", lambda v: v >= 0)
 positive_float = _number_type(float, "a number > 0", lambda v: v > 0)
 non_negative_float = _number_type(float, "a number >= 0", lambda v: v >= 0)
 finite_float = _number_type(float, "a finite number", lambda v: True)
+duration_s = _number_type(float, "a positive duration in seconds", lambda v: v > 0)
 
 
 # --------------------------------------------------------------------------- outputs
