@@ -395,6 +395,18 @@ def _check_same_demos(run_dir: Path, demo_names: list[str]) -> None:
                           f"{'...' if len(dropped) > 3 else ''}); resume with the same --demos or start a new --out")
 
 
+def _check_resumable(run_dir: Path, step: int, arch: dict, demo_names: list[str]) -> None:
+    """The newest checkpoint's architecture (when readable: a damaged one is handled on restore)
+    must be the config's, and the demos those the run recorded."""
+    try:
+        _, meta = ckpt.read_meta(run_dir, step)
+    except ckpt.CheckpointError:
+        meta = None
+    if meta is not None:
+        ckpt.check_architecture(run_dir, meta["architecture"], arch)
+    _check_same_demos(run_dir, demo_names)
+
+
 def _check_model_fits_patch(spec: PatchSpec, model) -> None:
     """Each conv block (kernel_size VALID, then a 2x2 max-pool) must leave at least one pixel."""
     side = spec.size_px
@@ -459,8 +471,6 @@ def train(config, demos: Sequence, run_dir: str | os.PathLike, *, resume: bool =
     run_dir = Path(run_dir)
     _check_model_fits_patch(spec, config.model)
     names = list(demo_names or [str(getattr(d, "path", d.name)) for d in demos])
-    if resume:
-        _check_same_demos(run_dir, names)
     start_step = _prepare_run_dir(run_dir, resume)
 
     mesh = make_mesh(devices)
@@ -478,6 +488,8 @@ def train(config, demos: Sequence, run_dir: str | os.PathLike, *, resume: bool =
         ckpt.check_architecture(init_run, loaded.architecture, arch)
         params = jax.tree.map(jnp.asarray, loaded.params)
 
+    if start_step is not None:  # refuse a resume that cannot continue this run before rewriting its records
+        _check_resumable(run_dir, start_step, arch, names)
     if is_main:
         save_config(config, run_dir / "config.json")
         run_info = {"architecture": arch, "patch": dataclasses.asdict(spec), "init_run": str(init_run or ""),
