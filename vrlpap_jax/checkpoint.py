@@ -68,7 +68,8 @@ def latest_step(run_dir: str | os.PathLike) -> int | None:
     path = checkpoint_dir(run_dir)
     if not path.is_dir():
         return None
-    return manager(run_dir, read_only=True).latest_step()
+    with contextlib.closing(manager(run_dir, read_only=True)) as mngr:
+        return mngr.latest_step()
 
 
 def all_steps(run_dir: str | os.PathLike) -> list[int]:
