@@ -19,6 +19,7 @@ from pathlib import Path
 
 import jax
 
+from vrlpap_jax.arguments import add_overwrite_argument, check_output, duration_s
 from vrlpap_jax.io.atomic import atomic_write_text
 from vrlpap_jax.provenance import git_commit
 
@@ -46,11 +47,13 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     p.add_argument("--out", type=Path, default=Path("bench/out/bench.json"), help="combined JSON (default %(default)s)")
     p.add_argument("--only", nargs="+", choices=sorted(BENCHMARKS), help="run only these benchmarks")
     p.add_argument("--gpu-sizes", action="store_true", help="use the GPU sizes even on a CPU")
-    p.add_argument("--timeout-s", type=float, default=1800.0, help="give up on one benchmark after this long")
+    p.add_argument("--timeout-s", type=duration_s, default=1800.0, help="give up on one benchmark after this long")
+    add_overwrite_argument(p)
     return p.parse_args(argv)
 
 
 def run_all(args: argparse.Namespace) -> int:
+    check_output(args.out, args.overwrite, file=True)
     on_gpu = args.gpu_sizes or jax.devices()[0].platform != "cpu"
     names = args.only or list(BENCHMARKS)
     results, failures = {}, {}

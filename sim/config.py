@@ -19,10 +19,19 @@ from sim.eval.baselines import SegmentationConfig
 from sim.eval.operator import OperatorConfig
 from sim.world.odometry import OdometryNoise
 from sim.world.render import RenderSpec
+from sim.world.worlds import WORLD_NAMES
 from vrlpap_jax.config import RobotConfig, load_config
 from vrlpap_jax.lidar import LidarSpec
+from vrlpap_jax.validate import Relation, Rule, above, at_least, checked, each, one_of, within
 
 
+@checked(within(0, 2, "cruise_speed_mps", low_open=True),
+         at_least(0.0, "speed_variation", "wobble_amplitude_m", "lateral_noise_m", "obstacle_margin_m", "min_detour_m"),
+         above(0, "speed_correlation_s", "wobble_period_s", "lookahead_m", "max_lateral_accel_mps2",
+               "goal_tolerance_m", "route_spacing_m", "min_straight_m"),
+         within(0, 1, "max_route_fraction", low_open=True),
+         at_least(1.0, "min_cost_ratio"),
+         at_least(1, "pair_attempts"))
 @dataclasses.dataclass(frozen=True)
 class DemonstratorConfig:
     """The hidden-preference driver: route choice and how imperfectly a person tracks it."""
@@ -45,6 +54,15 @@ class DemonstratorConfig:
     pair_attempts: int = 400  # random start/goal pairs tried per episode before giving up
 
 
+@checked(above(0, "world_size_m"),  # world: checked by sim.worlds.world_class_names before any work
+         at_least(0, "max_obstacles", "box_slots", "cylinder_slots"),
+         Rule(("texture_px",), lambda n: n >= 8 and n & (n - 1) == 0, "a power of two >= 8", refused=100),
+         at_least(100, "physics_hz"),
+         at_least(1, "camera_hz", "num_worlds", "episodes_per_world", "frames_per_chunk"),
+         Relation("physics_hz", lambda s: s.physics_hz % s.camera_hz == 0,
+                  lambda s: f"a whole multiple of camera_hz ({s.camera_hz})"),
+         above(0, "episode_s"),
+         one_of(("png", "jpg"), "frame_format"))
 @dataclasses.dataclass(frozen=True)
 class SimConfig:
     """Simulated worlds and demo generation (sim/)."""
@@ -71,6 +89,12 @@ class SimConfig:
     odometry: OdometryNoise = OdometryNoise()  # wheel-odometry drift model (sim/world/odometry.py)
 
 
+@checked(each(one_of(WORLD_NAMES, "train_worlds"), non_empty=True),
+         one_of(WORLD_NAMES, "adapt_world"),
+         at_least(1, "train_demos", "trajectories", "trials", "park_trajectories", "adapt_demos", "adapt_steps",
+                  "adapt_trajectories", "extended_goals"),
+         above(0, "trajectory_s", "carrot_m", "adapt_demo_s", "extended_world_size_m", "extended_s", "within_m",
+               "goal_tolerance_m"))
 @dataclasses.dataclass(frozen=True)
 class EvalConfig:
     """The closed-loop evaluation (`vrlpap eval`)."""

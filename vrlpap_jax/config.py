@@ -37,6 +37,7 @@ from vrlpap_jax.planner.config import PlannerConfig
 from vrlpap_jax.projection import BevSpec, TileSpec
 from vrlpap_jax.training import TrainConfig
 from vrlpap_jax.triplets import TripletConfig
+from vrlpap_jax.validate import validate_config
 
 
 @dataclasses.dataclass(frozen=True)
@@ -143,7 +144,7 @@ def apply_overrides(config, overrides: typing.Sequence[str]):
             raise ConfigError(f"override {item!r}: expected field.path=value")
         key, value = item.split("=", 1)
         config = _replace_path(config, key.strip().split("."), value.strip(), item)
-    return config
+    return validate_config(config)  # every field's type and range, once the config is resolved
 
 
 def config_to_dict(config) -> dict:

@@ -52,12 +52,21 @@ from vrlpap_jax.models import (
 )
 from vrlpap_jax.projection import PatchSpec, project_patches_from_frames
 from vrlpap_jax.triplets import TripletDataset
+from vrlpap_jax.validate import Relation, above, at_least, checked, one_of
 
 PHASES = ("vis", "cost", "joint")
 TRAINABLE = {"vis": ("vis",), "cost": ("cost",), "joint": ("vis", "cost")}
 DISTANCE_EPS = 1e-12  # squared distances are floored here so the gradient of sqrt stays finite at 0
 
 
+@checked(at_least(1, "batch_size", "steps_per_call", "checkpoint_every_steps", "keep_checkpoints"),
+         at_least(0, "vis_steps", "cost_steps", "joint_steps", "warmup_steps"),
+         Relation("vis_steps", lambda t: t.vis_steps + t.cost_steps + t.joint_steps >= 1,
+                  "at least one training step over vis_steps, cost_steps and joint_steps"),
+         above(0, "learning_rate", "grad_clip_norm", "margin_vis", "margin_cost", "frame_scale"),
+         at_least(0.0, "weight_decay", "cost_weight"),
+         one_of(("cosine", "constant"), "schedule"),
+         one_of(("float32", "bfloat16"), "compute_dtype"))
 @dataclasses.dataclass(frozen=True)
 class TrainConfig:
     """How f_vis and J_c are trained."""
@@ -357,6 +366,58 @@ def load_demos(roots: Sequence[str | os.PathLike]) -> list:
     return [load_demo(p) for p in find_demos(roots)]
 
 
+RUN_OUTPUTS = ("checkpoints", "metrics.jsonl", "run.json", "config.json", ckpt.SAVED_RECORD)  # what train writes
+
+
+def clear_run_dir(run_dir: str | os.PathLike) -> None:
+    """`--overwrite`: removes what `train` writes into run_dir, and nothing else."""
+    import shutil
+
+    for name in RUN_OUTPUTS:
+        path = Path(run_dir) / name
+        if path.is_dir():
+            shutil.rmtree(path)
+        elif path.exists():
+            path.unlink()
+
+
+def _check_same_demos(run_dir: Path, demo_names: list[str]) -> None:
+    """--resume with other demos would carry on training on data the run does not record."""
+    from vrlpap_jax.inference import read_run_info
+
+    if not (run_dir / "run.json").is_file():
+        return
+    recorded = read_run_info(run_dir).get("demos", [])
+    if sorted(recorded) != sorted(demo_names):
+        added, dropped = sorted(set(demo_names) - set(recorded)), sorted(set(recorded) - set(demo_names))
+        raise VrlpapError(f"{run_dir / 'run.json'}: --resume with other demos than the run was trained on "
+                          f"(new: {added[:3]}{'...' if len(added) > 3 else ''}, missing: {dropped[:3]}"
+                          f"{'...' if len(dropped) > 3 else ''}); resume with the same --demos or start a new --out")
+
+
+def _check_resumable(run_dir: Path, step: int, arch: dict, demo_names: list[str]) -> None:
+    """The newest checkpoint's architecture (when readable: a damaged one is handled on restore)
+    must be the config's, and the demos those the run recorded."""
+    try:
+        _, meta = ckpt.read_meta(run_dir, step)
+    except ckpt.CheckpointError:
+        meta = None
+    if meta is not None:
+        ckpt.check_architecture(run_dir, meta["architecture"], arch)
+    _check_same_demos(run_dir, demo_names)
+
+
+def _check_model_fits_patch(spec: PatchSpec, model) -> None:
+    """Each conv block (kernel_size VALID, then a 2x2 max-pool) must leave at least one pixel."""
+    side = spec.size_px
+    for _ in model.conv_features:
+        side = (side - model.kernel_size + 1) // 2
+    if side < 1:
+        raise ConfigError(f"config field tiles.patch.size_px = {spec.size_px}: too small for model.conv_features "
+                          f"{list(model.conv_features)} with kernel_size {model.kernel_size} (each block: "
+                          "kernel_size - 1 pixels less, then halved); use a larger patch or fewer conv blocks")
+
+
 def _prepare_run_dir(run_dir: Path, resume: bool) -> int | None:
     step = ckpt.latest_step(run_dir) if run_dir.exists() else None
     if run_dir.exists() and any(run_dir.iterdir()) and not resume:
@@ -364,6 +425,18 @@ def _prepare_run_dir(run_dir: Path, resume: bool) -> int | None:
                           "or choose another --out")
     run_dir.mkdir(parents=True, exist_ok=True)
     return step
+
+
+def _set_aside_newer_checkpoints(run_dir: Path, step: int) -> list[int]:
+    """Moves damaged checkpoints newer than the one resumed from to RUN/damaged-checkpoints/ (the
+    resumed run saves those steps again; the damaged files are kept for a look, not deleted)."""
+    newer_steps = [s for s in ckpt.all_steps(run_dir) if s > step]
+    for newer in newer_steps:
+        target = run_dir / "damaged-checkpoints" / str(newer)
+        target.parent.mkdir(exist_ok=True)
+        os.replace(ckpt.checkpoint_dir(run_dir) / str(newer), target)
+        print(f"moved the damaged checkpoint {newer} to {target}", file=sys.stderr, flush=True)
+    return newer_steps
 
 
 def _truncate_metrics(path: Path, step: int) -> None:
@@ -400,6 +473,8 @@ class _Run:
     def save(self, phase: str | None) -> None:
         ckpt.save(self.manager, self.step, self.params, self.opt_state if self.opt_state is not None else {},
                   {"phase": phase, "step": self.step, "architecture": self.arch})
+        if jax.process_index() == 0:
+            ckpt.record_saved(self.run_dir, self.step, phase)
         self.last_saved = self.step
 
 
@@ -415,6 +490,7 @@ def train(config, demos: Sequence, run_dir: str | os.PathLike, *, resume: bool =
     """
     if config.train.distributed:
         jax.distributed.initialize()
+    _check_model_fits_patch(config.tiles.patch, config.model)
     run = _init_or_restore(config, demos, Path(run_dir), resume, init_run, devices, demo_names)
     is_main = jax.process_index() == 0
     progress = Progress(run.plan[-1][2] if run.plan else 0, config.train.batch_size, config.train.progress and is_main)
@@ -460,42 +536,52 @@ def _init_or_restore(config, demos: Sequence, run_dir: Path, resume: bool, init_
         loaded = load_run(init_run)
         ckpt.check_architecture(init_run, loaded.architecture, arch)
         params = jax.tree.map(jnp.asarray, loaded.params)
+    names = list(demo_names or [str(getattr(d, "path", d.name)) for d in demos])
+    if start_step is not None:  # refuse a resume that cannot continue this run before rewriting its records
+        _check_resumable(run_dir, start_step, arch, names)
     if jax.process_index() == 0:
-        _write_run_records(run_dir, config, arch, init_run, demos, demo_names, dataset, mesh)
+        _write_run_records(run_dir, config, arch, init_run, names, dataset, mesh)
     run = _Run(run_dir, config, mesh, device_data(dataset, mesh), arch, phase_plan(config.train),
                ckpt.manager(run_dir, config.train.keep_checkpoints), replicate(params, mesh), key=key_batches)
     if start_step is not None:
-        _restore(run, start_step)
+        _restore(run)
     return run
 
 
-def _write_run_records(run_dir: Path, config, arch: dict, init_run, demos, demo_names, dataset, mesh) -> None:
+def _write_run_records(run_dir: Path, config, arch: dict, init_run, names: list[str], dataset, mesh) -> None:
     from vrlpap_jax.config import save_config
     from vrlpap_jax.io.atomic import atomic_write_text
 
     save_config(config, run_dir / "config.json")
     run_info = {"architecture": arch, "patch": dataclasses.asdict(config.tiles.patch), "init_run": str(init_run or ""),
-                "demos": list(demo_names or [str(getattr(d, "path", d.name)) for d in demos]),
+                "demos": names,
                 "num_triplets": int(dataset.triplets.size), "num_frames": int(len(dataset.frames)),
                 "devices": [str(d) for d in mesh.devices.ravel()],
                 "mining": [dataclasses.asdict(r) for r in dataset.reports]}
     atomic_write_text(run_dir / "run.json", json.dumps(run_info, indent=2, default=_json_default))
 
 
-def _restore(run: _Run, start_step: int) -> None:
-    """Params and optimiser state of the checkpoint at `start_step` (resume)."""
-    run.step, meta = ckpt.read_meta(run.run_dir, start_step)
-    ckpt.check_architecture(run.run_dir, meta["architecture"], run.arch)
-    run.opt_phase = meta["phase"]
+def _restore(run: _Run) -> None:
+    """Params and optimiser state of the newest usable checkpoint, from the newest down (resume): a
+    damaged newest checkpoint is set aside and the one before used (it only repeats steps)."""
     replicated = NamedSharding(run.mesh, P())
-    abstract_params = ckpt.abstract_like(run.params, replicated)
-    abstract_opt = None
-    if run.opt_phase in TRAINABLE:
-        phase_len = next(e - s for p, s, e in run.plan if p == run.opt_phase)
-        opt = make_optimizer(run.config.train, phase_len)
-        abstract_opt = jax.tree.map(lambda x: jax.ShapeDtypeStruct(x.shape, x.dtype, sharding=replicated),
-                                    jax.eval_shape(opt.init, trainable_part(run.params, run.opt_phase)))
-    run.params, run.opt_state = ckpt.restore(run.run_dir, run.step, abstract_params, abstract_opt)
+
+    def load(step: int):
+        _, meta = ckpt.read_meta(run.run_dir, step)
+        ckpt.check_architecture(run.run_dir, meta["architecture"], run.arch)
+        abstract_opt = None
+        if meta["phase"] in TRAINABLE:
+            phase_len = next(e - s for p, s, e in run.plan if p == meta["phase"])
+            opt = make_optimizer(run.config.train, phase_len)
+            abstract_opt = jax.tree.map(lambda x: jax.ShapeDtypeStruct(x.shape, x.dtype, sharding=replicated),
+                                        jax.eval_shape(opt.init, trainable_part(run.params, meta["phase"])))
+        return meta["phase"], ckpt.restore(run.run_dir, step, ckpt.abstract_like(run.params, replicated),
+                                           abstract_opt)
+
+    run.step, (run.opt_phase, (run.params, run.opt_state)) = ckpt.newest_usable(run.run_dir, load, allow_older=True)
+    if _set_aside_newer_checkpoints(run.run_dir, run.step):
+        run.manager.close()  # it listed the damaged steps: open it again on what is left
+        run.manager = ckpt.manager(run.run_dir, run.config.train.keep_checkpoints)
     run.last_saved = run.step
     _truncate_metrics(run.run_dir / "metrics.jsonl", run.step)
 

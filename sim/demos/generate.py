@@ -63,6 +63,7 @@ from vrlpap_jax.config import config_to_dict
 from vrlpap_jax.errors import ConfigError, VrlpapError
 from vrlpap_jax.io.demo import InMemoryDemo, write_demo
 from vrlpap_jax.io.images import encode_image
+from vrlpap_jax.validate import validate_config
 
 # World seeds are run_seed * WORLD_SEED_STRIDE + world index, so runs with different seeds never share worlds.
 WORLD_SEED_STRIDE = 100_003
@@ -105,15 +106,8 @@ def frames_per_episode(sim: SimConfig) -> int:
 
 
 def validate_sim_config(sim: SimConfig) -> None:
-    """Raises ConfigError for settings that cannot work (names the field and the expected form)."""
-    if sim.physics_hz < 100 or sim.camera_hz <= 0 or sim.physics_hz % sim.camera_hz:
-        raise ConfigError(f"sim.physics_hz={sim.physics_hz}, sim.camera_hz={sim.camera_hz}: physics must run at "
-                          ">= 100 Hz and at a whole multiple of the camera rate")
-    if sim.episode_s <= 0 or sim.num_worlds < 1 or sim.episodes_per_world < 1 or sim.frames_per_chunk < 1:
-        raise ConfigError("sim.episode_s must be > 0 and sim.num_worlds, sim.episodes_per_world, "
-                          "sim.frames_per_chunk >= 1")
-    if sim.frame_format not in ("png", "jpg"):
-        raise ConfigError(f"sim.frame_format={sim.frame_format!r}: expected png or jpg")
+    """Raises ConfigError for settings that cannot work (the rules on SimConfig: field, value, range)."""
+    validate_config(sim, "sim")
 
 
 def world_options(sim: SimConfig) -> dict:
@@ -447,13 +441,16 @@ class _Collector:
         self.parts = [{} for _ in self.tasks]
 
 
-def _simulate(plan: Plan, make_emit, progress_enabled: bool, frame_sink=None) -> None:
+def _simulate(plan: Plan, make_emit, progress_enabled: bool, frame_sink=None, done: frozenset = frozenset()) -> None:
+    """done: indices of demos already written (resume); batches made only of them are skipped.
+    The others are simulated whole, so every demo sees the same batch (and the same result)."""
     sim = plan.config.sim
     largest = max(len(tasks) for _, tasks in plan.batches)
     runner = batch_runner(plan.config, padded_batch(largest))
-    progress = Progress(len(plan.tasks) * plan.frames_per_demo, sim.camera_hz, enabled=progress_enabled)
+    todo = [(w, t) for w, t in plan.batches if not all(task.index in done for task in t)]
+    progress = Progress(sum(len(t) for _, t in todo) * plan.frames_per_demo, sim.camera_hz, enabled=progress_enabled)
     try:
-        for worlds, tasks in plan.batches:
+        for worlds, tasks in todo:
             collector = _Collector(plan, worlds, tasks, make_emit, progress, frame_sink)
             carry, frames = runner.run(worlds, tasks, plan.seed, collector.on_chunk)
             progress.total -= (plan.frames_per_demo - frames) * len(tasks)
@@ -494,29 +491,47 @@ class _StagedFrames(Sequence):
         return (self.folder / f"{i:06d}{self.ext}").read_bytes(), self.ext
 
 
+def written_demos(plan: Plan, out_dir: Path) -> frozenset:
+    """Indices of the plan's demos complete in out_dir (written atomically, picture included)."""
+    done = set()
+    for task in plan.tasks:
+        target = Path(out_dir) / demo_name(task, plan.config.sim.world)
+        if (target / "demo.json").is_file() and (not plan.config.sim.pictures or (target / "picture.png").is_file()):
+            done.add(task.index)
+    return frozenset(done)
+
+
 def generate_to_disk(plan: Plan, out_dir: str | os.PathLike, progress: bool = True, overwrite: bool = False,
-                     workers: int | None = None) -> list[Path]:
+                     workers: int | None = None, resume: bool = False) -> list[Path]:
     """Simulates the plan and writes each demo under out_dir (`vrlpap_jax.io.demo.write_demo`), with
     ground truth and provenance, plus a picture per demo when sim.pictures. Frames are encoded by a
-    thread pool as chunks arrive and staged in out_dir/.staging, so memory holds one chunk."""
+    thread pool as chunks arrive and staged in out_dir/.staging-PID, so memory holds one chunk; the
+    staging folder is removed on exit (Ctrl-C and SIGTERM included), and stale ones of killed runs
+    on start. resume: keep the demos already complete in out_dir and simulate the rest (the same
+    demos an uninterrupted run writes: every key derives from the run seed and the demo's world)."""
     from sim.demos.pictures import demo_picture
+    from vrlpap_jax.interrupt import fresh_staging_dir
 
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     sim = plan.config.sim
     ext = "." + sim.frame_format
+    done = written_demos(plan, out) if resume else frozenset()
     for task in plan.tasks:
         world_name = sim.world
         target = out / demo_name(task, world_name)
-        if target.exists() and not overwrite:
-            raise VrlpapError(f"{target}: already exists (choose another --out or remove it)")
-    staging = out / f".staging-{os.getpid()}"
-    staging.mkdir(exist_ok=True)
+        if target.exists() and not overwrite and not resume:  # resume: this run's, redone unless complete
+            raise VrlpapError(f"{target}: already exists (choose another --out, pass --resume to continue an "
+                              "interrupted run, or --overwrite to replace it)")
+    paths: dict[int, Path] = {t.index: out / demo_name(t, sim.world) for t in plan.tasks if t.index in done}
+    overwrite = overwrite or resume  # resume: an incomplete demo of the interrupted run is written again
+    staging = fresh_staging_dir(out)
     pool = concurrent.futures.ThreadPoolExecutor(max_workers=workers or min(8, os.cpu_count() or 2))
     pending: list[concurrent.futures.Future] = []
-    paths: dict[int, Path] = {}
 
     def stage(task: DemoTask, first: int, frames: np.ndarray) -> None:
+        if task.index in done:
+            return
         folder = staging / str(task.index)
         folder.mkdir(exist_ok=True)
         for j, image in enumerate(frames):
@@ -526,6 +541,8 @@ def generate_to_disk(plan: Plan, out_dir: str | os.PathLike, progress: bool = Tr
         for f in pending:
             f.result()
         pending.clear()
+        if task.index in done:
+            return
         folder = staging / str(task.index)
         path = write_demo(out / demo_name(task, world.name), None, arrays["time_s"][:keep],
                           arrays["odom_pose"][:keep], plan.calibration,
@@ -541,7 +558,7 @@ def generate_to_disk(plan: Plan, out_dir: str | os.PathLike, progress: bool = Tr
         paths[task.index] = path
 
     try:
-        _simulate(plan, emit, progress, frame_sink=stage)
+        _simulate(plan, emit, progress, frame_sink=stage, done=done)
     finally:
         pool.shutdown(wait=True)
         shutil.rmtree(staging, ignore_errors=True)
