@@ -1,4 +1,4 @@
-"""Static settings of the arc planner: one frozen dataclass, a section of configs/base.py's Config."""
+"""Static settings of the arc planner: one frozen dataclass, the `planner` section of the robot config (vrlpap_jax.config.RobotConfig)."""
 
 from __future__ import annotations
 
