@@ -19,7 +19,9 @@ from pathlib import Path
 
 import jax
 
-from vrlpap_jax.arguments import add_overwrite_argument, check_output, duration_s
+from sim.commands.bench import add_bench_arguments
+from vrlpap_jax.arguments import check_output
+from vrlpap_jax.errors import VrlpapError
 from vrlpap_jax.io.atomic import atomic_write_text
 from vrlpap_jax.provenance import git_commit
 
@@ -44,15 +46,14 @@ BENCHMARKS = {
 
 def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     p = argparse.ArgumentParser(prog="python -m bench", description=__doc__.splitlines()[0])
-    p.add_argument("--out", type=Path, default=Path("bench/out/bench.json"), help="combined JSON (default %(default)s)")
-    p.add_argument("--only", nargs="+", choices=sorted(BENCHMARKS), help="run only these benchmarks")
-    p.add_argument("--gpu-sizes", action="store_true", help="use the GPU sizes even on a CPU")
-    p.add_argument("--timeout-s", type=duration_s, default=1800.0, help="give up on one benchmark after this long")
-    add_overwrite_argument(p)
+    add_bench_arguments(p)
     return p.parse_args(argv)
 
 
 def run_all(args: argparse.Namespace) -> int:
+    unknown = sorted(set(args.only or ()) - set(BENCHMARKS))
+    if unknown:
+        raise VrlpapError(f"--only {' '.join(unknown)}: no such benchmark (known: {', '.join(sorted(BENCHMARKS))})")
     check_output(args.out, args.overwrite, file=True)
     on_gpu = args.gpu_sizes or jax.devices()[0].platform != "cpu"
     names = args.only or list(BENCHMARKS)
@@ -84,4 +85,7 @@ def run_all(args: argparse.Namespace) -> int:
 
 
 if __name__ == "__main__":
-    sys.exit(run_all(parse_args()))
+    try:
+        sys.exit(run_all(parse_args()))
+    except VrlpapError as e:
+        sys.exit(f"python -m bench: error: {e}")

@@ -83,7 +83,6 @@ def test_a_model_that_does_not_fit_the_patch_is_refused_before_training(tmp_path
 @pytest.fixture(scope="module")
 def tiny_run(tmp_path_factory):
     from vrlpap_jax.testing import preference_demos, procedural_class_tiles
-
     from vrlpap_jax.training import train
 
     demos, _ = preference_demos(CAL, procedural_class_tiles(3), [0.0, 1.0, 2.0], pairs=[(0, 1), (1, 2)], step_m=0.2)

@@ -1,4 +1,4 @@
-"""Static settings of the arc planner: one frozen dataclass, the `planner` section of the robot config (vrlpap_jax.config.RobotConfig)."""
+"""Static settings of the arc planner: one frozen dataclass, the robot config's `planner` section."""
 
 from __future__ import annotations
 
