@@ -13,8 +13,8 @@ from sim.eval.baselines import (
     segmentation_cost_fn,
     train_classifier,
 )
-from sim.eval.metrics import path_length_m
 from sim.world.worlds import make_world, sample_start_goal, terrain_at
+from vrlpap_jax.geometry import polyline_length
 from vrlpap_jax.models import ModelConfig
 
 
@@ -33,7 +33,7 @@ def test_graph_route_follows_the_sidewalks(campus):
         assert np.all(np.linalg.norm(np.diff(route, axis=0), axis=1) <= 0.5 + 1e-6)
         inner = np.asarray(terrain_at(campus, jnp.asarray(route[3:-3], jnp.float32)))
         assert np.mean(np.isin(inner, sidewalks)) > 0.95
-        assert path_length_m(route) > np.linalg.norm(goal - start)  # a detour, not the shortcut
+        assert polyline_length(route) > np.linalg.norm(goal - start)  # a detour, not the shortcut
 
 
 def test_lookahead_goal_moves_along_the_route():

@@ -1,21 +1,27 @@
 """Evaluation metrics against SciPy and hand-worked cases."""
 
 import numpy as np
+import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 from scipy.spatial import cKDTree
 from scipy.spatial.distance import directed_hausdorff
 
 from sim.eval.metrics import (
+    REFERENCE_SPACING_M,
     avoided_classes,
     directed_hausdorff_m,
     distance_cdf,
+    driven_hausdorff,
+    driven_metrics,
+    driven_off_path_seconds,
     hausdorff,
     off_path_seconds,
-    path_length_m,
     point_to_polyline_distance,
+    split_at_carries,
     within_fraction,
 )
+from vrlpap_jax.geometry import points_every, polyline_length
 
 DENSE_TOL_M = 1e-3  # polyline vs vertex distances on curves resampled every 1 mm
 
@@ -63,7 +69,7 @@ def test_cdf_and_within_fraction():
     assert within_fraction(traj, ref, 1.0) == 8 / 11
     cdf = distance_cdf(traj, ref, np.array([0.0, 0.5, 1.9, 2.0]))
     np.testing.assert_allclose(cdf["fraction"], [6 / 11, 8 / 11, 8 / 11, 1.0])
-    assert path_length_m(traj) > 10
+    assert polyline_length(traj) > 10
 
 
 def test_avoided_classes_and_off_path_seconds():
@@ -74,3 +80,85 @@ def test_avoided_classes_and_off_path_seconds():
     t = np.arange(6) * 0.5
     classes = np.array([0, 2, 2, 1, 3, 0])
     assert off_path_seconds(t, classes, avoided) == 1.5  # samples 1, 2 and 4, 0.5 s each
+
+
+def carried_run():
+    """Along y = 0 from x = 0 to 3, an obstacle at x = 3; the operator carries the robot to x = 9
+    (a carry that lies on the reference), then it drives to x = 12. Samples every 0.1 m."""
+    before = np.column_stack([np.linspace(0, 3, 31), np.zeros(31)])
+    after = np.column_stack([np.linspace(9, 12, 31), np.zeros(31)])
+    trajectory = np.concatenate([before, after])
+    carried = np.zeros(len(trajectory) - 1, bool)
+    carried[30] = True  # the step from x = 3 to x = 9
+    return trajectory, carried, np.array([[0.0, 0.0], [12.0, 0.0]])
+
+
+def test_split_at_carries_keeps_every_point_once():
+    trajectory, carried, _ = carried_run()
+    pieces = split_at_carries(trajectory, carried)
+    assert [len(p) for p in pieces] == [31, 31]
+    np.testing.assert_array_equal(np.concatenate(pieces), trajectory)
+    assert len(split_at_carries(trajectory, np.zeros(61, bool))) == 1
+    with pytest.raises(ValueError, match="one flag per step"):
+        split_at_carries(trajectory, np.zeros(3, bool))
+
+
+def test_a_carry_along_the_reference_does_not_improve_the_score():
+    """Measured as one polyline, the carried jump would lie on the reference: Hausdorff 0 and every
+    metre within 1 m. Over the driven pieces the skipped 6 m count: the reference's midpoint is
+    3 m from the nearest driven point, and the CDF samples only the 6 m driven."""
+    trajectory, carried, reference = carried_run()
+    whole = hausdorff(trajectory, reference)
+    assert whole["hausdorff_m"] < 1e-9  # what a carry would have bought
+    pieces = split_at_carries(trajectory, carried)
+    driven = driven_hausdorff(pieces, reference)
+    assert abs(driven["hausdorff_m"] - 3.0) < 1e-9 and abs(driven["hausdorff_max_m"] - 3.0) < 1e-9
+    # SciPy on the reference's vertices (1 mm apart) against the driven points: the same 3 m.
+    ref_dense = resample(reference)
+    assert abs(directed_hausdorff(ref_dense, np.concatenate(pieces))[0] - 3.0) < DENSE_TOL_M
+    m = driven_metrics(pieces, reference, within_m=1.0, spacing_m=0.1)
+    assert m["within_fraction"] == 1.0  # the driven metres were all on the reference ...
+    # ... but the jump is not sampled: arc-length samples of the pieces only (2 x 3 m, 0.1 m apart).
+    assert len(np.concatenate([points_every(p, 0.1) for p in pieces])) == 62
+
+
+def test_a_carry_away_from_trouble_is_not_driving():
+    """Off a reference at y = 0 the robot drives 2 m at y = 3 (avoided terrain), is carried back,
+    drives 2 m on the reference: the CDF has half its mass at 3 m, none on the carried jump, and
+    the off-path time counts the driving on avoided ground, not the carry."""
+    off = np.column_stack([np.linspace(0, 2, 21), np.full(21, 3.0)])
+    on = np.column_stack([np.linspace(2, 4, 21), np.zeros(21)])
+    trajectory = np.concatenate([off, on])
+    carried = np.zeros(41, bool)
+    carried[20] = True
+    pieces = split_at_carries(trajectory, carried)
+    reference = np.array([[0.0, 0.0], [4.0, 0.0]])
+    m = driven_metrics(pieces, reference, within_m=1.0, spacing_m=0.1)
+    assert abs(m["within_fraction"] - 0.5) < 1e-12
+    fraction = dict(zip(np.round(m["cdf"]["distance_m"], 6), m["cdf"]["fraction"], strict=True))
+    assert abs(fraction[2.95] - 0.5) < 1e-12 and fraction[3.0] == 1.0
+    t = np.arange(42) * 0.1
+    classes = np.concatenate([np.ones(21, int), np.zeros(21, int)])
+    avoided = np.array([False, True])
+    assert abs(driven_off_path_seconds(t, classes, avoided, carried) - 2.0) < 1e-9  # 20 steps of 0.1 s
+    assert abs(off_path_seconds(t, classes, avoided) - 2.1) < 1e-9  # the carry's 0.1 s would count
+
+
+@settings(max_examples=25, deadline=None)
+@given(st.lists(st.tuples(st.floats(-5, 5), st.floats(-5, 5)), min_size=4, max_size=10),
+       st.lists(st.tuples(st.floats(-5, 5), st.floats(-5, 5)), min_size=2, max_size=5),
+       st.integers(1, 2**31))
+def test_driven_hausdorff_matches_scipy_on_dense_pieces(points, reference, seed):
+    """Against SciPy's directed Hausdorff over the pieces and the reference resampled every 1 mm
+    (each piece on its own, so no 1 mm sample lies on a carried jump)."""
+    points, reference = resample(np.array(points), 0.05), np.array(reference)  # a trajectory sampled densely
+    carried = np.random.default_rng(seed).uniform(size=len(points) - 1) < 0.05
+    pieces = split_at_carries(points, carried)
+    dense = np.concatenate([resample(p) if len(p) > 1 else p for p in pieces])
+    ref_dense = resample(reference)
+    forward = directed_hausdorff(np.concatenate(pieces), ref_dense)[0]  # from the samples, as ours
+    backward = directed_hausdorff(ref_dense, dense)[0]
+    ours = driven_hausdorff(pieces, reference)
+    tol = DENSE_TOL_M + REFERENCE_SPACING_M / 2  # h(reference, pieces) samples the reference this often
+    assert abs(ours["hausdorff_max_m"] - max(forward, backward)) <= tol
+    assert abs(ours["hausdorff_m"] - (forward + backward)) <= 2 * tol

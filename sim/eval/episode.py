@@ -32,6 +32,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from sim.eval.metrics import split_at_carries
 from sim.eval.operator import (
     NO_INTERVENTION,
     OperatorConfig,
@@ -270,7 +271,11 @@ def _progress_line(log: EpisodeLog, inputs: EpisodeInputs, done_ticks: int, max_
 
 
 def episode_summary(log: EpisodeLog) -> dict:
-    """Host: the trajectory up to completion (or the whole run) and counts, from one episode's log."""
+    """Host: the trajectory up to completion (or the whole run) and counts, from one episode's log.
+
+    `carried[i]` marks the step from sample i to i + 1 as the operator's (sample i is where the
+    robot was when it stepped in, i + 1 the first driven sample after the put-back); `pieces` is
+    the trajectory cut there (sim.eval.metrics.split_at_carries): what the wheels drove."""
     done = np.asarray(log.done)
     end = int(np.argmax(done)) + 1 if done.any() else len(done)
     xy = np.asarray(log.pose)[:end, :2]
@@ -278,7 +283,9 @@ def episode_summary(log: EpisodeLog) -> dict:
     carried = np.asarray(log.intervention)[:end - 1] != NO_INTERVENTION  # the operator moved it, not the wheels
     return {
         "driven_m": float(np.sum(steps[~carried])),
-        "trajectory": np.asarray(log.pose)[:end, :2],
+        "trajectory": xy,
+        "carried": carried,
+        "pieces": split_at_carries(xy, carried),
         "terrain": np.asarray(log.terrain)[:end],
         "times_s": np.asarray(log.time_s)[:end],
         "interventions": int(np.sum(np.asarray(log.intervention)[:end] != NO_INTERVENTION)),

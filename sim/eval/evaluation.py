@@ -45,7 +45,7 @@ from sim.eval.baselines import (
     train_classifier,
 )
 from sim.eval.episode import EpisodeSpec, closed_loop_config, episode_inputs, episode_spec, episode_summary, run_episode
-from sim.eval.metrics import avoided_classes, distance_cdf, hausdorff, off_path_seconds, within_fraction
+from sim.eval.metrics import avoided_classes, driven_metrics, driven_off_path_seconds
 from sim.world import env
 from sim.world.worlds import DEFAULT_COSTS, World, make_world, terrain_at
 from vrlpap_jax.calibration import calibration_from_config
@@ -236,21 +236,24 @@ def episode_runner(sim: env.Sim, planner, spec: EpisodeSpec):
 
 
 def trial_metrics(summary: dict, task: Task, world: World, within_m: float) -> dict:
+    """One trial's metrics over driven motion only (sim.eval.metrics.driven_metrics): the operator's
+    carries are cut out of Hausdorff, the CDF, the share within `within_m` and the off-path time."""
     ref = task.reference
     ref_classes = np.asarray(terrain_at(world, jnp.asarray(ref)))
     avoided = avoided_classes(ref_classes, np.asarray(world.class_costs))
-    traj = summary["trajectory"]
-    m = hausdorff(traj, ref)
-    m["off_path_s"] = off_path_seconds(summary["times_s"], summary["terrain"], avoided)
+    driven = driven_metrics(summary["pieces"], ref, within_m)
+    m = {k: driven[k] for k in ("hausdorff_m", "hausdorff_max_m")}
+    m["off_path_s"] = driven_off_path_seconds(summary["times_s"], summary["terrain"], avoided, summary["carried"])
     m["interventions"] = summary["interventions"]
     m["reached"] = summary["reached"]
     m["duration_s"] = summary["duration_s"]
     m["length_m"] = summary["driven_m"]
-    m["within_1m_fraction"] = within_fraction(traj, ref, within_m)
+    m["within_1m_fraction"] = driven["within_fraction"]
+    m["cdf"] = driven["cdf"]
     if "novel" in world.class_names:
         novel = world.class_names.index("novel")
-        m["novel_s"] = off_path_seconds(summary["times_s"], summary["terrain"],
-                                        np.arange(len(world.class_names)) == novel)
+        m["novel_s"] = driven_off_path_seconds(summary["times_s"], summary["terrain"],
+                                               np.arange(len(world.class_names)) == novel, summary["carried"])
     return m
 
 
@@ -416,22 +419,24 @@ def campus_table(bench: Bench, trained: Trained) -> dict:
 
 
 def park_cdf(bench: Bench, trained: Trained) -> dict:
-    """Step 4: distance-to-reference CDF of VRL-PAP and pure geometric in a park."""
+    """Step 4: distance-to-reference CDF of every planner in a park, over driven motion only."""
     config, ev = bench.config, bench.config.eval
     park = eval_world(config, "park", ev.world_seed)
     tasks = evaluation_tasks(park, config, ev.park_trajectories, ev.world_seed + 1, ev.trajectory_s)
     results = {}
-    for name in ("vrlpap", "pure_geometric"):
-        log(f"park: {name}")
-        res = run_tasks(bench, park, trained.planners[name], tasks, 1, ev.trajectory_s, bench.keys["park"])
-        trajectories = [r[0]["trajectory"] for r in res]
-        cdfs = [distance_cdf(x, t.reference) for x, t in zip(trajectories, tasks, strict=True)]
-        results[name] = {"cdf": _merge_cdfs(cdfs, [len(x) for x in trajectories]),
-                         "within_1m_fraction": float(np.mean([within_fraction(x, t.reference, ev.within_m)
-                                                              for x, t in zip(trajectories, tasks, strict=True)])),
-                         "interventions": int(sum(r[0]["interventions"] for r in res)),
-                         "trajectories": trajectories}
+    for name in PLANNERS:
+        log(f"park: {name}, {len(tasks)} trajectories x {ev.trials} trials")
+        res = run_tasks(bench, park, trained.planners[name], tasks, ev.trials, ev.trajectory_s, bench.keys["park"])
+        rows = [trial_metrics(s, t, park, ev.within_m) for r, t in zip(res, tasks, strict=True) for s in r]
+        results[name] = cdf_summary(rows) | {"trajectories": [r[0]["trajectory"] for r in res]}
     return {"world": park, "tasks": tasks, "results": results}
+
+
+def cdf_summary(rows: list[dict]) -> dict:
+    """Trials' CDFs merged by distance driven (each trial counts as much as it drove), the share
+    within 1 m and the interventions as mean and std over trials."""
+    cdf = _merge_cdfs([r["cdf"] for r in rows], [max(r["length_m"], 1e-9) for r in rows])
+    return {"cdf": cdf, "trials": len(rows), **mean_std(rows, ("within_1m_fraction", "interventions", "length_m"))}
 
 
 def adaptability(bench: Bench, trained: Trained) -> dict:
@@ -471,17 +476,24 @@ def adaptability(bench: Bench, trained: Trained) -> dict:
 
 
 def extended_run(bench: Bench, trained: Trained) -> dict:
-    """Step 6: one long VRL-PAP run through sequential goals in a large park."""
+    """Step 6: every planner once around a large park through sequential goals (the paper's 440 m run)."""
     config, ev = bench.config, bench.config.eval
     world = eval_world(config, "park", ev.world_seed + 3, size_m=ev.extended_world_size_m)
     task = extended_task(world, config, ev.extended_goals)
-    log(f"extended: {ev.extended_goals} goals, reference {polyline_length(task.reference):.0f} m")
-    run = run_tasks(bench, world, trained.planners["vrlpap"], [task], 1, ev.extended_s, bench.keys["extended"])[0][0]
-    metrics = {"length_m": run["driven_m"], "reference_length_m": polyline_length(task.reference),
-               "goals": ev.extended_goals, "reached_all": run["reached"], "interventions": run["interventions"],
-               "within_1m_fraction": within_fraction(run["trajectory"], task.reference, ev.within_m),
-               "duration_s": run["duration_s"]}
-    return {"world": world, "task": task, "run": run, "metrics": metrics}
+    reference_m = polyline_length(task.reference)
+    log(f"extended: {ev.extended_goals} goals, reference {reference_m:.0f} m")
+    runs, metrics = {}, {}
+    for name in PLANNERS:
+        log(f"extended: {name}")
+        run = run_tasks(bench, world, trained.planners[name], [task], 1, ev.extended_s, bench.keys["extended"])[0][0]
+        m = trial_metrics(run, task, world, ev.within_m)
+        runs[name] = run
+        metrics[name] = {"length_m": run["driven_m"], "reference_length_m": reference_m, "goals": ev.extended_goals,
+                         "reached_all": run["reached"], "interventions": run["interventions"],
+                         "within_1m_fraction": m["within_1m_fraction"], "duration_s": run["duration_s"],
+                         "hausdorff_m": m["hausdorff_m"], "hausdorff_max_m": m["hausdorff_max_m"],
+                         "off_path_s": m["off_path_s"], "cdf": m["cdf"]}
+    return {"world": world, "task": task, "runs": runs, "metrics": metrics}
 
 
 def _merge_cdfs(cdfs: list[dict], weights: list[int]) -> dict:

@@ -9,11 +9,21 @@ Hausdorff distance, two forms (both reported):
 Directed distances are taken to the reference *polyline* (segments, not only its vertices),
 so they do not depend on how densely the reference was sampled; for densely sampled curves
 both agree with scipy.spatial.distance.directed_hausdorff (tested).
+
+Driven motion only: when the safety operator intervenes it carries the robot back onto the
+reference, and that jump is not driving. `split_at_carries` cuts a trajectory into the pieces
+the wheels drove; `driven_metrics` measures Hausdorff (both forms), the distance CDF, the share
+within x m and off-path seconds over those pieces, so a carry can never lend a planner the
+stretch of reference it skipped. Point samples for the CDF are taken every `spacing_m` along each
+piece (the share is "of the distance driven", as in the paper's extended run), so neither a
+robot standing still nor the carried jump adds samples.
 """
 
 from __future__ import annotations
 
 import numpy as np
+
+from vrlpap_jax.geometry import points_every
 
 
 def point_to_polyline_distance(points: np.ndarray, polyline: np.ndarray) -> np.ndarray:
@@ -88,6 +98,61 @@ def off_path_seconds(times_s: np.ndarray, classes: np.ndarray, avoided: np.ndarr
         return 0.0
     dt = np.diff(times_s)
     return float(np.sum(dt[np.asarray(avoided)[np.asarray(classes[:-1], dtype=int)]]))
+
+
+REFERENCE_SPACING_M = 0.02  # reference samples for h(reference, driven): exact to 1 cm
+
+
+def split_at_carries(points: np.ndarray, carried: np.ndarray) -> list[np.ndarray]:
+    """Pieces of a trajectory (N, 2) the wheels drove: cut after each step i -> i + 1 with
+    carried[i] (N - 1,) bool (the operator moved the robot). Every point is in exactly one piece."""
+    points = np.asarray(points, dtype=float)
+    carried = np.asarray(carried, dtype=bool)
+    if carried.shape != (max(len(points) - 1, 0),):
+        raise ValueError(f"carried must have one flag per step ({len(points) - 1}), got {carried.shape}")
+    return np.split(points, np.flatnonzero(carried) + 1)
+
+
+def driven_samples(pieces: list[np.ndarray], spacing_m: float = 0.1) -> np.ndarray:
+    """(S, 2) points every `spacing_m` along each piece (ends kept), never across a carry. A piece
+    the robot did not move along counts once, so a run that never moved still has samples."""
+    return np.concatenate([points_every(p, spacing_m) for p in pieces if len(p)])
+
+
+def piece_distances(points: np.ndarray, pieces: list[np.ndarray]) -> np.ndarray:
+    """(N,) distance from each point (N, 2) to the nearest driven piece (each its own polyline)."""
+    return np.min([point_to_polyline_distance(points, p) for p in pieces if len(p)], axis=0)
+
+
+def driven_hausdorff(pieces: list[np.ndarray], reference: np.ndarray,
+                     reference_spacing_m: float = REFERENCE_SPACING_M) -> dict[str, float]:
+    """`hausdorff` over the driven pieces: the reference stretch a carry skipped is as far from the
+    trajectory as the nearest driven piece, not on a segment the operator's jump drew. h(ref, pieces)
+    is taken from reference points every `reference_spacing_m` (not only its vertices), so it is
+    exact to within half that spacing however sparse the reference's vertices are."""
+    forward = max(directed_hausdorff_m(p, reference) for p in pieces if len(p))
+    reference_points = points_every(np.asarray(reference, float), reference_spacing_m)
+    backward = float(piece_distances(reference_points, pieces).max())
+    return {"hausdorff_m": forward + backward, "hausdorff_max_m": max(forward, backward)}
+
+
+def driven_metrics(pieces: list[np.ndarray], reference: np.ndarray, within_m: float = 1.0,
+                   spacing_m: float = 0.1) -> dict:
+    """Hausdorff (both forms), the distance CDF and the share within `within_m` over the driven
+    pieces (samples every `spacing_m` of driving)."""
+    samples = driven_samples(pieces, spacing_m)
+    return {**driven_hausdorff(pieces, reference), "cdf": distance_cdf(samples, reference),
+            "within_fraction": within_fraction(samples, reference, within_m)}
+
+
+def driven_off_path_seconds(times_s: np.ndarray, classes: np.ndarray, avoided: np.ndarray,
+                            carried: np.ndarray) -> float:
+    """`off_path_seconds` without the carried steps (the robot was in the operator's hands)."""
+    times_s = np.asarray(times_s, dtype=float)
+    if len(times_s) < 2:
+        return 0.0
+    on_avoided = np.asarray(avoided)[np.asarray(classes[:-1], dtype=int)]
+    return float(np.sum(np.diff(times_s)[on_avoided & ~np.asarray(carried, dtype=bool)]))
 
 
 def summarize_metrics(rows: list[dict], keys: tuple[str, ...]) -> dict[str, dict[str, float]]:
