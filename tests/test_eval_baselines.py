@@ -1,21 +1,32 @@
 """Baselines: the annotated navigation graph and the segmentation classifier."""
 
+import dataclasses
+
 import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
 
+from sim.config import load_experiment_config
 from sim.eval.baselines import (
     SegmentationConfig,
     graph_route,
+    labelled_set,
     lookahead_goal,
     navigation_graph,
+    segmentation_classes,
     segmentation_cost_fn,
     train_classifier,
 )
-from sim.world.worlds import make_world, sample_start_goal, terrain_at
+from sim.eval.evaluation import eval_world, labelled_worlds
+from sim.world import env
+from sim.world.worlds import DEFAULT_COSTS, WORLD_NAMES, make_world, sample_start_goal, terrain_at, world_class_names
+from vrlpap_jax.calibration import calibration_from_config
+from vrlpap_jax.errors import VrlpapError
 from vrlpap_jax.geometry import polyline_length
 from vrlpap_jax.models import ModelConfig
+
+WORLD_TERRAIN = tuple(dict.fromkeys(n for kind in WORLD_NAMES for n in world_class_names(kind)))
 
 
 @pytest.fixture(scope="module")
@@ -58,3 +69,43 @@ def test_segmentation_classifier_learns_textures_and_maps_them_to_costs():
     cost = jax.jit(segmentation_cost_fn(s, model, [0.1, 2.0]))
     c = np.asarray(cost(params, jnp.asarray(patches)))
     assert np.mean(c[:n] == np.float32(0.1)) > 0.95 and np.mean(c[n:] == np.float32(2.0)) > 0.95
+
+
+def test_segmentation_table_is_a_persons_and_lacks_evaluation_terrain():
+    names, costs = segmentation_classes(SegmentationConfig(), WORLD_TERRAIN)
+    assert {"shrubs", "brick", "novel"}.isdisjoint(names)  # it must call them something it knows
+    assert any(DEFAULT_COSTS[n] != c for n, c in zip(names, costs, strict=True))  # not the hidden costs
+    assert segmentation_classes(SegmentationConfig(class_costs=("grass=1", "dirt=0.5")), WORLD_TERRAIN) == (
+        ("grass", "dirt"), (1.0, 0.5))
+    for bad, match in ((("grass=1",), "at least two"), (("grass=-1", "dirt=0"), ">= 0"),
+                       (("grass", "dirt=0"), "NAME=VALUE"), (("lava=1", "dirt=0"), "unknown terrain class")):
+        with pytest.raises(VrlpapError, match=match):
+            segmentation_classes(SegmentationConfig(class_costs=bad), WORLD_TERRAIN)
+
+
+def test_labelled_site_is_not_the_evaluation_site_and_cost_overrides_do_not_reach_it():
+    cfg = load_experiment_config("tiny", ["eval.segmentation.worlds_per_kind=1", "sim.costs=['grass=9.0']"])
+    worlds = labelled_worlds(cfg)
+    evaluation = eval_world(cfg, "campus", cfg.eval.world_seed)
+    assert [w.name for w in worlds] == ["campus", "park"]
+    assert all(int(w.seed) not in range(cfg.eval.world_seed, cfg.eval.world_seed + 4) for w in worlds)
+    campus = worlds[0]
+    assert not np.array_equal(np.asarray(campus.texture_mips), np.asarray(evaluation.texture_mips))  # other samples
+    assert float(campus.class_costs[campus.class_id("grass")]) == DEFAULT_COSTS["grass"]  # --cost: demonstrator only
+    clash = dataclasses.replace(cfg.eval.segmentation, labelled_seed=cfg.eval.world_seed + 2)
+    with pytest.raises(VrlpapError, match="share seeds"):
+        labelled_worlds(dataclasses.replace(cfg, eval=dataclasses.replace(cfg.eval, segmentation=clash)))
+
+
+def test_labelled_set_has_only_the_tables_classes():
+    """Frames rendered in a campus (which has shrubs, brick and flowers): every label indexes the
+    table's classes (patches of classes not in it are dropped), and more than one class is seen."""
+    cfg = load_experiment_config("tiny")
+    calibration = calibration_from_config(cfg.camera)
+    sim = env.make_sim(cfg.sim, calibration)
+    world = make_world("campus", seed=5, size_m=20.0, max_obstacles=16, texture_px=64, texture_seed=1)
+    names = ("pavers", "concrete", "grass", "mulch", "dirt")
+    patches, labels = labelled_set(sim.rays, sim.render, calibration.camera(), [world], names, cfg.tiles, 6,
+                                   cfg.eval.segmentation.purity_points, jax.random.key(0))
+    assert patches.shape[0] == labels.shape[0] > 20 and patches.dtype == np.uint8
+    assert set(labels.tolist()) <= set(range(len(names))) and len(set(labels.tolist())) >= 2

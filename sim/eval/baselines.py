@@ -1,8 +1,13 @@
 """Baselines of the closed-loop evaluation (world side: they read ground truth, VRL-PAP does not).
 
-- Segmentation: a supervised per-patch terrain classifier with f_vis's backbone, trained on the
-  simulator's ground-truth labels of the known classes, with hand-assigned class costs. It can
-  only answer with a class it was trained on, so novel terrain gets some known class's cost.
+- Segmentation: a supervised per-patch terrain classifier with f_vis's backbone, as the paper's
+  (a network pre-trained on another site's labelled images, with costs a person assigned): it is
+  trained on a labelled set rendered in worlds that are not the evaluation site (their own seeds
+  and other texture samples, `labelled_worlds`), for the classes of a hand-written cost table
+  (`SegmentationConfig.class_costs`), which lacks some terrain of the evaluation worlds (shrubs,
+  brick, the novel terrain). It can only answer with a class of that table, so unknown terrain
+  gets some known class's cost. The table is a person's, not the demonstrator's hidden costs, and
+  `--cost` (which changes the demonstrator) does not touch it.
 - Annotated geometric: the pure geometric planner steered along a navigation graph drawn on the
   world's paths (the centre lines of the sidewalk or trail classes a person would annotate).
 """
@@ -21,8 +26,11 @@ from scipy.sparse import coo_matrix
 from scipy.sparse.csgraph import dijkstra
 from skimage.morphology import skeletonize
 
+from sim.world.render import RenderSpec, render_rays
+from sim.world.textures import parse_assignments
 from sim.world.worlds import World, obstacle_distance, terrain_at, world_bounds
 from vrlpap_jax.camera import Camera
+from vrlpap_jax.errors import VrlpapError
 from vrlpap_jax.geometry import base_to_world, points_every
 from vrlpap_jax.models import ModelConfig, VisualEmbedding
 from vrlpap_jax.projection import PatchSpec, extract_patches
@@ -34,12 +42,72 @@ ANNOTATED_PATH_CLASSES = {"campus": ("pavers", "concrete", "brick"), "park": ("d
 # --------------------------------------------------------------------------- segmentation
 
 
+# A person's table (cost per metre) for the classes of the labelled set: sidewalk cheap, dirt
+# fine, vegetation and mud costly, flowers very costly. It has no entry for shrubs, brick or the
+# novel terrain (the labelled set has no such class, as RUGD had no short shrubs in the paper).
+SEGMENTATION_CLASS_COSTS = ("pavers=0.2", "concrete=0.2", "dirt=0.6", "grass=1.0", "mulch=1.0", "mud=3.0",
+                            "flowers=10.0")
+
+
 @dataclasses.dataclass(frozen=True)
 class SegmentationConfig:
     steps: int = 600  # optimiser steps
     batch_size: int = 256  # labelled patches per step
     learning_rate: float = 1e-3  # Adam
     purity_points: int = 3  # samples per side checked for a single class under a training patch
+    class_costs: tuple[str, ...] = SEGMENTATION_CLASS_COSTS  # NAME=COST: the classes it knows and a person's costs
+    labelled_worlds: tuple[str, ...] = ("campus", "park")  # world kinds of the labelled set
+    worlds_per_kind: int = 2  # labelled worlds of each kind
+    labelled_seed: int = 50_000  # their seeds: labelled_seed + i (never an evaluation or demo world's)
+    labelled_texture_seed: int = 1  # their texture samples (every other world uses texture seed 0)
+    frames_per_world: int = 40  # labelled camera frames rendered in each, at random poses on free ground
+
+
+def segmentation_classes(config: SegmentationConfig, known_names: Sequence[str]) -> tuple[tuple[str, ...],
+                                                                                         tuple[float, ...]]:
+    """(class names, costs) of the hand-written table `config.class_costs`. Raises VrlpapError naming
+    the field for a malformed entry, an unknown class, a negative cost or an empty table."""
+    field = "eval.segmentation.class_costs"
+    table = parse_assignments(config.class_costs, field, float, known_names)
+    if not table:
+        raise VrlpapError(f"{field}: expected at least two NAME=COST entries, got none")
+    for name, cost in table.items():
+        if cost < 0:
+            raise VrlpapError(f"{field} {name}={cost}: costs must be >= 0")
+    if len(table) < 2:
+        raise VrlpapError(f"{field}: expected at least two NAME=COST entries (a classifier needs two classes)")
+    return tuple(table), tuple(table.values())
+
+
+def labelled_poses(world: World, num: int, rng: np.random.Generator, clearance_m: float = 0.6) -> np.ndarray:
+    """(num, 3) random poses at least clearance_m from every obstacle and 1 m inside the world."""
+    x0, y0, x1, y1 = world_bounds(world)
+    poses = []
+    while len(poses) < num:
+        xy = rng.uniform([x0 + 1.0, y0 + 1.0], [x1 - 1.0, y1 - 1.0], (4 * num, 2))
+        free = np.asarray(obstacle_distance(world, jnp.asarray(xy, jnp.float32))) >= clearance_m
+        poses += [np.array([x, y, rng.uniform(-np.pi, np.pi)]) for x, y in xy[free]]
+    return np.asarray(poses[:num], np.float32)
+
+
+def labelled_set(rays, render: RenderSpec, camera: Camera, worlds: Sequence[World], class_names: Sequence[str],
+                 tiles, frames_per_world: int, purity_points: int, key: jax.Array) -> tuple[np.ndarray, np.ndarray]:
+    """Labelled patches (N, S, S, 3) uint8 and labels (N,) int32 indexing class_names: frames rendered
+    at random free poses in `worlds`, cut into tiles, kept where a single class lies under the tile;
+    tiles of a class not in class_names are dropped (the labelled set has no such class)."""
+    rng = np.random.default_rng(np.asarray(jax.random.key_data(key)).ravel().tolist())
+    frame = jax.jit(lambda w, pose, k: render_rays(rays, w, pose, k, render))
+    patches, labels = [], []
+    for world, world_key in zip(worlds, jax.random.split(key, len(worlds)), strict=True):
+        poses = labelled_poses(world, frames_per_world, rng)
+        frames = np.stack([np.asarray(frame(world, jnp.asarray(p), k))
+                           for p, k in zip(poses, jax.random.split(world_key, len(poses)), strict=True)])
+        p, c = labelled_tiles(camera, frames, poses, world, tiles.centres(), tiles.patch, purity_points)
+        names = np.asarray(world.class_names)[c]
+        known = np.isin(names, class_names)
+        patches.append(p[known])
+        labels.append(np.array([list(class_names).index(n) for n in names[known]], np.int32))
+    return np.concatenate(patches), np.concatenate(labels)
 
 
 def classifier_functions(patch_px: int, model: ModelConfig, num_classes: int):

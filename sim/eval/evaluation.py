@@ -5,7 +5,8 @@
 1. demos: the hidden-preference demonstrator drives `eval.train_demos` episodes in each kind of
    world of `eval.train_worlds` (simulated in memory, `sim.demos.generate`);
 2. training: VRL-PAP (f_vis + J_c, `vrlpap_jax.training`) on those demos, unlabelled; the
-   segmentation baseline (same backbone) on their ground-truth terrain labels;
+   segmentation baseline (same backbone) on a labelled set of its own site (other worlds and
+   texture samples, a class list without some evaluation terrain, a person's cost table);
 3. Table 1: four evaluation trajectories in a campus world the training never saw (start, goal
    and the demonstrator's reference route), `eval.trials` trials each, for every planner:
    VRL-PAP, segmentation, annotated geometric (navigation graph) and pure geometric, all driving
@@ -39,15 +40,16 @@ from sim.demos.demonstrator import Episode, choose_episodes, cost_grid, grid_gra
 from sim.demos.generate import generate_in_memory, plan_demos, world_options
 from sim.eval.baselines import (
     graph_route,
-    labelled_tiles,
+    labelled_set,
     navigation_graph,
+    segmentation_classes,
     segmentation_cost_fn,
     train_classifier,
 )
 from sim.eval.episode import EpisodeSpec, closed_loop_config, episode_inputs, episode_spec, episode_summary, run_episode
 from sim.eval.metrics import avoided_classes, driven_metrics, driven_off_path_seconds
 from sim.world import env
-from sim.world.worlds import DEFAULT_COSTS, World, make_world, terrain_at
+from sim.world.worlds import WORLD_NAMES, World, make_world, terrain_at, world_class_names
 from vrlpap_jax.calibration import calibration_from_config
 from vrlpap_jax.config import save_config
 from vrlpap_jax.errors import VrlpapError
@@ -277,28 +279,43 @@ def simulate_demos(config, kind: str, num: int, seed: int, episode_s: float | No
     return generate_in_memory(plan), worlds
 
 
-def train_segmentation(config, demos, worlds: dict, class_names: tuple[str, ...], camera, key) -> dict:
-    """The supervised baseline: labelled tiles from the demos' ground truth, then a classifier."""
-    tiles = config.tiles
-    centres = tiles.centres()
-    patches, labels = [], []
-    for demo in demos:
-        gt = demo.ground_truth()
-        world = worlds[int(gt["world_seed"])]
-        stride = max(1, demo.num_frames // 40)
-        idx = np.arange(0, demo.num_frames, stride)
-        p, c = labelled_tiles(camera, demo.frames(idx), gt["true_poses"][idx], world, centres, tiles.patch,
-                              config.eval.segmentation.purity_points)
-        names = np.asarray(world.class_names)[c]
-        patches.append(p)
-        labels.append(np.array([class_names.index(n) for n in names], np.int32))
-    patches, labels = np.concatenate(patches), np.concatenate(labels)
-    params, losses = train_classifier(patches, labels, len(class_names), config.model, config.eval.segmentation, key)
-    costs = [DEFAULT_COSTS[n] for n in class_names]  # hand-assigned: a person's costs for the known classes
-    cost = segmentation_cost_fn(tiles.patch.size_px, config.model, costs)
+def labelled_worlds(config) -> list[World]:
+    """The segmentation baseline's labelled site: `worlds_per_kind` worlds of each kind in
+    `eval.segmentation.labelled_worlds`, with their own seeds and texture samples. Raises VrlpapError
+    if a seed is one of the evaluation worlds' (eval.world_seed + 0..3)."""
+    seg, ev = config.eval.segmentation, config.eval
+    seeds = [seg.labelled_seed + i for i in range(seg.worlds_per_kind)]
+    evaluation_seeds = set(range(ev.world_seed, ev.world_seed + 4))
+    if evaluation_seeds & set(seeds):
+        raise VrlpapError(f"eval.segmentation.labelled_seed {seg.labelled_seed}: its worlds would share seeds "
+                          f"with the evaluation worlds ({sorted(evaluation_seeds)}); expected another seed")
+    return [make_world(kind, seed, texture_seed=seg.labelled_texture_seed,
+                       **world_options(dataclasses.replace(config.sim, world=kind, costs=())))
+            for kind in seg.labelled_worlds for seed in seeds]
+
+
+def train_segmentation(config, sim: env.Sim, camera, key) -> dict:
+    """The supervised baseline as in the paper: a classifier trained on a labelled set that is not the
+    evaluation site (`labelled_worlds`), for the classes of a person's cost table, with that table's
+    costs (never the demonstrator's hidden ones; `--cost` changes only the demonstrator)."""
+    seg = config.eval.segmentation
+    known = tuple(dict.fromkeys(n for kind in WORLD_NAMES for n in world_class_names(kind)))
+    class_names, costs = segmentation_classes(seg, known)
+    worlds = labelled_worlds(config)
+    data_key, train_key = jax.random.split(key)
+    patches, labels = labelled_set(sim.rays, sim.render, camera, worlds, class_names, config.tiles,
+                                   seg.frames_per_world, seg.purity_points, data_key)
+    if len(np.unique(labels)) < 2:
+        raise VrlpapError(f"eval.segmentation: the labelled set has patches of {len(np.unique(labels))} class(es) "
+                          f"of {class_names}; expected at least two (more frames_per_world or worlds_per_kind)")
+    params, losses = train_classifier(patches, labels, len(class_names), config.model, seg, train_key)
+    cost = segmentation_cost_fn(config.tiles.patch.size_px, config.model, costs)
     counts = np.bincount(labels, minlength=len(class_names))
+    evaluation_classes = set(world_class_names("campus")) | set(world_class_names("park"))
     return {"params": params, "cost": cost, "class_names": class_names, "class_costs": costs,
             "label_counts": dict(zip(class_names, counts.tolist(), strict=True)),
+            "unknown_classes": sorted(evaluation_classes - set(class_names)),
+            "labelled_worlds": [f"{w.name} seed {int(w.seed)}" for w in worlds],
             "final_loss": float(losses[-20:].mean())}
 
 
@@ -380,16 +397,18 @@ def train_contenders(bench: Bench) -> Trained:
     train(config, demos, run_dir)
     vrlpap_run = load_run(run_dir)
     timings["train_s"] = time.time() - t
-    class_names = tuple(dict.fromkeys(n for w in worlds.values() for n in w.class_names))
-    log(f"training the segmentation baseline on ground-truth labels of {len(class_names)} classes")
+    log("training the segmentation baseline on its own labelled site")
     t = time.time()
-    segmentation = train_segmentation(config, demos, worlds, class_names, bench.camera, bench.keys["segmentation"])
+    segmentation = train_segmentation(config, bench.sim, bench.camera, bench.keys["segmentation"])
     timings["segmentation_s"] = time.time() - t
     tiles = training_tiles(config, bench.camera, demos)
     planners = contenders(config, bench.camera, vrlpap_run, segmentation, tiles)
     log(f"cost calibration: {planners['vrlpap'].calibration} (VRL-PAP), {planners['segmentation'].calibration}")
     summary = {"demos": len(demos), "driving_s": float(sum(d.duration_s for d in demos)),
-               "worlds": list(ev.train_worlds), "segmentation_labels": segmentation["label_counts"]}
+               "worlds": list(ev.train_worlds), "segmentation_labels": segmentation["label_counts"],
+               "segmentation_costs": dict(zip(segmentation["class_names"], segmentation["class_costs"], strict=True)),
+               "segmentation_unknown": segmentation["unknown_classes"],
+               "segmentation_worlds": segmentation["labelled_worlds"]}
     return Trained(demos, worlds, run_dir, vrlpap_run, segmentation, planners, tiles, summary)
 
 
