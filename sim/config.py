@@ -17,6 +17,8 @@ import numpy as np
 
 from sim.eval.baselines import SegmentationConfig
 from sim.eval.operator import OperatorConfig
+from sim.eval.route import RouteConfig
+from sim.world.lidar import LidarNoise
 from sim.world.odometry import OdometryNoise
 from sim.world.render import RenderSpec
 from vrlpap_jax.config import RobotConfig, load_config
@@ -68,7 +70,8 @@ class SimConfig:
     demonstrator: DemonstratorConfig = DemonstratorConfig()  # the hidden-preference driver
     render: RenderSpec = RenderSpec()  # camera renderer settings, incl. exposure variation (sim/render.py)
     lidar: LidarSpec = LidarSpec(num_beams=180, angle_max_rad=float(np.pi * (1 - 2 / 180)))  # 2-D scan
-    odometry: OdometryNoise = OdometryNoise()  # wheel-odometry drift model (sim/odometry.py)
+    odometry: OdometryNoise = OdometryNoise()  # wheel-odometry drift, terrain-dependent slip (sim/world/odometry.py)
+    lidar_noise: LidarNoise = LidarNoise()  # lidar range noise and dropouts, drawn per scan (sim/world/lidar.py)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -81,7 +84,8 @@ class EvalConfig:
     trajectories: int = 4  # evaluation trajectories in campus (Table 1)
     trials: int = 2  # trials per trajectory and planner (sensor noise, exposure and odometry differ)
     trajectory_s: float = 60.0  # time limit of one evaluation trajectory
-    carrot_m: float = 2.0  # annotated geometric: look-ahead along its navigation-graph route
+    carrot_m: float = 2.0  # every planner: look-ahead of the carrot along its global route (sim/eval/route.py)
+    route: RouteConfig = RouteConfig()  # the unannotated occupancy route of VRL-PAP, pure geometric, segmentation
     operator: OperatorConfig = OperatorConfig()  # interventions: collision, unsafe terrain, no progress
     segmentation: SegmentationConfig = SegmentationConfig()  # the supervised baseline's training
     park_trajectories: int = 2  # park trajectories for the distance CDF

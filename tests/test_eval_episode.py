@@ -68,3 +68,30 @@ def test_reaches_a_goal_on_open_ground_and_intervenes_on_unsafe_terrain(setup):
     after = np.asarray(bad.pose)[first + 1, :2]
     assert np.linalg.norm(after - start_bad[:2]) > 1.0
     assert np.all(np.isfinite(np.asarray(log.pose)))
+
+
+def facing_an_obstacle(world):
+    """A start 2.5 m west of a tree or box (on free ground, facing it) and a goal 3 m east of it."""
+    kinds = np.asarray(world.obstacle_kind)
+    for xy in np.asarray(world.obstacle_xy)[kinds != 0]:
+        start = np.array([xy[0] - 2.5, xy[1], 0.0])
+        goal = np.array([xy[0] + 3.0, xy[1] + 0.5])
+        ends = jnp.asarray(np.stack([start[:2], goal]), jnp.float32)
+        x0, _, x1, _ = world_bounds(world)
+        inside = x0 + 1 < start[0] and goal[0] < x1 - 1
+        if inside and float(obstacle_distance(world, ends).min()) > 0.8:
+            return start, goal
+    raise AssertionError("no obstacle with free ground on both sides in the test world")
+
+
+def test_trials_differ_by_their_sensor_noise(setup):
+    """The same start and goal with two trial keys: the lidar's noise and dropouts differ, so even the
+    geometric planner (which reads only the scan) drives two different trajectories."""
+    world, run = setup
+    start, goal = facing_an_obstacle(world)
+    ref = np.stack([start[:2], goal])
+    inputs = episode_inputs([start, start], [goal[None], goal[None]], [ref, ref],
+                            jax.random.split(jax.random.key(1), 2))
+    log = jax.device_get(run(inputs))
+    a, b = np.asarray(log.pose[0]), np.asarray(log.pose[1])
+    assert np.max(np.linalg.norm(a[:, :2] - b[:, :2], axis=1)) > 1e-3

@@ -234,3 +234,62 @@ def test_odometry_step_matches_numpy_composition():
     c, s = np.cos(0.5), np.sin(0.5)
     expected = [1.0 + c * reported[0] - s * reported[1], 2.0 + s * reported[0] + c * reported[1], 0.5 + reported[2]]
     np.testing.assert_allclose(got, expected, atol=1e-6)
+
+
+NOISE = ld.LidarNoise(range_std_m=0.05, dropout_rate=0.1)
+
+
+def numpy_noisy_ranges(ranges, normal, uniform, noise, range_max):
+    """The noise model written in NumPy from the same standard draws."""
+    noisy = np.clip(ranges + noise.range_std_m * normal, 0.0, range_max)
+    keep = (ranges < range_max) & (uniform >= noise.dropout_rate)
+    return np.where(keep, noisy, range_max)
+
+
+def test_lidar_noise_matches_numpy_from_the_same_draws(base, scan):
+    world = world_with(base, [(wl.CYLINDER, 3.0, 0.0, 0.5, 0.5, 0.0)])
+    truth = np.asarray(scan(world, jnp.array([0.0, 0.0, 0.0]), SPEC))
+    key = jax.random.key(5)
+    got = np.asarray(jax.jit(ld.noisy_ranges, static_argnums=(2, 3))(key, jnp.asarray(truth), NOISE, SPEC.range_max_m))
+    range_key, drop_key = jax.random.split(key)
+    normal = np.asarray(jax.random.normal(range_key, truth.shape))
+    uniform = np.asarray(jax.random.uniform(drop_key, truth.shape))
+    np.testing.assert_allclose(got, numpy_noisy_ranges(truth, normal, uniform, NOISE, SPEC.range_max_m), atol=1e-6)
+
+
+def test_lidar_noise_statistics():
+    """20,000 scans of 90 beams, 2/3 of them returns at 3 m: dropouts are lost at the configured rate
+    (within 5 binomial sigmas), kept returns have mean 3 m and std range_std_m, misses stay misses."""
+    truth = jnp.where(jnp.arange(90) < 60, 3.0, SPEC.range_max_m)
+    keys = jax.random.split(jax.random.key(0), 20_000)
+    scans = np.asarray(jax.jit(jax.vmap(ld.noisy_ranges, in_axes=(0, None, None, None)), static_argnums=(2, 3))(
+        keys, truth, NOISE, SPEC.range_max_m))
+    hits, misses = scans[:, :60], scans[:, 60:]
+    assert np.all(misses == SPEC.range_max_m)
+    lost = hits == SPEC.range_max_m
+    n, p = lost.size, NOISE.dropout_rate
+    assert abs(lost.mean() - p) < 5 * np.sqrt(p * (1 - p) / n)
+    kept = hits[~lost] - 3.0
+    sigma = NOISE.range_std_m
+    assert abs(kept.mean()) < 5 * sigma / np.sqrt(kept.size)
+    assert kept.std() == pytest.approx(sigma, rel=5 * np.sqrt(2 / kept.size))  # std of the sample std ~ sigma/sqrt(2n)
+    perfect = ld.noisy_ranges(keys[0], truth, ld.LidarNoise(0.0, 0.0), SPEC.range_max_m)
+    np.testing.assert_array_equal(np.asarray(perfect), np.asarray(truth))
+
+
+def test_odometry_slips_more_on_grass_and_mud_than_on_pavers():
+    """The slip factor against its formula in NumPy over the worlds' friction table, and the noise it
+    scales: the along-track error std of 4,000 one-metre steps is slip x translation_std on each ground."""
+    noise = od.OdometryNoise()
+    friction = {c: wl.DEFAULT_FRICTION[c] for c in ("pavers", "grass", "mud")}
+    slip = {c: float(od.slip_factor(jnp.float32(f), noise)) for c, f in friction.items()}
+    for c, f in friction.items():
+        assert slip[c] == pytest.approx(1 + noise.slip_gain * (1 / f - 1), rel=1e-6)
+    assert slip["pavers"] == pytest.approx(1.0) and slip["mud"] > slip["grass"] > 1.5 * slip["pavers"]
+    keys = jax.random.split(jax.random.key(1), 4000)
+    step = jnp.array([1.0, 0.0, 0.0])
+    delta = jax.jit(jax.vmap(od.noisy_delta, in_axes=(0, None, None, None)), static_argnums=2)
+    for s in slip.values():
+        forward = np.asarray(delta(keys, step, noise, jnp.float32(s)))[:, 0] - 1.0
+        assert forward.mean() == pytest.approx(s * noise.scale_bias, abs=5 * s * noise.translation_std_per_sqrt_m / 63)
+        assert forward.std() == pytest.approx(s * noise.translation_std_per_sqrt_m, rel=0.06)

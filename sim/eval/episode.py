@@ -16,8 +16,9 @@ The robot moves for one control period; then the operator (if any) checks for a 
 (footprint against the obstacles), unsafe terrain or a lack of progress and, if it steps in,
 puts the robot back on the reference path and resets the planner's memory, as a carried
 robot's odometry would jump. Goals are visited in order; the episode is done when the last is
-reached. The annotated-geometric baseline steers with a carrot on a guide path
-(`EpisodeInputs.carrot_m`) instead of the goal itself. With `EpisodeSpec.pictures` the log also
+reached. With `EpisodeInputs.carrot_m` > 0 the planner steers to a carrot on a guide path (its
+global route, sim.eval.route) instead of the goal itself: the guide point carrot_m past the
+robot's progress along it, found near the progress so far (`guide_progress`). With `EpisodeSpec.pictures` the log also
 holds what people look at: a BEV of the frame the planner saw, its cost map and its arcs.
 """
 
@@ -39,7 +40,7 @@ from sim.eval.operator import (
     operator_init,
     operator_step,
     pose_on_reference,
-    project_to_reference,
+    reference_arclength,
 )
 from sim.world import env
 from sim.world.jackal import constants
@@ -172,20 +173,43 @@ class Carry(NamedTuple):
     operator: object  # sim.eval.operator state
     goal_index: jax.Array  # () int32
     done: jax.Array  # () bool
+    guide_m: jax.Array  # () float32 the carrot follower's progress along the guide
 
 
 def episode_start(sim: env.Sim, world: World, planner, inputs: EpisodeInputs) -> Carry:
     state, obs = env.reset(sim, world, inputs.start, inputs.key)
-    return Carry(state, obs, planner.init(), operator_init(), jnp.zeros((), jnp.int32), jnp.asarray(False))
+    return Carry(state, obs, planner.init(), operator_init(), jnp.zeros((), jnp.int32), jnp.asarray(False),
+                 jnp.zeros((), jnp.float32))
 
 
-def _steering_goal(inputs: EpisodeInputs, goal_world: jax.Array, position: jax.Array) -> jax.Array:
-    """The goal itself, or the carrot on the guide path (a dynamic choice, so that every geometric
-    planner shares one compile)."""
-    s, _ = project_to_reference(inputs.guide, position)
+# The carrot follower looks for the robot on its route only this far behind and ahead of its
+# progress so far, so a route that loops (around a park, back to the start) is not short-cut to its end.
+GUIDE_BEHIND_M = 2.0
+GUIDE_AHEAD_M = 10.0
+
+
+def guide_progress(guide: jax.Array, xy: jax.Array, progress_m: jax.Array, behind_m: float = GUIDE_BEHIND_M,
+                   ahead_m: float = GUIDE_AHEAD_M) -> jax.Array:
+    """() arc length of the point of the guide polyline (P, 2) nearest xy (2,), among the segments
+    that reach into [progress_m - behind_m, progress_m + ahead_m]."""
+    a, b = guide[:-1], guide[1:]
+    ab = b - a
+    t = jnp.clip(jnp.sum((xy - a) * ab, axis=1) / jnp.maximum(jnp.sum(ab * ab, axis=1), 1e-12), 0.0, 1.0)
+    d = jnp.linalg.norm(a + t[:, None] * ab - xy, axis=1)
+    arc = reference_arclength(guide)
+    window = (arc[1:] >= progress_m - behind_m) & (arc[:-1] <= progress_m + ahead_m)
+    i = jnp.argmin(jnp.where(window, d, jnp.inf))
+    return arc[i] + t[i] * (arc[i + 1] - arc[i])
+
+
+def _steering_goal(inputs: EpisodeInputs, goal_world: jax.Array, position: jax.Array,
+                   progress_m: jax.Array) -> tuple[jax.Array, jax.Array]:
+    """(The goal itself or the carrot on the guide path, the progress along the guide). A dynamic
+    choice, so that every geometric planner shares one compile; carrot_m = 0 steers to the goal."""
+    s = guide_progress(inputs.guide, position, progress_m)
     carrot = pose_on_reference(inputs.guide, s + inputs.carrot_m)[:2]
     near_goal = jnp.linalg.norm(goal_world - position) < inputs.carrot_m
-    return jnp.where((inputs.carrot_m > 0) & ~near_goal, carrot, goal_world)
+    return jnp.where((inputs.carrot_m > 0) & ~near_goal, carrot, goal_world), s
 
 
 def _pictures(spec: PictureSpec, camera: Camera, planner, frame, pstate) -> Pictures:
@@ -198,9 +222,9 @@ def _pictures(spec: PictureSpec, camera: Camera, planner, frame, pstate) -> Pict
 def tick(sim: env.Sim, world: World, planner, params, spec: EpisodeSpec, inputs: EpisodeInputs, carry: Carry,
          camera: Camera | None = None) -> tuple[Carry, EpisodeLog]:
     """One control period: plan on what the robot senses, move, let the operator step in, log."""
-    state, obs, pstate, op, goal_i, done = carry
+    state, obs, pstate, op, goal_i, done, guide_m = carry
     odom = obs.odom_pose
-    goal_world = _steering_goal(inputs, inputs.goals[goal_i], obs.true_pose[:2])
+    goal_world, guide_m = _steering_goal(inputs, inputs.goals[goal_i], obs.true_pose[:2], guide_m)
     goal_odom = base_to_world(obs.odom_pose, world_to_base(obs.true_pose, goal_world))
     pstate, command = planner.step(params, pstate, obs.frame, obs.odom_pose, obs.scan, goal_odom)
     command = jnp.where(done, 0.0, command)
@@ -227,7 +251,7 @@ def tick(sim: env.Sim, world: World, planner, params, spec: EpisodeSpec, inputs:
     goal_i = jnp.where(reached & (goal_i < last), goal_i + 1, goal_i)
     log = EpisodeLog(pose=pose, odom=odom, terrain=terrain_at(world, pose[:2]), command=command, collision=collision,
                      intervention=reason, done=done, time_s=moved.time_s, pictures=pictures)
-    return Carry(state, obs, pstate, op, goal_i, done), log
+    return Carry(state, obs, pstate, op, goal_i, done, guide_m), log
 
 
 def run_ticks(sim: env.Sim, world: World, planner, params, spec: EpisodeSpec, inputs: EpisodeInputs, carry: Carry,

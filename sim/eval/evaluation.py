@@ -39,7 +39,6 @@ import numpy as np
 from sim.demos.demonstrator import Episode, choose_episodes, cost_grid, grid_graph, plan_route
 from sim.demos.generate import generate_in_memory, plan_demos, world_options
 from sim.eval.baselines import (
-    graph_route,
     labelled_set,
     navigation_graph,
     segmentation_classes,
@@ -48,6 +47,7 @@ from sim.eval.baselines import (
 )
 from sim.eval.episode import EpisodeSpec, closed_loop_config, episode_inputs, episode_spec, episode_summary, run_episode
 from sim.eval.metrics import avoided_classes, driven_metrics, driven_off_path_seconds
+from sim.eval.route import occupancy_graph, route_through, shortest_route
 from sim.world import env
 from sim.world.worlds import WORLD_NAMES, World, make_world, terrain_at, world_class_names
 from vrlpap_jax.calibration import calibration_from_config
@@ -125,8 +125,9 @@ class Contender:
     name: str
     planner: object
     params: object
-    carrot_m: float | None = None
+    carrot_m: float | None = None  # look-ahead of the carrot on its route (None: steers to the goal)
     calibration: dict | None = None  # cost statistics behind the planner's cost scale (`cost_statistics`)
+    route: str = "occupancy"  # its global route: "occupancy" (no terrain annotation) or "annotated"
 
 
 def training_tiles(config, camera, demos, frames_per_demo: int = 10) -> np.ndarray:
@@ -166,19 +167,33 @@ def contenders(config, camera, vrlpap_run, segmentation, tiles: np.ndarray) -> d
     """The four planners; the two with a terrain cost are calibrated on the same training tiles."""
     geometric = make_planner(config.planner, None, None, config.tiles)
 
+    carrot_m = config.eval.carrot_m  # one carrot follower for all four
+
     def with_cost(name, cost_fn, params):
         stats = cost_statistics(cost_fn, params, tiles)
         planner = make_planner(config.planner, camera, calibrated_cost_fn(cost_fn, config.planner.uncertainty_cost),
                                config.tiles)
-        return Contender(name, planner, {"model": params, **stats}, calibration=stats)
+        return Contender(name, planner, {"model": params, **stats}, carrot_m=carrot_m, calibration=stats)
 
     out = {
         "vrlpap": with_cost("vrlpap", vrlpap_run.cost, vrlpap_run.params),
         "segmentation": with_cost("segmentation", segmentation["cost"], segmentation["params"]),
-        "annotated_geometric": Contender("annotated_geometric", geometric, None, carrot_m=config.eval.carrot_m),
-        "pure_geometric": Contender("pure_geometric", geometric, None),
+        "annotated_geometric": Contender("annotated_geometric", geometric, None, carrot_m=carrot_m, route="annotated"),
+        "pure_geometric": Contender("pure_geometric", geometric, None, carrot_m=carrot_m),
     }
     return out
+
+
+def task_guides(world: World, route: str, tasks: list[Task], config) -> list[np.ndarray]:
+    """Each task's global route from its start through its goals: over the occupancy grid (no terrain
+    annotation, sim.eval.route) or the annotated navigation graph (the annotated baseline)."""
+    if route == "annotated":
+        nodes, adjacency = navigation_graph(world)
+    else:
+        nodes, adjacency = occupancy_graph(world, config.eval.route)
+    spacing = config.eval.route.spacing_m
+    return [route_through(lambda a, b: shortest_route(nodes, adjacency, a, b, spacing), t.start[:2], t.goals)
+            for t in tasks]
 
 
 @dataclasses.dataclass
@@ -198,10 +213,7 @@ def run_tasks(bench: Bench, world: World, contender: Contender, tasks: list[Task
               key: jax.Array) -> list[list[dict]]:
     """Every task x trial in one jitted vmap; returns summaries [task][trial]."""
     spec = episode_spec(bench.config, seconds)
-    guides = None
-    if contender.carrot_m is not None:
-        nodes, adjacency = navigation_graph(world)
-        guides = [graph_route(nodes, adjacency, t.start[:2], t.goals[-1], spacing_m=0.5) for t in tasks]
+    guides = None if contender.carrot_m is None else task_guides(world, contender.route, tasks, bench.config)
     starts, goals, refs, guide_list = [], [], [], []
     for i, t in enumerate(tasks):
         for _ in range(trials):
@@ -479,7 +491,7 @@ def adaptability(bench: Bench, trained: Trained) -> dict:
     vrlpap = trained.planners["vrlpap"]
     planners = {"initial": vrlpap,
                 "augmented": Contender("augmented", vrlpap.planner, {"model": augmented_run.params, **stats},
-                                       calibration=stats),
+                                       carrot_m=vrlpap.carrot_m, calibration=stats),
                 "segmentation": trained.planners["segmentation"]}
     metrics, runs = {}, {}
     for name, contender in planners.items():

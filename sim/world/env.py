@@ -13,7 +13,8 @@ Closed loop (for planners and evaluation; everything jit- and vmap-ready):
     batched = jax.vmap(env.step, in_axes=(None, world_in_axes(worlds), 0, 0))   # many robots
 
 `step` = `advance` (physics and odometry) then `sense` (camera, lidar); call them separately to
-skip rendering. The odometry pose starts at the true pose and drifts (sim.world.odometry); the true
+skip rendering. The odometry pose starts at the true pose and drifts (sim.world.odometry), more on
+slippery ground; the lidar has range noise and dropouts (sim.world.lidar.noisy_ranges); the true
 pose, velocity and terrain are ground truth for evaluation. `obs.frame` is what the robot's
 camera sees (sim.world.render, the calibration's lens distortion applied).
 
@@ -36,8 +37,8 @@ from flax import struct
 from mujoco import mjx
 
 from sim.world.jackal import PARK_HALF_SIZE, ModelIds, constants, load_model, park_position
-from sim.world.lidar import lidar_scan
-from sim.world.odometry import OdometryNoise, odometry_step
+from sim.world.lidar import LidarNoise, lidar_scan, noisy_ranges
+from sim.world.odometry import OdometryNoise, odometry_step, slip_factor
 from sim.world.render import CameraRays, RenderSpec, base_from_camera_of, camera_rays, render_rays
 from sim.world.worlds import BOX, CYLINDER, World, blend_at, obstacle_sdf, terrain_at, world_in_axes
 from vrlpap_jax.camera import Calibration
@@ -48,6 +49,8 @@ GRAVITY_MPS2 = 9.81
 # Speeds below this (m/s) get a rolling-resistance force that fades linearly to zero, so a robot at
 # rest is not pushed around by a force whose direction is undefined.
 RESISTANCE_FADE_MPS = 0.05
+# The frame's key folded with this draws the lidar noise (the renderer keeps the key as it was).
+LIDAR_NOISE_STREAM = 11
 
 
 # --------------------------------------------------------------------------- commands
@@ -274,6 +277,7 @@ class Sim:
     render: RenderSpec = struct.field(pytree_node=False)
     lidar: LidarSpec = struct.field(pytree_node=False)
     odometry: OdometryNoise = struct.field(pytree_node=False)
+    lidar_noise: LidarNoise = struct.field(pytree_node=False, default=LidarNoise(0.0, 0.0))
 
     @property
     def control_dt_s(self) -> float:
@@ -287,7 +291,7 @@ def make_sim(sim_config, calibration: Calibration) -> Sim:
                          sim_config.camera_hz)
     rays = jax.jit(camera_rays)(calibration.camera(), jnp.asarray(base_from_camera_of(calibration)))
     return Sim(robot=robot, rays=rays, render=sim_config.render, lidar=sim_config.lidar,
-               odometry=sim_config.odometry)
+               odometry=sim_config.odometry, lidar_noise=sim_config.lidar_noise)
 
 
 @struct.dataclass
@@ -324,11 +328,13 @@ def body_velocity(data: mjx.Data) -> jax.Array:
 
 
 def observe(sim: Sim, world: World, state: State, key: jax.Array) -> Observation:
-    """Renders the camera frame and the lidar scan at the robot's true pose."""
+    """Renders the camera frame and the lidar scan (with `sim.lidar_noise`) at the robot's true pose."""
     pose = true_pose(state.data)
+    scan = noisy_ranges(jax.random.fold_in(key, LIDAR_NOISE_STREAM), lidar_scan(world, pose, sim.lidar),
+                        sim.lidar_noise, sim.lidar.range_max_m)
     return Observation(
         true_pose=pose, odom_pose=state.odom_pose, velocity=body_velocity(state.data),
-        frame=render_rays(sim.rays, world, pose, key, sim.render), scan=lidar_scan(world, pose, sim.lidar),
+        frame=render_rays(sim.rays, world, pose, key, sim.render), scan=scan,
         terrain=terrain_at(world, pose[:2]), time_s=state.time_s)
 
 
@@ -348,7 +354,8 @@ def advance(sim: Sim, world: World, state: State, command: jax.Array, model: mjx
     model = sim.robot.model if model is None else model
     data = control_step(sim.robot, model, state.data, wheel_speeds(command), world)
     delta = se2_between(before, true_pose(data))
-    odom = odometry_step(odom_key, state.odom_pose, delta, sim.odometry)
+    slip = slip_factor(terrain_physics(world, before[:2])[0], sim.odometry)  # grass and mud slip more
+    odom = odometry_step(odom_key, state.odom_pose, delta, sim.odometry, slip)
     return State(data=data, odom_pose=odom, time_s=state.time_s + sim.control_dt_s, key=next_key)
 
 

@@ -9,9 +9,14 @@ first footprint it enters, `spec.range_max_m` when it hits nothing within range 
 
 Jit- and vmap-ready: `jax.vmap(lidar_scan, in_axes=(None, 0, None))` over poses, or over a
 batched World with `sim.world.worlds.world_in_axes`.
+
+`noisy_ranges` adds what a real scanner does to a scan: Gaussian range noise on every return and
+dropouts (a return lost, reported as no return), drawn from a key, so every trial sees its own.
 """
 
 from __future__ import annotations
+
+import dataclasses
 
 import jax
 import jax.numpy as jnp
@@ -19,6 +24,25 @@ import jax.numpy as jnp
 from sim.world.worlds import BOX, CYLINDER, World
 from vrlpap_jax.geometry import base_to_world
 from vrlpap_jax.lidar import LidarSpec
+
+
+@dataclasses.dataclass(frozen=True)
+class LidarNoise:
+    """Range noise and dropouts of the simulated scanner (all zero: a perfect scan)."""
+
+    range_std_m: float = 0.02  # std of the Gaussian error of each return (m)
+    dropout_rate: float = 0.02  # share of returns lost, independently per beam and scan (read as no return)
+
+
+def noisy_ranges(key: jax.Array, ranges: jax.Array, noise: LidarNoise, range_max_m: float) -> jax.Array:
+    """Ranges (B,) with noise: each return (< range_max_m) gets N(0, range_std_m) added (clipped to
+    [0, range_max_m]) and is lost with probability dropout_rate (then range_max_m, no return);
+    beams without a return stay without one."""
+    range_key, drop_key = jax.random.split(key)
+    hit = ranges < range_max_m
+    noisy = jnp.clip(ranges + noise.range_std_m * jax.random.normal(range_key, ranges.shape), 0.0, range_max_m)
+    lost = jax.random.uniform(drop_key, ranges.shape) < noise.dropout_rate
+    return jnp.where(hit & ~lost, noisy, range_max_m).astype(ranges.dtype)
 
 
 def lidar_scan(world: World, pose: jax.Array, spec: LidarSpec = LidarSpec()) -> jax.Array:

@@ -8,6 +8,11 @@ plus random errors whose variance grows linearly with the distance driven and th
 which grows linearly). The corrupted increment is composed onto the odometry pose, so errors in
 heading turn into growing position errors, as on a real robot.
 
+Slip depends on the ground: on low-friction terrain the wheels slide more, so every term (biases
+and random errors) is multiplied by `slip_factor(friction)` = 1 + slip_gain (1 / friction - 1),
+1 on pavement (friction 1) and larger on grass (0.75) and mud (0.35). `env.advance` passes the
+friction of the ground under the robot.
+
 Pure JAX: `odometry_step` for one step, `odometry_track` for a whole trajectory (lax.scan).
 """
 
@@ -31,27 +36,39 @@ class OdometryNoise:
     heading_std_per_sqrt_rad: float = 0.03  # std (rad) of the heading error after turning 1 rad
     scale_bias: float = 0.01  # odometry reports (1 + scale_bias) times the distance driven
     heading_bias_per_m: float = 0.002  # systematic heading drift, rad per metre driven (uneven slip)
+    slip_gain: float = 3.0  # terrain slip: every term x (1 + slip_gain (1/friction - 1)); grass x2, mud x6.6
 
     def scaled(self, factor: float) -> OdometryNoise:
-        """The same model with every term multiplied by `factor` (0: perfect odometry)."""
-        return OdometryNoise(**{f.name: getattr(self, f.name) * factor for f in dataclasses.fields(self)})
+        """The same model with every noise level multiplied by `factor` (0: perfect odometry); the
+        terrain dependence (slip_gain) is kept."""
+        return OdometryNoise(**{f.name: getattr(self, f.name) * (1.0 if f.name == "slip_gain" else factor)
+                                for f in dataclasses.fields(self)})
 
 
-def noisy_delta(key: jax.Array, true_delta: jax.Array, noise: OdometryNoise) -> jax.Array:
-    """The increment (3,) odometry reports for the true body-frame increment (3,)."""
+def slip_factor(friction: jax.Array, noise: OdometryNoise) -> jax.Array:
+    """() multiplier of every odometry error term on ground of sliding friction `friction` (1: pavement)."""
+    return 1.0 + noise.slip_gain * (1.0 / jnp.maximum(friction, 1e-3) - 1.0)
+
+
+def noisy_delta(key: jax.Array, true_delta: jax.Array, noise: OdometryNoise,
+                slip: jax.Array | float = 1.0) -> jax.Array:
+    """The increment (3,) odometry reports for the true body-frame increment (3,), every error term
+    (biases and random errors) multiplied by `slip` (`slip_factor` of the ground)."""
     dist = jnp.linalg.norm(true_delta[:2])
     turn = jnp.abs(true_delta[2])
-    eps = jax.random.normal(key, (3,))
-    forward = true_delta[0] * (1 + noise.scale_bias) + noise.translation_std_per_sqrt_m * jnp.sqrt(dist) * eps[0]
-    lateral = true_delta[1] * (1 + noise.scale_bias) + noise.lateral_std_per_sqrt_m * jnp.sqrt(dist) * eps[1]
+    eps = slip * jax.random.normal(key, (3,))
+    scale = 1 + slip * noise.scale_bias
+    forward = true_delta[0] * scale + noise.translation_std_per_sqrt_m * jnp.sqrt(dist) * eps[0]
+    lateral = true_delta[1] * scale + noise.lateral_std_per_sqrt_m * jnp.sqrt(dist) * eps[1]
     heading_std = jnp.sqrt(noise.heading_std_per_sqrt_m**2 * dist + noise.heading_std_per_sqrt_rad**2 * turn)
-    dtheta = true_delta[2] + noise.heading_bias_per_m * dist + heading_std * eps[2]
+    dtheta = true_delta[2] + slip * noise.heading_bias_per_m * dist + heading_std * eps[2]
     return jnp.stack([forward, lateral, dtheta])
 
 
-def odometry_step(key: jax.Array, odom_pose: jax.Array, true_delta: jax.Array, noise: OdometryNoise) -> jax.Array:
-    """Next odometry pose (3,): odom_pose (+) the noisy version of true_delta (body frame)."""
-    return se2_compose(odom_pose, noisy_delta(key, true_delta, noise))
+def odometry_step(key: jax.Array, odom_pose: jax.Array, true_delta: jax.Array, noise: OdometryNoise,
+                  slip: jax.Array | float = 1.0) -> jax.Array:
+    """Next odometry pose (3,): odom_pose (+) the noisy version of true_delta (body frame), errors x slip."""
+    return se2_compose(odom_pose, noisy_delta(key, true_delta, noise, slip))
 
 
 def odometry_track(key: jax.Array, true_poses: jax.Array, noise: OdometryNoise) -> jax.Array:

@@ -1,0 +1,115 @@
+"""The global route of the evaluation: what a robot's navigation stack hands its local planner.
+
+Three planners (VRL-PAP, pure geometric, segmentation) get a route over a coarse occupancy grid
+of the world's obstacles, with no terrain annotation: cells of `RouteConfig.cell_m` whose centre
+is at least `clearance_m` from every obstacle footprint, joined to their 8 neighbours by edges as
+long as the step, and the shortest path between the free cells nearest the start and each goal
+(`scipy.sparse.csgraph.dijkstra`). The annotated geometric baseline keeps its annotated graph
+(`sim.eval.baselines.navigation_graph`). All four follow their route with the same carrot
+(`sim.eval.episode`, `EpisodeInputs.guide` and `carrot_m`): the local planner's goal is the route
+point `carrot_m` ahead of the robot's progress along it, or the goal itself once it is closer.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import itertools
+from collections.abc import Callable, Sequence
+
+import jax.numpy as jnp
+import numpy as np
+from scipy.sparse import coo_matrix, csr_matrix
+from scipy.sparse.csgraph import dijkstra
+
+from sim.world.worlds import World, obstacle_distance, world_bounds
+from vrlpap_jax.errors import VrlpapError
+from vrlpap_jax.geometry import points_every
+
+# 8-neighbour offsets (row, col) that, with their mirror images, give every edge of a grid once.
+HALF_NEIGHBOURHOOD = ((0, 1), (1, 0), (1, 1), (1, -1))
+
+
+@dataclasses.dataclass(frozen=True)
+class RouteConfig:
+    """The occupancy route of VRL-PAP, pure geometric and segmentation (no terrain annotation)."""
+
+    cell_m: float = 0.5  # coarse grid cell side (the obstacles are trees and benches, >= 0.25 m across)
+    clearance_m: float = 0.5  # free cells: centre this far from every footprint (robot half-length + margin)
+    spacing_m: float = 0.5  # spacing of the route's points (what the carrot slides along)
+
+
+def grid_graph_edges(mask: np.ndarray, cell_m: float) -> tuple[np.ndarray, csr_matrix]:
+    """Graph of the True cells of mask (rows, cols): (cell (V, 2) row, col per node, symmetric
+    adjacency (V, V) with each 8-neighbour edge weighted by its length in metres)."""
+    r, c = np.nonzero(mask)
+    index = -np.ones(mask.shape, int)
+    index[r, c] = np.arange(len(r))
+    src, dst, w = [], [], []
+    for dr, dc in HALF_NEIGHBOURHOOD:
+        rr, cc = r + dr, c + dc
+        ok = (rr >= 0) & (rr < mask.shape[0]) & (cc >= 0) & (cc < mask.shape[1])
+        j = np.full(len(r), -1)
+        j[ok] = index[rr[ok], cc[ok]]
+        keep = j >= 0
+        src.append(np.arange(len(r))[keep])
+        dst.append(j[keep])
+        w.append(np.full(keep.sum(), np.hypot(dr, dc) * cell_m))
+    src, dst, w = np.concatenate(src), np.concatenate(dst), np.concatenate(w)
+    adjacency = coo_matrix((np.concatenate([w, w]), (np.concatenate([src, dst]), np.concatenate([dst, src]))),
+                           shape=(len(r), len(r))).tocsr()
+    return np.stack([r, c], -1), adjacency
+
+
+def free_cells(world: World, config: RouteConfig) -> tuple[np.ndarray, np.ndarray]:
+    """(mask (rows, cols) bool of cells clear of every obstacle by clearance_m, centres (rows, cols, 2))."""
+    x0, y0, x1, y1 = world_bounds(world)
+    xs = np.arange(x0 + 0.5 * config.cell_m, x1, config.cell_m)
+    ys = np.arange(y0 + 0.5 * config.cell_m, y1, config.cell_m)
+    centres = np.stack(np.meshgrid(xs, ys), -1)
+    clear = np.asarray(obstacle_distance(world, jnp.asarray(centres, jnp.float32))) >= config.clearance_m
+    return clear, centres
+
+
+def occupancy_graph(world: World, config: RouteConfig = RouteConfig()) -> tuple[np.ndarray, csr_matrix]:
+    """(nodes (V, 2) world xy of the free cells, adjacency (V, V)): the unannotated navigation graph."""
+    mask, centres = free_cells(world, config)
+    cells, adjacency = grid_graph_edges(mask, config.cell_m)
+    return centres[cells[:, 0], cells[:, 1]], adjacency
+
+
+def shortest_chain(nodes: np.ndarray, adjacency: csr_matrix, start_xy: np.ndarray, goal_xy: np.ndarray) -> np.ndarray:
+    """(K,) node indices of the shortest path from the node nearest start to the node nearest the goal
+    among those reachable from it (a goal cut off from the start is approached as near as the graph goes)."""
+    if len(nodes) == 0:
+        raise VrlpapError("route: the occupancy grid has no free cell (eval.route.clearance_m too large?)")
+    a = int(np.argmin(np.linalg.norm(nodes - start_xy, axis=1)))
+    distance, predecessors = dijkstra(adjacency, indices=a, return_predecessors=True)
+    reachable = np.flatnonzero(np.isfinite(distance))
+    b = int(reachable[np.argmin(np.linalg.norm(nodes[reachable] - goal_xy, axis=1))])
+    chain = [b]
+    while chain[-1] != a:
+        chain.append(int(predecessors[chain[-1]]))
+    return np.asarray(chain[::-1])
+
+
+def shortest_route(nodes: np.ndarray, adjacency: csr_matrix, start_xy: np.ndarray, goal_xy: np.ndarray,
+                   spacing_m: float) -> np.ndarray:
+    """(W, 2) route: start, the nodes of `shortest_chain`, then the goal; points `spacing_m` apart."""
+    start_xy, goal_xy = np.asarray(start_xy, float), np.asarray(goal_xy, float)
+    chain = shortest_chain(nodes, adjacency, start_xy, goal_xy)
+    return points_every(np.vstack([start_xy, nodes[chain], goal_xy]), spacing_m)
+
+
+def route_through(route: Callable[[np.ndarray, np.ndarray], np.ndarray], start_xy: np.ndarray,
+                  goals: Sequence[np.ndarray]) -> np.ndarray:
+    """(W, 2) one route from start through every goal in order: route(a, b) for each leg, joined."""
+    stops = [np.asarray(start_xy, float)] + [np.asarray(g, float) for g in goals]
+    legs = [route(a, b) for a, b in itertools.pairwise(stops)]
+    return np.concatenate([legs[0]] + [leg[1:] for leg in legs[1:]])
+
+
+def occupancy_route(world: World, start_xy: np.ndarray, goals: Sequence[np.ndarray],
+                    config: RouteConfig = RouteConfig()) -> np.ndarray:
+    """(W, 2) the unannotated route from start through the goals (one graph built for all legs)."""
+    nodes, adjacency = occupancy_graph(world, config)
+    return route_through(lambda a, b: shortest_route(nodes, adjacency, a, b, config.spacing_m), start_xy, goals)

@@ -1,0 +1,114 @@
+"""The global route (occupancy grid, no terrain annotation) and the carrot follower's progress."""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+from skimage.graph import MCP_Geometric
+
+from sim.eval.episode import guide_progress
+from sim.eval.route import (
+    RouteConfig,
+    free_cells,
+    grid_graph_edges,
+    occupancy_graph,
+    occupancy_route,
+    shortest_chain,
+    shortest_route,
+)
+from sim.world.worlds import make_world, obstacle_distance
+from vrlpap_jax.geometry import polyline_length
+
+CONFIG = RouteConfig(cell_m=0.5, clearance_m=0.5, spacing_m=0.25)
+
+
+@pytest.fixture(scope="module")
+def park():
+    return make_world("park", seed=2, size_m=30.0, max_obstacles=32, texture_px=16)
+
+
+def test_route_keeps_clear_of_obstacles_and_visits_the_goals_in_order(park):
+    mask, centres = free_cells(park, CONFIG)
+    free = centres[mask]
+    rng = np.random.default_rng(0)
+    start, a, b = free[rng.choice(len(free), 3, replace=False)]
+    route = occupancy_route(park, start, [a, b], CONFIG)
+    np.testing.assert_allclose(route[0], start)
+    np.testing.assert_allclose(route[-1], b)
+    assert np.min(np.linalg.norm(route - a, axis=1)) < 1e-6  # through the first goal
+    assert np.argmin(np.linalg.norm(route - a, axis=1)) < len(route) - 1
+    steps = np.linalg.norm(np.diff(route, axis=0), axis=1)
+    assert np.all(steps <= CONFIG.spacing_m + 1e-9)
+    # Between two free cell centres a step stays within half a diagonal of both.
+    clearance = np.asarray(obstacle_distance(park, jnp.asarray(route, jnp.float32)))
+    assert clearance.min() >= CONFIG.clearance_m - CONFIG.cell_m * np.sqrt(2) / 2
+
+
+def test_shortest_path_length_matches_skimage(park):
+    """Our Dijkstra over the free cells against scikit-image's minimum-cost path (MCP_Geometric, unit cost
+    on free cells, impassable elsewhere): the same length between the same cells."""
+    mask, centres = free_cells(park, CONFIG)
+    cells, adjacency = grid_graph_edges(mask, CONFIG.cell_m)
+    nodes = centres[cells[:, 0], cells[:, 1]]
+    rng = np.random.default_rng(1)
+    mcp = MCP_Geometric(np.where(mask, 1.0, np.inf))
+    for _ in range(4):
+        i, j = rng.choice(len(nodes), 2, replace=False)
+        cumulative, _ = mcp.find_costs([tuple(cells[i])], [tuple(cells[j])])
+        expected = cumulative[tuple(cells[j])] * CONFIG.cell_m
+        chain = shortest_chain(nodes, adjacency, nodes[i], nodes[j])
+        if np.isfinite(expected):  # j reachable from i
+            assert chain[0] == i and chain[-1] == j
+            assert polyline_length(nodes[chain]) == pytest.approx(expected, rel=1e-9)
+            route = shortest_route(nodes, adjacency, nodes[i], nodes[j], spacing_m=0.25)
+            assert polyline_length(route) <= polyline_length(nodes[chain]) + 1e-9  # resampling cuts no corner outward
+
+
+def test_unreachable_goal_routes_to_the_nearest_reachable_cell():
+    mask = np.zeros((5, 9), bool)
+    mask[:, :3] = True  # the left block
+    mask[:, 6:] = True  # the right block, not connected
+    cells, adjacency = grid_graph_edges(mask, 1.0)
+    nodes = cells[:, ::-1].astype(float)  # (col, row) as xy
+    chain = shortest_chain(nodes, adjacency, np.array([0.0, 0.0]), np.array([8.0, 4.0]))
+    np.testing.assert_allclose(nodes[chain[-1]], [2.0, 4.0])  # the left block's cell nearest the goal
+
+
+def test_occupancy_graph_has_no_terrain_in_it(park):
+    """The same obstacles with the terrain classes shuffled give the same graph."""
+    shuffled = park.replace(class_map=jnp.asarray(np.random.default_rng(0).permutation(
+        np.asarray(park.class_map).ravel()).reshape(park.class_map.shape)))
+    a, b = occupancy_graph(park, CONFIG), occupancy_graph(shuffled, CONFIG)
+    np.testing.assert_array_equal(a[0], b[0])
+    assert (a[1] != b[1]).nnz == 0
+
+
+def numpy_guide_progress(guide, xy, progress, behind, ahead):
+    """Brute force: every segment that reaches into the window, sampled every 1 mm; the nearest sample."""
+    seg = np.linalg.norm(np.diff(guide, axis=0), axis=1)
+    s = np.concatenate([[0], np.cumsum(seg)])
+    best, best_s = np.inf, None
+    for i in range(len(seg)):
+        if s[i + 1] < progress - behind or s[i] > progress + ahead:
+            continue
+        t = np.linspace(0, 1, int(seg[i] / 1e-3) + 1)
+        points = guide[i] + t[:, None] * (guide[i + 1] - guide[i])
+        d = np.linalg.norm(points - xy, axis=1)
+        if d.min() < best:
+            best, best_s = d.min(), s[i] + t[np.argmin(d)] * seg[i]
+    return best_s
+
+
+def test_guide_progress_on_a_loop_stays_near_the_progress_so_far():
+    """A 10 m square that closes on its start: at the start the global nearest point is ambiguous
+    (s = 0 or 40); the follower, with progress 0, is at the start. Elsewhere it matches brute force."""
+    loop = jnp.asarray([[0.0, 0.0], [10.0, 0.0], [10.0, 10.0], [0.0, 10.0], [0.0, 0.0]])
+    progress = jax.jit(guide_progress, static_argnums=(3, 4))
+    assert float(progress(loop, jnp.array([0.0, 0.05]), jnp.float32(0.0), 2.0, 10.0)) == pytest.approx(0.0, abs=1e-5)
+    assert float(progress(loop, jnp.array([0.0, 0.05]), jnp.float32(38.0), 2.0, 10.0)) == pytest.approx(
+        39.95, abs=1e-4)
+    rng = np.random.default_rng(0)
+    for _ in range(10):
+        xy, p = rng.uniform(-1, 11, 2), rng.uniform(0, 40)
+        ours = float(progress(loop, jnp.asarray(xy, jnp.float32), jnp.float32(p), 2.0, 10.0))
+        assert ours == pytest.approx(numpy_guide_progress(np.asarray(loop), xy, p, 2.0, 10.0), abs=2e-3)
