@@ -94,9 +94,10 @@ class EvalConfig:
     adapt_demo_s: float = 20.0  # length limit of each, so the total stays <= 60 s
     adapt_steps: int = 300  # fine-tuning steps per phase (f_vis, then J_c)
     adapt_trajectories: int = 2  # evaluation trajectories across the novel terrain
-    extended_world_size_m: float = 80.0  # side of the park of the extended run
-    extended_goals: int = 4  # sequential goals of the extended run
-    extended_s: float = 600.0  # time limit of the extended run
+    extended_world_size_m: float = 140.0  # side of the park of the extended run (one lap around it)
+    extended_goals: int = 4  # sequential goals of the extended run (4: the corners, back to the start)
+    extended_min_reference_m: float = 440.0  # the lap's reference must be at least this long (the paper: 440 m)
+    extended_s: float = 900.0  # time limit of the extended run
     within_m: float = 1.0  # "within 1 m of the reference"
     goal_tolerance_m: float = 0.6  # a goal counts as reached this close (true position), every closed loop
 

@@ -32,17 +32,23 @@ def test_results_follow_the_schema(report):
         assert {"hausdorff_m", "hausdorff_max_m", "off_path_s", "interventions", "novel_s"} <= set(
             on_disk["adaptability"][name])
     assert on_disk["adaptability"]["fine_tune"]["driving_s"] <= 60.0
-    ext = on_disk["extended"]
-    assert ext["goals"] == 4 and 0 <= ext["within_1m_fraction"] <= 1 and ext["length_m"] > 0
-    assert set(on_disk["park"]) == {"vrlpap", "pure_geometric"}
+    assert set(on_disk["extended"]) == set(PLANNERS) == set(on_disk["park"])  # every planner, both CDFs
+    for ext in on_disk["extended"].values():
+        assert ext["goals"] == 4 and 0 <= ext["within_1m_fraction"] <= 1 and ext["length_m"] > 0
+        assert ext["cdf"]["fraction"][-1] <= 1.0
+    for park in on_disk["park"].values():
+        assert park["trials"] >= 1 and 0 <= park["within_1m_fraction"] <= 1
+    training = on_disk["training"]
+    assert "shrubs" in training["segmentation_unknown"]  # it must call shrubs something it knows
 
 
 def test_report_and_figures_are_written(report):
     out, _ = report
     text = (out / "report.md").read_text()
     assert "Table 1" in text and "Kendall" in text and "Extended deployment" in text
+    assert "What changed from the paper's protocol" in text and "How each planner was set up" in text
     for name in ("campus_trajectories.png", "campus_costmap.png", "park_cdf.png", "adaptability.png",
-                 "extended.png", "class_costs.png"):
+                 "extended.png", "extended_cdf.png", "class_costs.png"):
         assert (out / name).stat().st_size > 10_000, name
         assert f"({name})" in text
     assert (out / "config.json").is_file() and (out / "run_vrlpap" / "run.json").is_file()

@@ -90,15 +90,21 @@ def evaluation_tasks(world: World, config, num: int, seed: int, seconds: float) 
     return [_task(e) for e in episodes]
 
 
-def extended_task(world: World, config, num_goals: int) -> Task:
-    """A long run: start near one corner, then goals near the corners in a zig-zag order
-    (diagonal, side, diagonal, ...), each reached along the demonstrator's route."""
+# Where the extended run turns: near the park's corners, in order around it (fractions of its side).
+EXTENDED_CORNERS = ((0.1, 0.1), (0.9, 0.1), (0.9, 0.9), (0.1, 0.9))
+
+
+def extended_task(world: World, config, num_goals: int, min_reference_m: float = 0.0) -> Task:
+    """The paper's extended run: around the park. The start is on cheap ground near one corner; the
+    goals are near the next corners in order around the park, the last back at the start (with 4
+    goals, one lap), each leg along the demonstrator's route. Raises VrlpapError if a leg has no route
+    or the reference is shorter than min_reference_m (a larger park is needed)."""
     grid = cost_grid(world, config.sim.demonstrator)
     graph = grid_graph(grid)
     x0, y0 = np.asarray(world.origin_m)
     rows, cols = world.shape
     size = np.array([cols, rows]) * world.cell_m
-    corners = np.array([[0.12, 0.12], [0.88, 0.88], [0.88, 0.12], [0.12, 0.88]]) * size + [x0, y0]
+    corners = np.asarray(EXTENDED_CORNERS) * size + [x0, y0]
     cheap = ~grid.forbidden & (grid.cost <= np.quantile(grid.cost[~grid.forbidden], 0.25) + 1e-9)
     r, c = np.nonzero(cheap)
     cells = grid.origin_m + (np.stack([c, r], -1) + 0.5) * grid.cell_m
@@ -110,6 +116,10 @@ def extended_task(world: World, config, num_goals: int) -> Task:
             raise VrlpapError(f"extended run: no route from {a.round(1).tolist()} to {b.round(1).tolist()}")
         routes.append(route.points)
     reference = np.concatenate([routes[0]] + [r[1:] for r in routes[1:]])
+    if polyline_length(reference) < min_reference_m:
+        raise VrlpapError(f"extended run: the reference around a {size[0]:.0f} m park is "
+                          f"{polyline_length(reference):.0f} m, shorter than eval.extended_min_reference_m = "
+                          f"{min_reference_m:g} m; expected a larger eval.extended_world_size_m")
     d = reference[min(5, len(reference) - 1)] - reference[0]
     start = np.array([*reference[0], math.atan2(d[1], d[0])], np.float32)
     return Task(start, np.asarray(stops[1:], np.float32), reference.astype(np.float32))
@@ -358,7 +368,7 @@ def run_evaluation(config, out_dir: str | os.PathLike) -> dict:
         "campus": (campus["world"], campus["tasks"], campus["runs"]),
         "park": (park["world"], park["tasks"], park["results"]),
         "adapt": (adapt["world"], adapt["tasks"], adapt["runs"]),
-        "extended": (extended["world"], extended["task"], extended["run"]),
+        "extended": (extended["world"], extended["task"], extended["runs"]), "extended_metrics": extended["metrics"],
         "vrlpap_run": trained.vrlpap_run, "augmented_run": adapt["run"], "camera": bench.camera,
         "tiles": bench.config.tiles, "segmentation": trained.segmentation})
     log(f"done in {bench.timings['total_s'] / 60:.1f} min: {bench.out / 'report.md'}")
@@ -510,7 +520,7 @@ def extended_run(bench: Bench, trained: Trained) -> dict:
     """Step 6: every planner once around a large park through sequential goals (the paper's 440 m run)."""
     config, ev = bench.config, bench.config.eval
     world = eval_world(config, "park", ev.world_seed + 3, size_m=ev.extended_world_size_m)
-    task = extended_task(world, config, ev.extended_goals)
+    task = extended_task(world, config, ev.extended_goals, ev.extended_min_reference_m)
     reference_m = polyline_length(task.reference)
     log(f"extended: {ev.extended_goals} goals, reference {reference_m:.0f} m")
     runs, metrics = {}, {}

@@ -12,6 +12,7 @@ import numpy as np
 
 from sim.eval.baselines import labelled_tiles
 from sim.eval.figures import pyplot, save_figure
+from sim.eval.protocol import choices, planner_setup, protocol_changes, sensor_line
 from sim.eval.quality import kendall_tau, plot_class_costs
 from sim.world.render import base_from_camera_of, camera_rays, render_rays
 from sim.world.worlds import World, cost_at, world_bounds, world_image
@@ -131,28 +132,17 @@ def per_class_costs(world: World, camera, base_from_camera, tiles, cost_fn, para
         {world.class_names[c]: int(np.sum(labels == c)) for c in np.unique(labels)}
 
 
-def plot_cdf(path: Path, park: dict) -> str:
+def plot_cdf(path: Path, results: dict, title: str = "park: distance to the reference") -> str:
+    """One CDF line per planner ({name: {"cdf": {"distance_m", "fraction"}}})."""
     plt = pyplot()
     fig, ax = plt.subplots(figsize=(5.5, 3.8))
-    for name, r in park.items():
+    for name, r in results.items():
         ax.plot(r["cdf"]["distance_m"], r["cdf"]["fraction"], color=COLOURS.get(name, "k"), label=name)
     ax.set_xlabel("distance to the reference (m)")
-    ax.set_ylabel("share of the run")
-    ax.set_title("park: distance to the reference")
+    ax.set_ylabel("share of the distance driven")
+    ax.set_title(title)
     ax.grid(alpha=0.3)
     ax.legend()
-    return _save(fig, path)
-
-
-def plot_single(path: Path, world: World, reference: np.ndarray, trajectory: np.ndarray, goals, title: str) -> str:
-    plt = pyplot()
-    fig, ax = plt.subplots(figsize=(6.5, 6.5))
-    _map_axes(ax, world)
-    ax.plot(*reference.T, "--", color="white", lw=2, label="reference")
-    ax.plot(*drawable(trajectory).T, color=COLOURS["vrlpap"], lw=1.6, label="VRL-PAP (breaks: operator carries)")
-    ax.plot(*np.asarray(goals).T, "*", color="yellow", ms=14, mec="k")
-    ax.set_title(title)
-    ax.legend(loc="lower left", fontsize=8)
     return _save(fig, path)
 
 
@@ -160,25 +150,30 @@ def _pm(row: dict, key: str, fmt: str = "{:.2f}") -> str:
     return f"{fmt.format(row[key])} ± {fmt.format(row[key + '_std'])}"
 
 
-def write_report(out: Path, config, results: dict, ctx: dict) -> Path:
-    """Figures and report.md into `out` (results.json is written by the caller)."""
-    camera, tiles = ctx["camera"], ctx["tiles"]
-    from vrlpap_jax.calibration import calibration_from_config
-
-    T = base_from_camera_of(calibration_from_config(config.camera))
+def _figures(out: Path, ctx: dict) -> dict:
     campus, tasks, runs = ctx["campus"]
     park, park_tasks, park_results = ctx["park"]
     adapt_world, adapt_tasks, adapt_runs = ctx["adapt"]
-    ext_world, ext_task, ext = ctx["extended"]
-    run = ctx["vrlpap_run"]
-    figs = {"campus": plot_trajectories(out / "campus_trajectories.png", campus, tasks, runs, "campus trajectory"),
+    ext_world, ext_task, ext_runs = ctx["extended"]
+    return {"campus": plot_trajectories(out / "campus_trajectories.png", campus, tasks, runs, "campus trajectory"),
             "park_cdf": plot_cdf(out / "park_cdf.png", park_results),
             "park": plot_trajectories(out / "park_trajectories.png", park, park_tasks,
                                       {k: [[{"trajectory": t}] for t in v["trajectories"]]
                                        for k, v in park_results.items()}, "park trajectory"),
             "adapt": plot_trajectories(out / "adaptability.png", adapt_world, adapt_tasks, adapt_runs, "novel terrain"),
-            "extended": plot_single(out / "extended.png", ext_world, ext_task.reference, ext["trajectory"],
-                                    ext_task.goals, "extended deployment (park)")}
+            "extended": plot_trajectories(out / "extended.png", ext_world, [ext_task],
+                                          {k: [[r]] for k, r in ext_runs.items()}, "extended deployment"),
+            "extended_cdf": plot_cdf(out / "extended_cdf.png", ctx["extended_metrics"],
+                                     "extended run: distance to the reference")}
+
+
+def _class_costs(out: Path, config, ctx: dict, figs: dict) -> dict:
+    """The learned cost map and per-class costs of VRL-PAP in the campus (figures and numbers)."""
+    from vrlpap_jax.calibration import calibration_from_config
+
+    camera, tiles, run = ctx["camera"], ctx["tiles"], ctx["vrlpap_run"]
+    T = base_from_camera_of(calibration_from_config(config.camera))
+    campus = ctx["campus"][0]
     poses = survey_poses(campus, 3.0)
     learned = learned_cost_map(campus, camera, T, tiles, run.cost, run.params, poses)
     figs["costmap"] = plot_cost_maps(out / "campus_costmap.png", campus, learned, "VRL-PAP")
@@ -190,55 +185,102 @@ def write_report(out: Path, config, results: dict, ctx: dict) -> Path:
     plot_class_costs({ids[n]: class_cost[n] for n in names}, {ids[n]: hidden[n] for n in names},
                      out / "class_costs.png", names, f"per-class costs, Kendall tau = {tau:.2f}")
     figs["class_costs"] = "class_costs.png"
-    results["class_costs"] = {"learned": class_cost, "hidden": hidden, "patches": class_count, "kendall_tau": tau}
+    return {"learned": class_cost, "hidden": hidden, "patches": class_count, "kendall_tau": tau}
 
-    lines = ["# VRL-PAP in simulation: evaluation report\n",
-             f"Commit `{git_commit()}`, config `{config.eval}` (resolved config: `config.json`), devices "
-             f"{results['devices']}. Total wall time {results['timings_s']['total_s'] / 60:.1f} min.\n",
-             f"Training: {results['training']['demos']} demos, {results['training']['driving_s']:.0f} s of driving "
-             f"in {', '.join(results['training']['worlds'])} worlds (unlabelled for VRL-PAP; the segmentation "
-             f"baseline also read their ground-truth labels: {results['training']['segmentation_labels']}).\n",
-             "## Table 1: campus, four trajectories (mean ± std over trials)\n",
-             "Hausdorff: the paper's sum form h(A,B) + h(B,A), and the max form max(h(A,B), h(B,A)), metres, "
-             "to the demonstrator's reference route. Off-path: seconds on terrain classes the reference avoids. "
-             "Interventions: the safety operator (collision, unsafe terrain, no progress).\n",
-             "| trajectory | planner | Hausdorff (sum) m | Hausdorff (max) m | off-path s | interventions | reached |",
-             "|---|---|---|---|---|---|---|"]
+
+def _trials_line(config) -> str:
+    ev = config.eval
+    return (f"Trials: {ev.trials} per trajectory and planner (mean ± std over trials); park: "
+            f"{ev.park_trajectories} trajectories × {ev.trials} trials; adaptability: {ev.adapt_trajectories} "
+            f"trajectories × 1 trial; extended: 1 lap per planner.\n")
+
+
+def _table1_lines(results: dict, figs: dict, costs: dict) -> list[str]:
+    lines = ["## Table 1: campus trajectories (mean ± std over trials)\n",
+             "Over driven motion only (the operator's carries cut out). Hausdorff: the paper's sum form "
+             "h(A,B) + h(B,A), and the max form max(h(A,B), h(B,A)), metres, to the demonstrator's reference "
+             "route. Off-path: seconds driven on terrain classes the reference avoids. Interventions: the "
+             "safety operator (collision, unsafe terrain, no progress).\n",
+             "| trajectory | planner | trials | Hausdorff (sum) m | Hausdorff (max) m | off-path s | interventions "
+             "| reached |", "|---|---|---|---|---|---|---|---|"]
     for row in sorted(results["table"], key=lambda r: (r["trajectory"], r["planner"])):
-        lines.append(f"| {row['trajectory']} | {row['planner']} | {_pm(row, 'hausdorff_m')} | "
+        lines.append(f"| {row['trajectory']} | {row['planner']} | {row['trials']} | {_pm(row, 'hausdorff_m')} | "
                      f"{_pm(row, 'hausdorff_max_m')} | {_pm(row, 'off_path_s', '{:.1f}')} | "
                      f"{_pm(row, 'interventions', '{:.1f}')} | {row['reached']:.2f} |")
     lines += ["", f"![campus trajectories]({figs['campus']})", "",
               f"![learned cost map]({figs['costmap']})", "",
-              f"Per-class learned cost vs hidden cost (Kendall τ = {tau:.2f}):", "",
+              f"Per-class learned cost vs hidden cost (Kendall τ = {costs['kendall_tau']:.2f}):", "",
               "| class | learned J_c | hidden cost | patches |", "|---|---|---|---|"]
-    for n in sorted(names, key=lambda n: hidden[n]):
-        lines.append(f"| {n} | {class_cost[n]:.3f} | {hidden[n]:.2f} | {class_count[n]} |")
-    lines += ["", f"![class costs]({figs['class_costs']})", "", "## Park: distance to the reference\n",
-              "| planner | within 0.5 m | within 1 m | within 2 m | interventions |", "|---|---|---|---|---|"]
+    for n in sorted(costs["learned"], key=lambda n: costs["hidden"][n]):
+        lines.append(f"| {n} | {costs['learned'][n]:.3f} | {costs['hidden'][n]:.2f} | {costs['patches'][n]} |")
+    return [*lines, "", f"![class costs]({figs['class_costs']})", ""]
+
+
+def _cdf_at(cdf: dict, distances=(0.5, 1.0, 2.0)) -> list[float]:
+    d, f = np.asarray(cdf["distance_m"]), np.asarray(cdf["fraction"])
+    return [float(np.interp(x, d, f)) for x in distances]
+
+
+def _park_lines(results: dict, figs: dict) -> list[str]:
+    lines = ["## Park: distance to the reference\n",
+             "Shares of the distance driven within 0.5 / 1 / 2 m of the reference (the merged CDF of all "
+             "trials), the share within 1 m and the interventions as mean ± std over trials.\n",
+             "| planner | trials | within 0.5 m | within 1 m | within 2 m | within 1 m per trial | interventions |",
+             "|---|---|---|---|---|---|---|"]
     for name, r in results["park"].items():
-        d, f = np.asarray(r["cdf"]["distance_m"]), np.asarray(r["cdf"]["fraction"])
-        at = [float(np.interp(x, d, f)) for x in (0.5, 1.0, 2.0)]
-        lines.append(f"| {name} | {at[0]:.2f} | {at[1]:.2f} | {at[2]:.2f} | {r['interventions']} |")
-    lines += ["", f"![park CDF]({figs['park_cdf']}) ![park]({figs['park']})", "",
-              "## Adaptability: novel terrain\n",
-              f"Fine-tuned on {results['adaptability']['fine_tune']['demos']} demos, "
-              f"{results['adaptability']['fine_tune']['driving_s']:.0f} s of driving, "
-              f"{results['adaptability']['fine_tune']['wall_s']:.0f} s wall time.\n",
-              "| planner | Hausdorff (sum) m | Hausdorff (max) m | off-path s | on novel s | interventions |",
-              "|---|---|---|---|---|---|"]
+        at = _cdf_at(r["cdf"])
+        lines.append(f"| {name} | {r['trials']} | {at[0]:.2f} | {at[1]:.2f} | {at[2]:.2f} | "
+                     f"{_pm(r, 'within_1m_fraction')} | {_pm(r, 'interventions', '{:.1f}')} |")
+    return [*lines, "", f"![park CDF]({figs['park_cdf']}) ![park]({figs['park']})", ""]
+
+
+def _adapt_lines(results: dict, figs: dict) -> list[str]:
+    a = results["adaptability"]
+    lines = ["## Adaptability: novel terrain\n",
+             f"Fine-tuned on {a['fine_tune']['demos']} demos, {a['fine_tune']['driving_s']:.0f} s of driving, "
+             f"{a['fine_tune']['wall_s']:.0f} s wall time. Mean ± std over trajectories.\n",
+             "| planner | Hausdorff (sum) m | Hausdorff (max) m | off-path s | on novel s | interventions |",
+             "|---|---|---|---|---|---|"]
     for name in ("initial", "augmented", "segmentation"):
-        r = results["adaptability"][name]
+        r = a[name]
         lines.append(f"| {name} | {_pm(r, 'hausdorff_m')} | {_pm(r, 'hausdorff_max_m')} | "
                      f"{_pm(r, 'off_path_s', '{:.1f}')} | {_pm(r, 'novel_s', '{:.1f}')} | "
                      f"{_pm(r, 'interventions', '{:.1f}')} |")
+    return [*lines, "", f"![adaptability]({figs['adapt']})", ""]
+
+
+def _extended_lines(results: dict, figs: dict) -> list[str]:
     e = results["extended"]
-    lines += ["", f"![adaptability]({figs['adapt']})", "", "## Extended deployment (park)\n",
-              f"{e['goals']} sequential goals, reference {e['reference_length_m']:.0f} m; VRL-PAP drove "
-              f"{e['length_m']:.0f} m in {e['duration_s']:.0f} s, reached all goals: {e['reached_all']}, "
-              f"interventions: {e['interventions']}, within 1 m of the reference: {e['within_1m_fraction']:.0%}.\n",
-              f"![extended]({figs['extended']})", "", "## Timings (s)\n",
-              "| step | seconds |", "|---|---|"]
+    first = next(iter(e.values()))
+    lines = ["## Extended deployment (park)\n",
+             f"One lap around the park through {first['goals']} sequential goals, reference "
+             f"{first['reference_length_m']:.0f} m, one run per planner, over driven motion only.\n",
+             "| planner | driven m | s | all goals | interventions | within 1 m | Hausdorff (sum) m | off-path s |",
+             "|---|---|---|---|---|---|---|---|"]
+    for name, r in e.items():
+        lines.append(f"| {name} | {r['length_m']:.0f} | {r['duration_s']:.0f} | {r['reached_all']} | "
+                     f"{r['interventions']} | {r['within_1m_fraction']:.0%} | {r['hausdorff_m']:.2f} | "
+                     f"{r['off_path_s']:.1f} |")
+    return [*lines, "", f"![extended CDF]({figs['extended_cdf']}) ![extended]({figs['extended']})", ""]
+
+
+def _protocol_lines(config, results: dict) -> list[str]:
+    return ["## Setup and protocol\n", "How each planner was set up (every table):\n",
+            *planner_setup(config, results["training"]), "", sensor_line(config), "", _trials_line(config),
+            "What changed from the paper's protocol, and why:\n", *protocol_changes(config), "",
+            "How weights and thresholds were chosen:\n", *choices(config), ""]
+
+
+def write_report(out: Path, config, results: dict, ctx: dict) -> Path:
+    """Figures and report.md into `out` (results.json is written by the caller)."""
+    figs = _figures(out, ctx)
+    results["class_costs"] = _class_costs(out, config, ctx, figs)
+    lines = ["# VRL-PAP in simulation: evaluation report\n",
+             f"Commit `{git_commit()}`, config `{config.eval}` (resolved config: `config.json`), devices "
+             f"{results['devices']}. Total wall time {results['timings_s']['total_s'] / 60:.1f} min.\n",
+             *_protocol_lines(config, results), *_table1_lines(results, figs, results["class_costs"]),
+             *_park_lines(results, figs), *_adapt_lines(results, figs), *_extended_lines(results, figs),
+             "## Timings (s)\n", "| step | seconds |", "|---|---|"]
     lines += [f"| {k} | {v:.0f} |" for k, v in results["timings_s"].items()]
     path = out / "report.md"
     atomic_write_text(path, "\n".join(lines) + "\n")

@@ -1,0 +1,76 @@
+"""What the report says about the protocol: how each planner was set up, how many trials ran, what
+differs from the paper's protocol and why, and how every weight and threshold was chosen.
+
+Plain text built from the resolved config and the results, so the report never describes a
+setup other than the one that ran.
+"""
+
+from __future__ import annotations
+
+
+def sensor_line(config) -> str:
+    lidar, odom = config.sim.lidar_noise, config.sim.odometry
+    return (f"Sensors: lidar range noise σ = {lidar.range_std_m:g} m and {lidar.dropout_rate:.0%} dropouts per "
+            f"return; odometry drift (scale bias {odom.scale_bias:g}, heading bias {odom.heading_bias_per_m:g} "
+            f"rad/m, random walk) times the terrain slip 1 + {odom.slip_gain:g} (1/friction − 1) (×1 on pavers, "
+            f"×2 on grass, ×6.6 on mud). Each trial draws its own noise, camera exposure and odometry; trial k of "
+            f"every planner uses the same seed (paired trials).")
+
+
+def planner_setup(config, training: dict) -> list[str]:
+    """One bullet per planner: what it knows and how it is steered."""
+    ev = config.eval
+    route = (f"the shortest path over a {ev.route.cell_m:g} m occupancy grid of the obstacles (cells "
+             f"{ev.route.clearance_m:g} m clear, no terrain annotation)")
+    seg_costs = ", ".join(f"{k} {v:g}" for k, v in training.get("segmentation_costs", {}).items())
+    return [
+        f"- **vrlpap**: f_vis and J_c trained on {training['demos']} unlabelled demos "
+        f"({training['driving_s']:.0f} s of driving) in {', '.join(training['worlds'])} worlds; costs "
+        f"calibrated on training tiles; route: {route}.",
+        f"- **segmentation**: a per-patch classifier (f_vis's backbone) trained on its own labelled site "
+        f"({', '.join(training.get('segmentation_worlds', []))}, texture seed "
+        f"{ev.segmentation.labelled_texture_seed}); classes and a person's costs: {seg_costs}; it has no class "
+        f"for {', '.join(training.get('segmentation_unknown', []))}; route: as vrlpap.",
+        "- **annotated_geometric**: the geometric planner (no terrain cost) on a navigation graph drawn "
+        "along the path classes (sidewalks; park trails).",
+        f"- **pure_geometric**: the geometric planner on {route}.",
+        f"- All four: the same arc planner and safety operator, and one carrot follower: the local "
+        f"planner's goal is the route point {ev.carrot_m:g} m ahead of the robot's progress along its route.",
+    ]
+
+
+def protocol_changes(config) -> list[str]:
+    """What differs from the paper's protocol, and why."""
+    ev = config.eval
+    op = ev.operator
+    return [
+        "- Simulated worlds and an MJX Jackal instead of a real campus; a hidden-preference demonstrator "
+        "drives the demos and gives the reference route (no person in the loop).",
+        "- Segmentation: the paper's FCHarDNet pre-trained on RUGD becomes a per-patch classifier trained "
+        "on simulated labelled worlds with other seeds and texture samples (the same idea: labels from "
+        "elsewhere, a class list that lacks some terrain of the site, costs a person assigned).",
+        f"- The safety operator is a rule: it steps in on a collision, on unsafe terrain or after "
+        f"{op.stuck_s:g} s without {op.progress_m:g} m of progress, and puts the robot back on the reference "
+        f"{op.recovery_ahead_m:g} m past its farthest progress. Metrics are over driven motion only: the "
+        "carried jump is cut out of the trajectory, so a planner gains nothing from a carry.",
+        "- The distance CDF and the share within 1 m are shares of the distance driven (samples every "
+        "0.1 m along the driven pieces), not of the time.",
+        "- Routes for VRL-PAP, segmentation and pure geometric come from an occupancy grid, not a "
+        "hand-drawn navigation graph (a robot would have the map, not the desirable paths).",
+        f"- Extended run: one lap around a {ev.extended_world_size_m:g} m park through {ev.extended_goals} "
+        f"goals (reference >= {ev.extended_min_reference_m:g} m), run for all four planners.",
+    ]
+
+
+def choices(config) -> list[str]:
+    """How weights and thresholds were chosen (never on evaluation trajectories)."""
+    return [
+        "- Sensor noise (lidar σ, dropout rate, slip gain), the segmentation cost table, the route's cell and "
+        "clearance and the carrot distance were set before any evaluation run, from the robot's size "
+        "(footprint about 0.5 m × 0.43 m) and the worlds' friction table; none was tuned.",
+        "- The learned and segmentation costs are put on the planner's scale with statistics of training "
+        "tiles (frames of the training demos), never of evaluation worlds.",
+        f"- planner.weight_preference = {config.planner.weight_preference:g} comes from an earlier sweep of "
+        "tiny runs (configs history); those ran on the tiny evaluation world, so it is not yet chosen on "
+        "training worlds only.",
+    ]
