@@ -3,6 +3,7 @@
 import jax
 import jax.numpy as jnp
 import numpy as np
+import pytest
 
 from sim.eval.metrics import point_to_polyline_distance
 from sim.eval.operator import (
@@ -69,3 +70,21 @@ def test_no_progress_for_too_long_is_an_intervention():
     assert reasons[:5] == [NO_INTERVENTION] * 5 and reasons[5] == NO_PROGRESS
     np.testing.assert_allclose(continued[5], [3.0, 0.0, 0.0], atol=1e-5)
     assert int(state.interventions) == 1  # the timer restarts after the intervention
+
+
+def test_a_lap_back_to_the_start_is_not_done_at_the_start():
+    """An 80 m square lap ends where it starts: a global projection would put the robot at the end
+    (s = 80) as soon as it is nearer the closing leg; the operator's window (30 m ahead) keeps it at
+    the start, and it still sees the lap completed when the robot drives it."""
+    lap = jnp.array([[0.0, 0.0], [20.0, 0.0], [20.0, 20.0], [0.0, 20.0], [0.0, 0.0]])
+    lap_step = jax.jit(lambda *a: operator_step(CONFIG, *a))
+    near_closing_leg = jnp.array([0.0, 0.5, -np.pi / 2])  # at the start, on the closing leg's line
+    state, reason, _ = lap_step(operator_init(), lap, near_closing_leg, jnp.float32(0.1), False, False)
+    assert float(state.best_progress_m) < 1.0 and int(reason) == NO_INTERVENTION
+    s = np.linspace(0, 80, 321)
+    state = operator_init()
+    for v, t in zip(s, s / 1.0, strict=True):
+        state, reason, _ = lap_step(state, lap, pose_on_reference(lap, jnp.float32(v)), jnp.float32(t), False, False)
+        assert int(reason) == NO_INTERVENTION
+    # The last sample is the start itself (s = 0 or 80, a tie); the one before is 0.25 m short of the end.
+    assert float(state.best_progress_m) == pytest.approx(79.75, abs=1e-4)

@@ -40,7 +40,7 @@ from sim.eval.operator import (
     operator_init,
     operator_step,
     pose_on_reference,
-    reference_arclength,
+    project_near,
 )
 from sim.world import env
 from sim.world.jackal import constants
@@ -192,14 +192,7 @@ def guide_progress(guide: jax.Array, xy: jax.Array, progress_m: jax.Array, behin
                    ahead_m: float = GUIDE_AHEAD_M) -> jax.Array:
     """() arc length of the point of the guide polyline (P, 2) nearest xy (2,), among the segments
     that reach into [progress_m - behind_m, progress_m + ahead_m]."""
-    a, b = guide[:-1], guide[1:]
-    ab = b - a
-    t = jnp.clip(jnp.sum((xy - a) * ab, axis=1) / jnp.maximum(jnp.sum(ab * ab, axis=1), 1e-12), 0.0, 1.0)
-    d = jnp.linalg.norm(a + t[:, None] * ab - xy, axis=1)
-    arc = reference_arclength(guide)
-    window = (arc[1:] >= progress_m - behind_m) & (arc[:-1] <= progress_m + ahead_m)
-    i = jnp.argmin(jnp.where(window, d, jnp.inf))
-    return arc[i] + t[i] * (arc[i + 1] - arc[i])
+    return project_near(guide, xy, progress_m, behind_m, ahead_m)[0]
 
 
 def _steering_goal(inputs: EpisodeInputs, goal_world: jax.Array, position: jax.Array,

@@ -4,7 +4,9 @@ experiments, and counts it.
 An intervention happens on a collision, on entering unsafe terrain (shrubs, flower beds), or
 after `stuck_s` seconds without `progress_m` of progress along the reference path. The operator
 then puts the robot back on the reference, `recovery_ahead_m` past the farthest point it had
-reached, facing along the path. Pure JAX, so it runs inside a jitted closed loop.
+reached, facing along the path. Progress is the robot's projection onto the reference at most
+`window_ahead_m` past the farthest so far, so a lap that ends at its start is driven, not done.
+Pure JAX, so it runs inside a jitted closed loop.
 """
 
 from __future__ import annotations
@@ -24,6 +26,7 @@ class OperatorConfig:
     stuck_s: float = 10.0  # seconds without progress before the operator steps in
     progress_m: float = 0.5  # progress along the reference that resets the stuck timer
     recovery_ahead_m: float = 1.0  # the robot is put back this far past its farthest progress
+    window_ahead_m: float = 30.0  # progress is looked for at most this far past the farthest (laps)
 
 
 class OperatorState(NamedTuple):
@@ -54,6 +57,21 @@ def project_to_reference(reference: jax.Array, xy: jax.Array) -> tuple[jax.Array
     return s[i] + t[i] * (s[i + 1] - s[i]), d[i]
 
 
+def project_near(reference: jax.Array, xy: jax.Array, progress_m: jax.Array, behind_m: float,
+                 ahead_m: float) -> tuple[jax.Array, jax.Array]:
+    """`project_to_reference` among the segments that reach into [progress_m - behind_m,
+    progress_m + ahead_m] only, so a reference that comes back to its start (a lap) is not
+    mistaken for finished at the start. Returns (arc length, distance)."""
+    a, b = reference[:-1], reference[1:]
+    ab = b - a
+    t = jnp.clip(jnp.sum((xy - a) * ab, axis=1) / jnp.maximum(jnp.sum(ab * ab, axis=1), 1e-12), 0.0, 1.0)
+    d = jnp.linalg.norm(a + t[:, None] * ab - xy, axis=1)
+    arc = reference_arclength(reference)
+    window = (arc[1:] >= progress_m - behind_m) & (arc[:-1] <= progress_m + ahead_m)
+    i = jnp.argmin(jnp.where(window, d, jnp.inf))
+    return arc[i] + t[i] * (arc[i + 1] - arc[i]), d[i]
+
+
 def pose_on_reference(reference: jax.Array, s: jax.Array) -> jax.Array:
     """(x, y, theta) at arc length s (clipped to the path), facing along the path."""
     arc = reference_arclength(reference)
@@ -73,7 +91,7 @@ def operator_step(config: OperatorConfig, state: OperatorState, reference: jax.A
     NO_PROGRESS) and the pose (3,) the robot continues from: `pose` itself when there is no
     intervention, else the recovery pose on the reference.
     """
-    s, _ = project_to_reference(reference, pose[:2])
+    s, _ = project_near(reference, pose[:2], state.best_progress_m, jnp.inf, config.window_ahead_m)
     gained = s >= state.anchor_m + config.progress_m
     best = jnp.maximum(state.best_progress_m, s)
     anchor = jnp.where(gained, best, state.anchor_m)
