@@ -6,7 +6,9 @@ import numpy as np
 import pytest
 from skimage.graph import MCP_Geometric
 
+from sim.config import load_experiment_config
 from sim.eval.episode import guide_progress
+from sim.eval.evaluation import eval_world, extended_task
 from sim.eval.route import (
     RouteConfig,
     free_cells,
@@ -17,6 +19,7 @@ from sim.eval.route import (
     shortest_route,
 )
 from sim.world.worlds import make_world, obstacle_distance
+from vrlpap_jax.errors import VrlpapError
 from vrlpap_jax.geometry import polyline_length
 
 CONFIG = RouteConfig(cell_m=0.5, clearance_m=0.5, spacing_m=0.25)
@@ -112,3 +115,19 @@ def test_guide_progress_on_a_loop_stays_near_the_progress_so_far():
         xy, p = rng.uniform(-1, 11, 2), rng.uniform(0, 40)
         ours = float(progress(loop, jnp.asarray(xy, jnp.float32), jnp.float32(p), 2.0, 10.0))
         assert ours == pytest.approx(numpy_guide_progress(np.asarray(loop), xy, p, 2.0, 10.0), abs=2e-3)
+
+
+def test_extended_task_is_a_lap_around_the_park():
+    """Goals near the corners in order around the park, the last back at the start; a minimum
+    reference length the park cannot give is refused with the field to change."""
+    cfg = load_experiment_config("tiny")
+    world = eval_world(cfg, "park", 11, size_m=30.0)
+    task = extended_task(world, cfg, 4)
+    np.testing.assert_allclose(task.goals[-1], task.start[:2], atol=1e-5)  # one lap
+    centre = np.array([15.0, 15.0])
+    angles = np.unwrap(np.arctan2(*(np.vstack([task.start[:2], task.goals]) - centre).T[::-1]))
+    assert np.all(np.diff(angles) > 0) or np.all(np.diff(angles) < 0)  # around the park, one way
+    assert abs(angles[-1] - angles[0]) == pytest.approx(2 * np.pi, abs=0.3)
+    assert polyline_length(task.reference) > 4 * 0.8 * 30.0 * 0.9
+    with pytest.raises(VrlpapError, match="extended_world_size_m"):
+        extended_task(world, cfg, 4, min_reference_m=440.0)
