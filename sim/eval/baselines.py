@@ -96,11 +96,11 @@ def labelled_set(rays, render: RenderSpec, camera: Camera, worlds: Sequence[Worl
     at random free poses in `worlds`, cut into tiles, kept where a single class lies under the tile;
     tiles of a class not in class_names are dropped (the labelled set has no such class)."""
     rng = np.random.default_rng(np.asarray(jax.random.key_data(key)).ravel().tolist())
-    frame = jax.jit(lambda w, pose, k: render_rays(rays, w, pose, k, render))
+    frame = jax.jit(lambda r, w, pose, k: render_rays(r, w, pose, k, render))  # rays as an argument, not a constant
     patches, labels = [], []
     for world, world_key in zip(worlds, jax.random.split(key, len(worlds)), strict=True):
         poses = labelled_poses(world, frames_per_world, rng)
-        frames = np.stack([np.asarray(frame(world, jnp.asarray(p), k))
+        frames = np.stack([np.asarray(frame(rays, world, jnp.asarray(p), k))
                            for p, k in zip(poses, jax.random.split(world_key, len(poses)), strict=True)])
         p, c = labelled_tiles(camera, frames, poses, world, tiles.centres(), tiles.patch, purity_points)
         names = np.asarray(world.class_names)[c]
