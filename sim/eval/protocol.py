@@ -71,6 +71,6 @@ def choices(config) -> list[str]:
         "- The learned and segmentation costs are put on the planner's scale with statistics of training "
         "tiles (frames of the training demos), never of evaluation worlds.",
         f"- planner.weight_preference = {config.planner.weight_preference:g} comes from an earlier sweep of "
-        "tiny runs (configs history); those ran on the tiny evaluation world, so it is not yet chosen on "
-        "training worlds only.",
+        "tiny runs (commit 7ae368a); the record does not say which worlds that sweep looked at, so it is not "
+        "shown to be chosen on training worlds only (to be re-chosen there).",
     ]
