@@ -37,6 +37,15 @@ def drawable(trajectory: np.ndarray, max_step_m: float = 1.0) -> np.ndarray:
     return np.insert(trajectory, jumps, np.nan, axis=0)
 
 
+def drawable_run(run: dict) -> np.ndarray:
+    """A run's trajectory for plotting: its driven pieces joined by NaN rows where it has them
+    (`episode_summary`), else `drawable` on the trajectory."""
+    if "pieces" not in run:
+        return drawable(run["trajectory"])
+    gap = np.full((1, 2), np.nan)
+    return np.concatenate([x for piece in run["pieces"] for x in (piece, gap)][:-1])
+
+
 def _map_axes(ax, world: World):
     x0, y0, x1, y1 = world_bounds(world)
     ax.imshow(world_image(world, px_per_m=6.0), extent=(x0, x1, y0, y1))
@@ -55,7 +64,7 @@ def plot_trajectories(path: Path, world: World, tasks, runs: dict, title: str) -
         _map_axes(ax, world)
         ax.plot(*task.reference.T, "--", color="white", lw=2, label="reference (demonstrator)")
         for name, results in runs.items():
-            traj = drawable(results[i][0]["trajectory"])
+            traj = drawable_run(results[i][0])
             ax.plot(*traj.T, color=COLOURS.get(name, "k"), lw=1.6, label=name)
         ax.plot(*task.start[:2], "o", color="white", ms=6)
         ax.plot(*task.goals.T, "*", color="yellow", ms=12, mec="k")
