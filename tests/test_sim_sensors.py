@@ -285,7 +285,7 @@ def test_odometry_slips_more_on_grass_and_mud_than_on_pavers():
     slip = {c: float(od.slip_factor(jnp.float32(f), noise)) for c, f in friction.items()}
     for c, f in friction.items():
         assert slip[c] == pytest.approx(1 + noise.slip_gain * (1 / f - 1), rel=1e-6)
-    assert slip["pavers"] == pytest.approx(1.0) and slip["mud"] > slip["grass"] > 1.5 * slip["pavers"]
+    assert slip["pavers"] == pytest.approx(1.0) and slip["mud"] > 2 * slip["grass"] > 2.5 * slip["pavers"]
     keys = jax.random.split(jax.random.key(1), 4000)
     step = jnp.array([1.0, 0.0, 0.0])
     delta = jax.jit(jax.vmap(od.noisy_delta, in_axes=(0, None, None, None)), static_argnums=2)

@@ -7,14 +7,18 @@ setup other than the one that ran.
 
 from __future__ import annotations
 
+from sim.world.worlds import DEFAULT_FRICTION
+
 
 def sensor_line(config) -> str:
     lidar, odom = config.sim.lidar_noise, config.sim.odometry
+    slips = ", ".join(f"×{1 + odom.slip_gain * (1 / DEFAULT_FRICTION[c] - 1):.2f} on {c}"
+                      for c in ("pavers", "grass", "mud"))
     return (f"Sensors: lidar range noise σ = {lidar.range_std_m:g} m and {lidar.dropout_rate:.0%} dropouts per "
             f"return; odometry drift (scale bias {odom.scale_bias:g}, heading bias {odom.heading_bias_per_m:g} "
-            f"rad/m, random walk) times the terrain slip 1 + {odom.slip_gain:g} (1/friction − 1) (×1 on pavers, "
-            f"×2 on grass, ×6.6 on mud). Each trial draws its own noise, camera exposure and odometry; trial k of "
-            f"every planner uses the same seed (paired trials).")
+            f"rad/m, random walk) times the terrain slip 1 + {odom.slip_gain:g} (1/friction − 1) ({slips}). "
+            f"Each trial draws its own noise, camera exposure and odometry; trial k of every planner uses the "
+            f"same seed (paired trials).")
 
 
 def planner_setup(config, training: dict) -> list[str]:

@@ -36,7 +36,7 @@ class OdometryNoise:
     heading_std_per_sqrt_rad: float = 0.03  # std (rad) of the heading error after turning 1 rad
     scale_bias: float = 0.01  # odometry reports (1 + scale_bias) times the distance driven
     heading_bias_per_m: float = 0.002  # systematic heading drift, rad per metre driven (uneven slip)
-    slip_gain: float = 3.0  # terrain slip: every term x (1 + slip_gain (1/friction - 1)); grass x2, mud x6.6
+    slip_gain: float = 1.0  # terrain slip: every term x (1 + slip_gain (1/friction - 1)); grass x1.33, mud x2.9
 
     def scaled(self, factor: float) -> OdometryNoise:
         """The same model with every noise level multiplied by `factor` (0: perfect odometry); the
