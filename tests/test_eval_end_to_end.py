@@ -11,6 +11,11 @@ OVERRIDES = ["eval.trajectories=2", "eval.trials=1", "eval.trajectory_s=15.0", "
              "eval.adapt_steps=20", "train.vis_steps=150", "train.cost_steps=100"]
 
 
+# Every planner now drives the park and the extended lap too: ~11 closed-loop compiles (3 planner
+# programs x campus, park, extended; 2 in the novel campus), over 20 min on the loaded 2-core CPU.
+pytestmark = pytest.mark.slow
+
+
 @pytest.fixture(scope="module")
 def report(tmp_path_factory):
     out = tmp_path_factory.mktemp("report")
