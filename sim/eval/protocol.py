@@ -69,12 +69,14 @@ def protocol_changes(config) -> list[str]:
 def choices(config) -> list[str]:
     """How weights and thresholds were chosen (never on evaluation trajectories)."""
     return [
-        "- Sensor noise (lidar σ, dropout rate, slip gain), the segmentation cost table, the route's cell and "
-        "clearance and the carrot distance were set before any evaluation run, from the robot's size "
-        "(footprint about 0.5 m × 0.43 m) and the worlds' friction table; none was tuned.",
+        "- Sensor noise (lidar σ, dropout rate), the segmentation cost table, the route's cell and clearance "
+        "and the carrot distance were set before any evaluation run, from the robot's size (footprint about "
+        "0.5 m × 0.43 m) and the worlds' friction table; none was tuned. The slip gain was lowered from 3 to "
+        "1 on a physics test (a 4 s drive on mud must stay within 0.3 m of the truth), not on an evaluation.",
         "- The learned and segmentation costs are put on the planner's scale with statistics of training "
         "tiles (frames of the training demos), never of evaluation worlds.",
-        f"- planner.weight_preference = {config.planner.weight_preference:g} comes from an earlier sweep of "
-        "tiny runs (commit 7ae368a); the record does not say which worlds that sweep looked at, so it is not "
-        "shown to be chosen on training worlds only (to be re-chosen there).",
+        f"- planner.weight_preference = {config.planner.weight_preference:g} is the robot config's; the "
+        "default and full configs' 8 comes from an earlier sweep of tiny runs (commit 7ae368a) whose record "
+        "does not say which worlds it looked at, so it is not shown to be chosen on training worlds only "
+        "(to be re-chosen there).",
     ]
