@@ -17,6 +17,8 @@ import numpy as np
 
 from sim.eval.baselines import SegmentationConfig
 from sim.eval.operator import OperatorConfig
+from sim.eval.route import RouteConfig
+from sim.world.lidar import LidarNoise
 from sim.world.odometry import OdometryNoise
 from sim.world.render import RenderSpec
 from sim.world.worlds import WORLD_NAMES
@@ -86,7 +88,8 @@ class SimConfig:
     demonstrator: DemonstratorConfig = DemonstratorConfig()  # the hidden-preference driver
     render: RenderSpec = RenderSpec()  # camera renderer settings, incl. exposure variation (sim/world/render.py)
     lidar: LidarSpec = LidarSpec(num_beams=180, angle_max_rad=float(np.pi * (1 - 2 / 180)))  # 2-D scan
-    odometry: OdometryNoise = OdometryNoise()  # wheel-odometry drift model (sim/world/odometry.py)
+    odometry: OdometryNoise = OdometryNoise()  # wheel-odometry drift, terrain-dependent slip (sim/world/odometry.py)
+    lidar_noise: LidarNoise = LidarNoise()  # lidar range noise and dropouts, drawn per scan (sim/world/lidar.py)
 
 
 @checked(each(one_of(WORLD_NAMES, "train_worlds"), non_empty=True),
@@ -105,7 +108,8 @@ class EvalConfig:
     trajectories: int = 4  # evaluation trajectories in campus (Table 1)
     trials: int = 2  # trials per trajectory and planner (sensor noise, exposure and odometry differ)
     trajectory_s: float = 60.0  # time limit of one evaluation trajectory
-    carrot_m: float = 2.0  # annotated geometric: look-ahead along its navigation-graph route
+    carrot_m: float = 2.0  # every planner: look-ahead of the carrot along its global route (sim/eval/route.py)
+    route: RouteConfig = RouteConfig()  # the unannotated occupancy route of VRL-PAP, pure geometric, segmentation
     operator: OperatorConfig = OperatorConfig()  # interventions: collision, unsafe terrain, no progress
     segmentation: SegmentationConfig = SegmentationConfig()  # the supervised baseline's training
     park_trajectories: int = 2  # park trajectories for the distance CDF
@@ -114,9 +118,10 @@ class EvalConfig:
     adapt_demo_s: float = 20.0  # length limit of each, so the total stays <= 60 s
     adapt_steps: int = 300  # fine-tuning steps per phase (f_vis, then J_c)
     adapt_trajectories: int = 2  # evaluation trajectories across the novel terrain
-    extended_world_size_m: float = 80.0  # side of the park of the extended run
-    extended_goals: int = 4  # sequential goals of the extended run
-    extended_s: float = 600.0  # time limit of the extended run
+    extended_world_size_m: float = 140.0  # side of the park of the extended run (one lap around it)
+    extended_goals: int = 4  # sequential goals of the extended run (4: the corners, back to the start)
+    extended_min_reference_m: float = 440.0  # the lap's reference must be at least this long (the paper: 440 m)
+    extended_s: float = 900.0  # time limit of the extended run
     within_m: float = 1.0  # "within 1 m of the reference"
     goal_tolerance_m: float = 0.6  # a goal counts as reached this close (true position), every closed loop
 

@@ -16,8 +16,9 @@ The robot moves for one control period; then the operator (if any) checks for a 
 (footprint against the obstacles), unsafe terrain or a lack of progress and, if it steps in,
 puts the robot back on the reference path and resets the planner's memory, as a carried
 robot's odometry would jump. Goals are visited in order; the episode is done when the last is
-reached. The annotated-geometric baseline steers with a carrot on a guide path
-(`EpisodeInputs.carrot_m`) instead of the goal itself. With `EpisodeSpec.pictures` the log also
+reached. With `EpisodeInputs.carrot_m` > 0 the planner steers to a carrot on a guide path (its
+global route, sim.eval.route) instead of the goal itself: the guide point carrot_m past the
+robot's progress along it, found near the progress so far (`guide_progress`). With `EpisodeSpec.pictures` the log also
 holds what people look at: a BEV of the frame the planner saw, its cost map and its arcs.
 """
 
@@ -32,13 +33,14 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from sim.eval.metrics import split_at_carries
 from sim.eval.operator import (
     NO_INTERVENTION,
     OperatorConfig,
     operator_init,
     operator_step,
     pose_on_reference,
-    project_to_reference,
+    project_near,
 )
 from sim.world import env
 from sim.world.jackal import constants
@@ -171,20 +173,36 @@ class Carry(NamedTuple):
     operator: object  # sim.eval.operator state
     goal_index: jax.Array  # () int32
     done: jax.Array  # () bool
+    guide_m: jax.Array  # () float32 the carrot follower's progress along the guide
 
 
 def episode_start(sim: env.Sim, world: World, planner, inputs: EpisodeInputs) -> Carry:
     state, obs = env.reset(sim, world, inputs.start, inputs.key)
-    return Carry(state, obs, planner.init(), operator_init(), jnp.zeros((), jnp.int32), jnp.asarray(False))
+    return Carry(state, obs, planner.init(), operator_init(), jnp.zeros((), jnp.int32), jnp.asarray(False),
+                 jnp.zeros((), jnp.float32))
 
 
-def _steering_goal(inputs: EpisodeInputs, goal_world: jax.Array, position: jax.Array) -> jax.Array:
-    """The goal itself, or the carrot on the guide path (a dynamic choice, so that every geometric
-    planner shares one compile)."""
-    s, _ = project_to_reference(inputs.guide, position)
+# The carrot follower looks for the robot on its route only this far behind and ahead of its
+# progress so far, so a route that loops (around a park, back to the start) is not short-cut to its end.
+GUIDE_BEHIND_M = 2.0
+GUIDE_AHEAD_M = 10.0
+
+
+def guide_progress(guide: jax.Array, xy: jax.Array, progress_m: jax.Array, behind_m: float = GUIDE_BEHIND_M,
+                   ahead_m: float = GUIDE_AHEAD_M) -> jax.Array:
+    """() arc length of the point of the guide polyline (P, 2) nearest xy (2,), among the segments
+    that reach into [progress_m - behind_m, progress_m + ahead_m]."""
+    return project_near(guide, xy, progress_m, behind_m, ahead_m)[0]
+
+
+def _steering_goal(inputs: EpisodeInputs, goal_world: jax.Array, position: jax.Array,
+                   progress_m: jax.Array) -> tuple[jax.Array, jax.Array]:
+    """(The goal itself or the carrot on the guide path, the progress along the guide). A dynamic
+    choice, so that every geometric planner shares one compile; carrot_m = 0 steers to the goal."""
+    s = guide_progress(inputs.guide, position, progress_m)
     carrot = pose_on_reference(inputs.guide, s + inputs.carrot_m)[:2]
     near_goal = jnp.linalg.norm(goal_world - position) < inputs.carrot_m
-    return jnp.where((inputs.carrot_m > 0) & ~near_goal, carrot, goal_world)
+    return jnp.where((inputs.carrot_m > 0) & ~near_goal, carrot, goal_world), s
 
 
 def _pictures(spec: PictureSpec, camera: Camera, planner, frame, pstate) -> Pictures:
@@ -197,9 +215,9 @@ def _pictures(spec: PictureSpec, camera: Camera, planner, frame, pstate) -> Pict
 def tick(sim: env.Sim, world: World, planner, params, spec: EpisodeSpec, inputs: EpisodeInputs, carry: Carry,
          camera: Camera | None = None) -> tuple[Carry, EpisodeLog]:
     """One control period: plan on what the robot senses, move, let the operator step in, log."""
-    state, obs, pstate, op, goal_i, done = carry
+    state, obs, pstate, op, goal_i, done, guide_m = carry
     odom = obs.odom_pose
-    goal_world = _steering_goal(inputs, inputs.goals[goal_i], obs.true_pose[:2])
+    goal_world, guide_m = _steering_goal(inputs, inputs.goals[goal_i], obs.true_pose[:2], guide_m)
     goal_odom = base_to_world(obs.odom_pose, world_to_base(obs.true_pose, goal_world))
     pstate, command = planner.step(params, pstate, obs.frame, obs.odom_pose, obs.scan, goal_odom)
     command = jnp.where(done, 0.0, command)
@@ -226,7 +244,7 @@ def tick(sim: env.Sim, world: World, planner, params, spec: EpisodeSpec, inputs:
     goal_i = jnp.where(reached & (goal_i < last), goal_i + 1, goal_i)
     log = EpisodeLog(pose=pose, odom=odom, terrain=terrain_at(world, pose[:2]), command=command, collision=collision,
                      intervention=reason, done=done, time_s=moved.time_s, pictures=pictures)
-    return Carry(state, obs, pstate, op, goal_i, done), log
+    return Carry(state, obs, pstate, op, goal_i, done, guide_m), log
 
 
 def run_ticks(sim: env.Sim, world: World, planner, params, spec: EpisodeSpec, inputs: EpisodeInputs, carry: Carry,
@@ -270,7 +288,11 @@ def _progress_line(log: EpisodeLog, inputs: EpisodeInputs, done_ticks: int, max_
 
 
 def episode_summary(log: EpisodeLog) -> dict:
-    """Host: the trajectory up to completion (or the whole run) and counts, from one episode's log."""
+    """Host: the trajectory up to completion (or the whole run) and counts, from one episode's log.
+
+    `carried[i]` marks the step from sample i to i + 1 as the operator's (sample i is where the
+    robot was when it stepped in, i + 1 the first driven sample after the put-back); `pieces` is
+    the trajectory cut there (sim.eval.metrics.split_at_carries): what the wheels drove."""
     done = np.asarray(log.done)
     end = int(np.argmax(done)) + 1 if done.any() else len(done)
     xy = np.asarray(log.pose)[:end, :2]
@@ -278,7 +300,9 @@ def episode_summary(log: EpisodeLog) -> dict:
     carried = np.asarray(log.intervention)[:end - 1] != NO_INTERVENTION  # the operator moved it, not the wheels
     return {
         "driven_m": float(np.sum(steps[~carried])),
-        "trajectory": np.asarray(log.pose)[:end, :2],
+        "trajectory": xy,
+        "carried": carried,
+        "pieces": split_at_carries(xy, carried),
         "terrain": np.asarray(log.terrain)[:end],
         "times_s": np.asarray(log.time_s)[:end],
         "interventions": int(np.sum(np.asarray(log.intervention)[:end] != NO_INTERVENTION)),

@@ -5,7 +5,8 @@
 1. demos: the hidden-preference demonstrator drives `eval.train_demos` episodes in each kind of
    world of `eval.train_worlds` (simulated in memory, `sim.demos.generate`);
 2. training: VRL-PAP (f_vis + J_c, `vrlpap_jax.training`) on those demos, unlabelled; the
-   segmentation baseline (same backbone) on their ground-truth terrain labels;
+   segmentation baseline (same backbone) on a labelled set of its own site (other worlds and
+   texture samples, a class list without some evaluation terrain, a person's cost table);
 3. Table 1: four evaluation trajectories in a campus world the training never saw (start, goal
    and the demonstrator's reference route), `eval.trials` trials each, for every planner:
    VRL-PAP, segmentation, annotated geometric (navigation graph) and pure geometric, all driving
@@ -38,16 +39,17 @@ import numpy as np
 from sim.demos.demonstrator import Episode, choose_episodes, cost_grid, grid_graph, plan_route
 from sim.demos.generate import generate_in_memory, plan_demos, world_options
 from sim.eval.baselines import (
-    graph_route,
-    labelled_tiles,
+    labelled_set,
     navigation_graph,
+    segmentation_classes,
     segmentation_cost_fn,
     train_classifier,
 )
 from sim.eval.episode import EpisodeSpec, closed_loop_config, episode_inputs, episode_spec, episode_summary, run_episode
-from sim.eval.metrics import avoided_classes, distance_cdf, hausdorff, off_path_seconds, within_fraction
+from sim.eval.metrics import avoided_classes, driven_metrics, driven_off_path_seconds
+from sim.eval.route import occupancy_graph, route_through, shortest_route
 from sim.world import env
-from sim.world.worlds import DEFAULT_COSTS, World, make_world, terrain_at
+from sim.world.worlds import WORLD_NAMES, World, make_world, terrain_at, world_class_names
 from vrlpap_jax.calibration import calibration_from_config
 from vrlpap_jax.config import save_config
 from vrlpap_jax.errors import VrlpapError
@@ -88,15 +90,21 @@ def evaluation_tasks(world: World, config, num: int, seed: int, seconds: float) 
     return [_task(e) for e in episodes]
 
 
-def extended_task(world: World, config, num_goals: int) -> Task:
-    """A long run: start near one corner, then goals near the corners in a zig-zag order
-    (diagonal, side, diagonal, ...), each reached along the demonstrator's route."""
+# Where the extended run turns: near the park's corners, in order around it (fractions of its side).
+EXTENDED_CORNERS = ((0.1, 0.1), (0.9, 0.1), (0.9, 0.9), (0.1, 0.9))
+
+
+def extended_task(world: World, config, num_goals: int, min_reference_m: float = 0.0) -> Task:
+    """The paper's extended run: around the park. The start is on cheap ground near one corner; the
+    goals are near the next corners in order around the park, the last back at the start (with 4
+    goals, one lap), each leg along the demonstrator's route. Raises VrlpapError if a leg has no route
+    or the reference is shorter than min_reference_m (a larger park is needed)."""
     grid = cost_grid(world, config.sim.demonstrator)
     graph = grid_graph(grid)
     x0, y0 = np.asarray(world.origin_m)
     rows, cols = world.shape
     size = np.array([cols, rows]) * world.cell_m
-    corners = np.array([[0.12, 0.12], [0.88, 0.88], [0.88, 0.12], [0.12, 0.88]]) * size + [x0, y0]
+    corners = np.asarray(EXTENDED_CORNERS) * size + [x0, y0]
     cheap = ~grid.forbidden & (grid.cost <= np.quantile(grid.cost[~grid.forbidden], 0.25) + 1e-9)
     r, c = np.nonzero(cheap)
     cells = grid.origin_m + (np.stack([c, r], -1) + 0.5) * grid.cell_m
@@ -108,6 +116,10 @@ def extended_task(world: World, config, num_goals: int) -> Task:
             raise VrlpapError(f"extended run: no route from {a.round(1).tolist()} to {b.round(1).tolist()}")
         routes.append(route.points)
     reference = np.concatenate([routes[0]] + [r[1:] for r in routes[1:]])
+    if polyline_length(reference) < min_reference_m:
+        raise VrlpapError(f"extended run: the reference around a {size[0]:.0f} m park is "
+                          f"{polyline_length(reference):.0f} m, shorter than eval.extended_min_reference_m = "
+                          f"{min_reference_m:g} m; expected a larger eval.extended_world_size_m")
     d = reference[min(5, len(reference) - 1)] - reference[0]
     start = np.array([*reference[0], math.atan2(d[1], d[0])], np.float32)
     return Task(start, np.asarray(stops[1:], np.float32), reference.astype(np.float32))
@@ -123,8 +135,9 @@ class Contender:
     name: str
     planner: object
     params: object
-    carrot_m: float | None = None
+    carrot_m: float | None = None  # look-ahead of the carrot on its route (None: steers to the goal)
     calibration: dict | None = None  # cost statistics behind the planner's cost scale (`cost_statistics`)
+    route: str = "occupancy"  # its global route: "occupancy" (no terrain annotation) or "annotated"
 
 
 def training_tiles(config, camera, demos, frames_per_demo: int = 10) -> np.ndarray:
@@ -164,19 +177,33 @@ def contenders(config, camera, vrlpap_run, segmentation, tiles: np.ndarray) -> d
     """The four planners; the two with a terrain cost are calibrated on the same training tiles."""
     geometric = make_planner(config.planner, None, None, config.tiles)
 
+    carrot_m = config.eval.carrot_m  # one carrot follower for all four
+
     def with_cost(name, cost_fn, params):
         stats = cost_statistics(cost_fn, params, tiles)
         planner = make_planner(config.planner, camera, calibrated_cost_fn(cost_fn, config.planner.uncertainty_cost),
                                config.tiles)
-        return Contender(name, planner, {"model": params, **stats}, calibration=stats)
+        return Contender(name, planner, {"model": params, **stats}, carrot_m=carrot_m, calibration=stats)
 
     out = {
         "vrlpap": with_cost("vrlpap", vrlpap_run.cost, vrlpap_run.params),
         "segmentation": with_cost("segmentation", segmentation["cost"], segmentation["params"]),
-        "annotated_geometric": Contender("annotated_geometric", geometric, None, carrot_m=config.eval.carrot_m),
-        "pure_geometric": Contender("pure_geometric", geometric, None),
+        "annotated_geometric": Contender("annotated_geometric", geometric, None, carrot_m=carrot_m, route="annotated"),
+        "pure_geometric": Contender("pure_geometric", geometric, None, carrot_m=carrot_m),
     }
     return out
+
+
+def task_guides(world: World, route: str, tasks: list[Task], config) -> list[np.ndarray]:
+    """Each task's global route from its start through its goals: over the occupancy grid (no terrain
+    annotation, sim.eval.route) or the annotated navigation graph (the annotated baseline)."""
+    if route == "annotated":
+        nodes, adjacency = navigation_graph(world)
+    else:
+        nodes, adjacency = occupancy_graph(world, config.eval.route)
+    spacing = config.eval.route.spacing_m
+    return [route_through(lambda a, b: shortest_route(nodes, adjacency, a, b, spacing), t.start[:2], t.goals)
+            for t in tasks]
 
 
 @dataclasses.dataclass
@@ -196,10 +223,7 @@ def run_tasks(bench: Bench, world: World, contender: Contender, tasks: list[Task
               key: jax.Array) -> list[list[dict]]:
     """Every task x trial in one jitted vmap; returns summaries [task][trial]."""
     spec = episode_spec(bench.config, seconds)
-    guides = None
-    if contender.carrot_m is not None:
-        nodes, adjacency = navigation_graph(world)
-        guides = [graph_route(nodes, adjacency, t.start[:2], t.goals[-1], spacing_m=0.5) for t in tasks]
+    guides = None if contender.carrot_m is None else task_guides(world, contender.route, tasks, bench.config)
     starts, goals, refs, guide_list = [], [], [], []
     for i, t in enumerate(tasks):
         for _ in range(trials):
@@ -236,21 +260,24 @@ def episode_runner(sim: env.Sim, planner, spec: EpisodeSpec):
 
 
 def trial_metrics(summary: dict, task: Task, world: World, within_m: float) -> dict:
+    """One trial's metrics over driven motion only (sim.eval.metrics.driven_metrics): the operator's
+    carries are cut out of Hausdorff, the CDF, the share within `within_m` and the off-path time."""
     ref = task.reference
     ref_classes = np.asarray(terrain_at(world, jnp.asarray(ref)))
     avoided = avoided_classes(ref_classes, np.asarray(world.class_costs))
-    traj = summary["trajectory"]
-    m = hausdorff(traj, ref)
-    m["off_path_s"] = off_path_seconds(summary["times_s"], summary["terrain"], avoided)
+    driven = driven_metrics(summary["pieces"], ref, within_m)
+    m = {k: driven[k] for k in ("hausdorff_m", "hausdorff_max_m")}
+    m["off_path_s"] = driven_off_path_seconds(summary["times_s"], summary["terrain"], avoided, summary["carried"])
     m["interventions"] = summary["interventions"]
     m["reached"] = summary["reached"]
     m["duration_s"] = summary["duration_s"]
     m["length_m"] = summary["driven_m"]
-    m["within_1m_fraction"] = within_fraction(traj, ref, within_m)
+    m["within_1m_fraction"] = driven["within_fraction"]
+    m["cdf"] = driven["cdf"]
     if "novel" in world.class_names:
         novel = world.class_names.index("novel")
-        m["novel_s"] = off_path_seconds(summary["times_s"], summary["terrain"],
-                                        np.arange(len(world.class_names)) == novel)
+        m["novel_s"] = driven_off_path_seconds(summary["times_s"], summary["terrain"],
+                                               np.arange(len(world.class_names)) == novel, summary["carried"])
     return m
 
 
@@ -274,28 +301,43 @@ def simulate_demos(config, kind: str, num: int, seed: int, episode_s: float | No
     return generate_in_memory(plan), worlds
 
 
-def train_segmentation(config, demos, worlds: dict, class_names: tuple[str, ...], camera, key) -> dict:
-    """The supervised baseline: labelled tiles from the demos' ground truth, then a classifier."""
-    tiles = config.tiles
-    centres = tiles.centres()
-    patches, labels = [], []
-    for demo in demos:
-        gt = demo.ground_truth()
-        world = worlds[int(gt["world_seed"])]
-        stride = max(1, demo.num_frames // 40)
-        idx = np.arange(0, demo.num_frames, stride)
-        p, c = labelled_tiles(camera, demo.frames(idx), gt["true_poses"][idx], world, centres, tiles.patch,
-                              config.eval.segmentation.purity_points)
-        names = np.asarray(world.class_names)[c]
-        patches.append(p)
-        labels.append(np.array([class_names.index(n) for n in names], np.int32))
-    patches, labels = np.concatenate(patches), np.concatenate(labels)
-    params, losses = train_classifier(patches, labels, len(class_names), config.model, config.eval.segmentation, key)
-    costs = [DEFAULT_COSTS[n] for n in class_names]  # hand-assigned: a person's costs for the known classes
-    cost = segmentation_cost_fn(tiles.patch.size_px, config.model, costs)
+def labelled_worlds(config) -> list[World]:
+    """The segmentation baseline's labelled site: `worlds_per_kind` worlds of each kind in
+    `eval.segmentation.labelled_worlds`, with their own seeds and texture samples. Raises VrlpapError
+    if a seed is one of the evaluation worlds' (eval.world_seed + 0..3)."""
+    seg, ev = config.eval.segmentation, config.eval
+    seeds = [seg.labelled_seed + i for i in range(seg.worlds_per_kind)]
+    evaluation_seeds = set(range(ev.world_seed, ev.world_seed + 4))
+    if evaluation_seeds & set(seeds):
+        raise VrlpapError(f"eval.segmentation.labelled_seed {seg.labelled_seed}: its worlds would share seeds "
+                          f"with the evaluation worlds ({sorted(evaluation_seeds)}); expected another seed")
+    return [make_world(kind, seed, texture_seed=seg.labelled_texture_seed,
+                       **world_options(dataclasses.replace(config.sim, world=kind, costs=())))
+            for kind in seg.labelled_worlds for seed in seeds]
+
+
+def train_segmentation(config, sim: env.Sim, camera, key) -> dict:
+    """The supervised baseline as in the paper: a classifier trained on a labelled set that is not the
+    evaluation site (`labelled_worlds`), for the classes of a person's cost table, with that table's
+    costs (never the demonstrator's hidden ones; `--cost` changes only the demonstrator)."""
+    seg = config.eval.segmentation
+    known = tuple(dict.fromkeys(n for kind in WORLD_NAMES for n in world_class_names(kind)))
+    class_names, costs = segmentation_classes(seg, known)
+    worlds = labelled_worlds(config)
+    data_key, train_key = jax.random.split(key)
+    patches, labels = labelled_set(sim.rays, sim.render, camera, worlds, class_names, config.tiles,
+                                   seg.frames_per_world, seg.purity_points, data_key)
+    if len(np.unique(labels)) < 2:
+        raise VrlpapError(f"eval.segmentation: the labelled set has patches of {len(np.unique(labels))} class(es) "
+                          f"of {class_names}; expected at least two (more frames_per_world or worlds_per_kind)")
+    params, losses = train_classifier(patches, labels, len(class_names), config.model, seg, train_key)
+    cost = segmentation_cost_fn(config.tiles.patch.size_px, config.model, costs)
     counts = np.bincount(labels, minlength=len(class_names))
+    evaluation_classes = set(world_class_names("campus")) | set(world_class_names("park"))
     return {"params": params, "cost": cost, "class_names": class_names, "class_costs": costs,
             "label_counts": dict(zip(class_names, counts.tolist(), strict=True)),
+            "unknown_classes": sorted(evaluation_classes - set(class_names)),
+            "labelled_worlds": [f"{w.name} seed {int(w.seed)}" for w in worlds],
             "final_loss": float(losses[-20:].mean())}
 
 
@@ -326,7 +368,7 @@ def run_evaluation(config, out_dir: str | os.PathLike) -> dict:
         "campus": (campus["world"], campus["tasks"], campus["runs"]),
         "park": (park["world"], park["tasks"], park["results"]),
         "adapt": (adapt["world"], adapt["tasks"], adapt["runs"]),
-        "extended": (extended["world"], extended["task"], extended["run"]),
+        "extended": (extended["world"], extended["task"], extended["runs"]), "extended_metrics": extended["metrics"],
         "vrlpap_run": trained.vrlpap_run, "augmented_run": adapt["run"], "camera": bench.camera,
         "tiles": bench.config.tiles, "segmentation": trained.segmentation})
     log(f"done in {bench.timings['total_s'] / 60:.1f} min: {bench.out / 'report.md'}")
@@ -377,16 +419,18 @@ def train_contenders(bench: Bench) -> Trained:
     train(config, demos, run_dir)
     vrlpap_run = load_run(run_dir)
     timings["train_s"] = time.time() - t
-    class_names = tuple(dict.fromkeys(n for w in worlds.values() for n in w.class_names))
-    log(f"training the segmentation baseline on ground-truth labels of {len(class_names)} classes")
+    log("training the segmentation baseline on its own labelled site")
     t = time.time()
-    segmentation = train_segmentation(config, demos, worlds, class_names, bench.camera, bench.keys["segmentation"])
+    segmentation = train_segmentation(config, bench.sim, bench.camera, bench.keys["segmentation"])
     timings["segmentation_s"] = time.time() - t
     tiles = training_tiles(config, bench.camera, demos)
     planners = contenders(config, bench.camera, vrlpap_run, segmentation, tiles)
     log(f"cost calibration: {planners['vrlpap'].calibration} (VRL-PAP), {planners['segmentation'].calibration}")
     summary = {"demos": len(demos), "driving_s": float(sum(d.duration_s for d in demos)),
-               "worlds": list(ev.train_worlds), "segmentation_labels": segmentation["label_counts"]}
+               "worlds": list(ev.train_worlds), "segmentation_labels": segmentation["label_counts"],
+               "segmentation_costs": dict(zip(segmentation["class_names"], segmentation["class_costs"], strict=True)),
+               "segmentation_unknown": segmentation["unknown_classes"],
+               "segmentation_worlds": segmentation["labelled_worlds"]}
     return Trained(demos, worlds, run_dir, vrlpap_run, segmentation, planners, tiles, summary)
 
 
@@ -416,22 +460,24 @@ def campus_table(bench: Bench, trained: Trained) -> dict:
 
 
 def park_cdf(bench: Bench, trained: Trained) -> dict:
-    """Step 4: distance-to-reference CDF of VRL-PAP and pure geometric in a park."""
+    """Step 4: distance-to-reference CDF of every planner in a park, over driven motion only."""
     config, ev = bench.config, bench.config.eval
     park = eval_world(config, "park", ev.world_seed)
     tasks = evaluation_tasks(park, config, ev.park_trajectories, ev.world_seed + 1, ev.trajectory_s)
     results = {}
-    for name in ("vrlpap", "pure_geometric"):
-        log(f"park: {name}")
-        res = run_tasks(bench, park, trained.planners[name], tasks, 1, ev.trajectory_s, bench.keys["park"])
-        trajectories = [r[0]["trajectory"] for r in res]
-        cdfs = [distance_cdf(x, t.reference) for x, t in zip(trajectories, tasks, strict=True)]
-        results[name] = {"cdf": _merge_cdfs(cdfs, [len(x) for x in trajectories]),
-                         "within_1m_fraction": float(np.mean([within_fraction(x, t.reference, ev.within_m)
-                                                              for x, t in zip(trajectories, tasks, strict=True)])),
-                         "interventions": int(sum(r[0]["interventions"] for r in res)),
-                         "trajectories": trajectories}
+    for name in PLANNERS:
+        log(f"park: {name}, {len(tasks)} trajectories x {ev.trials} trials")
+        res = run_tasks(bench, park, trained.planners[name], tasks, ev.trials, ev.trajectory_s, bench.keys["park"])
+        rows = [trial_metrics(s, t, park, ev.within_m) for r, t in zip(res, tasks, strict=True) for s in r]
+        results[name] = cdf_summary(rows) | {"trajectories": [r[0]["trajectory"] for r in res]}
     return {"world": park, "tasks": tasks, "results": results}
+
+
+def cdf_summary(rows: list[dict]) -> dict:
+    """Trials' CDFs merged by distance driven (each trial counts as much as it drove), the share
+    within 1 m and the interventions as mean and std over trials."""
+    cdf = _merge_cdfs([r["cdf"] for r in rows], [max(r["length_m"], 1e-9) for r in rows])
+    return {"cdf": cdf, "trials": len(rows), **mean_std(rows, ("within_1m_fraction", "interventions", "length_m"))}
 
 
 def adaptability(bench: Bench, trained: Trained) -> dict:
@@ -455,7 +501,7 @@ def adaptability(bench: Bench, trained: Trained) -> dict:
     vrlpap = trained.planners["vrlpap"]
     planners = {"initial": vrlpap,
                 "augmented": Contender("augmented", vrlpap.planner, {"model": augmented_run.params, **stats},
-                                       calibration=stats),
+                                       carrot_m=vrlpap.carrot_m, calibration=stats),
                 "segmentation": trained.planners["segmentation"]}
     metrics, runs = {}, {}
     for name, contender in planners.items():
@@ -471,17 +517,24 @@ def adaptability(bench: Bench, trained: Trained) -> dict:
 
 
 def extended_run(bench: Bench, trained: Trained) -> dict:
-    """Step 6: one long VRL-PAP run through sequential goals in a large park."""
+    """Step 6: every planner once around a large park through sequential goals (the paper's 440 m run)."""
     config, ev = bench.config, bench.config.eval
     world = eval_world(config, "park", ev.world_seed + 3, size_m=ev.extended_world_size_m)
-    task = extended_task(world, config, ev.extended_goals)
-    log(f"extended: {ev.extended_goals} goals, reference {polyline_length(task.reference):.0f} m")
-    run = run_tasks(bench, world, trained.planners["vrlpap"], [task], 1, ev.extended_s, bench.keys["extended"])[0][0]
-    metrics = {"length_m": run["driven_m"], "reference_length_m": polyline_length(task.reference),
-               "goals": ev.extended_goals, "reached_all": run["reached"], "interventions": run["interventions"],
-               "within_1m_fraction": within_fraction(run["trajectory"], task.reference, ev.within_m),
-               "duration_s": run["duration_s"]}
-    return {"world": world, "task": task, "run": run, "metrics": metrics}
+    task = extended_task(world, config, ev.extended_goals, ev.extended_min_reference_m)
+    reference_m = polyline_length(task.reference)
+    log(f"extended: {ev.extended_goals} goals, reference {reference_m:.0f} m")
+    runs, metrics = {}, {}
+    for name in PLANNERS:
+        log(f"extended: {name}")
+        run = run_tasks(bench, world, trained.planners[name], [task], 1, ev.extended_s, bench.keys["extended"])[0][0]
+        m = trial_metrics(run, task, world, ev.within_m)
+        runs[name] = run
+        metrics[name] = {"length_m": run["driven_m"], "reference_length_m": reference_m, "goals": ev.extended_goals,
+                         "reached_all": run["reached"], "interventions": run["interventions"],
+                         "within_1m_fraction": m["within_1m_fraction"], "duration_s": run["duration_s"],
+                         "hausdorff_m": m["hausdorff_m"], "hausdorff_max_m": m["hausdorff_max_m"],
+                         "off_path_s": m["off_path_s"], "cdf": m["cdf"]}
+    return {"world": world, "task": task, "runs": runs, "metrics": metrics}
 
 
 def _merge_cdfs(cdfs: list[dict], weights: list[int]) -> dict:
