@@ -35,6 +35,15 @@ class DemonstratorConfig:
     min_detour_m: float = 1.0  # the route must leave the straight line by at least this (the paper's T)
     min_cost_ratio: float = 1.3  # straight line must cost at least this many times the route
     pair_attempts: int = 400  # random start/goal pairs tried per episode before giving up
+    # Class-balanced demo choice (plan_demos; evaluation tasks never use it). Off: the most
+    # contrasting informative pair of each world. On: among `balance_candidates` planned pairs,
+    # the one that adds most to the classes driven on and avoided least so far (sim.demonstrator).
+    balance_classes: bool = False
+    balance_candidates: int = 24  # pairs planned per balanced episode (each a Dijkstra over the world)
+    balance_scale_m: float = 5.0  # metres of a class at which its next metres count half (log1p(m / scale))
+    end_cost_quantile: float = 0.25  # ends on allowed cells at most this quantile of cost (balanced: wider)
+    straight_every: int = 0  # every n-th balanced demo is one whose straight line IS the route (0: none)
+    blocked_every: int = 0  # every n-th balanced demo detours an obstacle on its straight line (0: none)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -45,6 +54,11 @@ class SimConfig:
     world_size_m: float | None = None  # side of the square world; None: the kind's default (40 m / 60 m)
     max_obstacles: int = 64  # obstacle slots per world (sim.worlds.make_world)
     texture_px: int = 256  # texels a side of each class texture (power of two)
+    # Texture samples of the demo worlds: world w of a run uses texture seed texture_seed + 2 (w %
+    # texture_variants). Even seeds take photo textures from the top half of each photo, odd ones
+    # from the bottom half (sim.textures.photo_sample); eval.texture_seed picks the evaluation's.
+    texture_seed: int = 0
+    texture_variants: int = 1
     terrain: tuple[str, ...] = ()  # NAME=FOLDER: a class's texture from a folder of top-down photos
     costs: tuple[str, ...] = ()  # NAME=VALUE: a class's hidden cost per metre (the demonstrator's)
     physics_hz: int = 100  # MJX physics rate (>= 100 Hz); must be a multiple of camera_hz

@@ -255,14 +255,15 @@ class Episode:
 
 
 def choose_episodes(world: World, seed: int, num: int, config: DemonstratorConfig, episode_s: float,
-                    grid: CostGrid | None = None) -> list[Episode]:
+                    grid: CostGrid | None = None, coverage: ClassCoverage | None = None) -> list[Episode]:
     """`num` informative start/goal pairs with their routes in one world (deterministic under seed).
 
     Candidates (`candidate_pairs`): both ends on the world's cheap terrain, the straight line
     between them clear of obstacles and costlier per metre than the ends. Each is planned and kept
     if the straight line costs >= min_cost_ratio x the route, the route leaves it by
     >= min_detour_m and fits in max_route_fraction of the episode at cruise speed. Raises
-    VrlpapError when too few pass.
+    VrlpapError when too few pass. With `coverage` (plan_demos, when config.balance_classes) the
+    choice is class-balanced instead (`choose_balanced`) and `coverage` is updated.
     """
     grid = cost_grid(world, config) if grid is None else grid
     graph = grid_graph(grid)
@@ -271,6 +272,8 @@ def choose_episodes(world: World, seed: int, num: int, config: DemonstratorConfi
     max_straight = min(max_route_m / 1.15, 0.9 * np.hypot(x1 - x0, y1 - y0))
     min_straight = min(config.min_straight_m, 0.6 * max_straight)
     rng = np.random.default_rng([seed, 5393])
+    if coverage is not None:
+        return choose_balanced(world, grid, graph, rng, num, config, coverage, max_route_m, min_straight, max_straight)
     found: list[Episode] = []
     planned = 0
     for start, goal in candidate_pairs(grid, rng, max(20_000, 50 * config.pair_attempts), min_straight, max_straight,
@@ -293,17 +296,20 @@ def choose_episodes(world: World, seed: int, num: int, config: DemonstratorConfi
 
 
 def candidate_pairs(grid: CostGrid, rng: np.random.Generator, count: int, min_length_m: float,
-                    max_length_m: float, clearance_m: float) -> np.ndarray:
+                    max_length_m: float, clearance_m: float, kind: str = "detour", end_cost_quantile: float = 0.25,
+                    shuffle: bool = False) -> np.ndarray:
     """Up to `count` (start, goal) pairs (N, 2, 2), most promising first, from `count` random draws.
 
-    Ends: allowed cells in the cheapest quarter of the allowed terrain. Straight line: within the
-    length limits, clear of obstacles by clearance_m, never leaving the map, and its mean cost per
-    metre at least 1.5x the ends' (it crosses undesirable terrain). Sorted by that cost contrast.
+    Ends: allowed cells in the cheapest `end_cost_quantile` of the allowed terrain. Straight line:
+    within the length limits, never leaving the map, and by `kind`: "detour", clear of obstacles
+    by clearance_m and its mean cost per metre at least 1.5x the ends' (it crosses undesirable
+    terrain); "straight", clear and on the ends' cheap terrain all along (the line is the route);
+    "blocked", through an obstacle's footprint. Sorted by that cost contrast (shuffle: random order).
     """
     allowed = ~grid.forbidden
     if not allowed.any():
         return np.zeros((0, 2, 2))
-    cheap_cost = np.quantile(grid.cost[allowed], 0.25)
+    cheap_cost = np.quantile(grid.cost[allowed], end_cost_quantile)
     r, c = np.nonzero(allowed & (grid.cost <= cheap_cost + 1e-9))
     cells = grid.origin_m + (np.stack([c, r], -1) + 0.5) * grid.cell_m
     a = cells[rng.integers(len(cells), size=count)] + rng.uniform(-0.5, 0.5, (count, 2)) * grid.cell_m
@@ -316,11 +322,15 @@ def candidate_pairs(grid: CostGrid, rng: np.random.Generator, count: int, min_le
     rc = np.floor((line - grid.origin_m) / grid.cell_m).astype(int)
     inside = np.all((rc[..., 0] >= 0) & (rc[..., 0] < cols) & (rc[..., 1] >= 0) & (rc[..., 1] < rows), axis=1)
     line_cost = grid.cost_at(line)
-    clear = np.min(grid.obstacle_distance_m[grid.cell_of(line)], axis=1) >= clearance_m
+    closest = np.min(grid.obstacle_distance_m[grid.cell_of(line)], axis=1)
+    clear = closest >= clearance_m
     ends_ok = ~grid.forbidden_at(b) & (grid.cost_at(b) <= cheap_cost + 1e-9)
     contrast = line_cost.mean(1) / np.maximum(0.5 * (line_cost[:, 0] + line_cost[:, -1]), 1e-6)
-    ok = inside & clear & ends_ok & (contrast >= 1.5)
-    order = np.argsort(-contrast[ok], kind="stable")
+    shape_ok = {"detour": clear & (contrast >= 1.5),
+                "straight": clear & np.all(line_cost <= cheap_cost + 1e-9, axis=1),
+                "blocked": closest <= 0.0}[kind]
+    ok = inside & ends_ok & shape_ok
+    order = rng.permutation(int(ok.sum())) if shuffle else np.argsort(-contrast[ok], kind="stable")
     return np.stack([a[ok], b[ok]], 1)[order]
 
 
@@ -335,6 +345,122 @@ def _evaluate_pair(grid, graph, start, goal, config: DemonstratorConfig, max_rou
         return None
     return Episode(start_xy=start, goal_xy=goal, route=route, straight_cost=straight_cost,
                    straight_length_m=float(np.linalg.norm(goal - start)), deviation_m=deviation)
+
+
+# --------------------------------------------------------------------------- class-balanced choice (host)
+
+
+@dataclasses.dataclass
+class ClassCoverage:
+    """Metres per terrain class name that the episodes chosen so far drive on (their routes) and
+    avoid (their straight lines where farther than min_detour_m from the route: the ground mining
+    will call dissimilar). plan_demos carries one across all worlds of a run."""
+
+    driven_m: dict[str, float] = dataclasses.field(default_factory=dict)
+    avoided_m: dict[str, float] = dataclasses.field(default_factory=dict)
+    chosen: int = 0  # balanced episodes chosen so far (straight_every / blocked_every count these)
+
+    def gain(self, driven: dict[str, float], avoided: dict[str, float], scale_m: float) -> float:
+        """Diminishing-returns value of adding an episode: sum of log1p(m / scale) increments, so
+        metres of a class seen little so far count more than metres of a common one."""
+        def part(have, add):
+            return sum(np.log1p((have.get(k, 0.0) + v) / scale_m) - np.log1p(have.get(k, 0.0) / scale_m)
+                       for k, v in add.items())
+        return float(part(self.driven_m, driven) + part(self.avoided_m, avoided))
+
+    def add(self, driven: dict[str, float], avoided: dict[str, float]) -> None:
+        for have, add in ((self.driven_m, driven), (self.avoided_m, avoided)):
+            for k, v in add.items():
+                have[k] = have.get(k, 0.0) + v
+        self.chosen += 1
+
+    def next_kind(self, config: DemonstratorConfig) -> str:
+        """"straight", "blocked" or "detour": the kind of the next balanced episode."""
+        i = self.chosen
+        if config.straight_every and i % config.straight_every == config.straight_every - 1:
+            return "straight"
+        if config.blocked_every and i % config.blocked_every == max(config.blocked_every // 2 - 1, 0):
+            return "blocked"
+        return "detour"
+
+
+def class_metres(world: World, grid: CostGrid, points: np.ndarray, step_m: float) -> dict[str, float]:
+    """{class name: metres} of points (P, 2) sampled every step_m, by the class map's dominant class."""
+    r, c = grid.cell_of(points)
+    counts = np.bincount(np.asarray(world.class_map)[r, c], minlength=len(world.class_names))
+    return {n: float(k * step_m) for n, k in zip(world.class_names, counts, strict=True) if k}
+
+
+def episode_class_metres(world: World, grid: CostGrid, episode: Episode, separation_m: float,
+                         step_m: float = 0.1) -> tuple[dict[str, float], dict[str, float]]:
+    """(driven, avoided) {class: metres}: along the route, and along the straight line where it is
+    farther than separation_m from the route."""
+    from vrlpap_jax.triplets import distance_to_path
+
+    route = resample_polyline(episode.route.points, step_m)
+    line = resample_polyline(np.stack([episode.start_xy, episode.goal_xy]), step_m)
+    far = line[distance_to_path(line, route) > separation_m]
+    return class_metres(world, grid, route, step_m), class_metres(world, grid, far, step_m)
+
+
+def _evaluate_kind(grid, graph, start, goal, config: DemonstratorConfig, max_route_m: float,
+                   kind: str) -> Episode | None:
+    """_evaluate_pair for detours; "straight": the route stays within min_detour_m of the line;
+    "blocked": the route leaves it by >= min_detour_m (whatever the cost ratio)."""
+    if kind == "detour":
+        return _evaluate_pair(grid, graph, start, goal, config, max_route_m)
+    route = plan_route(grid, start, goal, config.route_spacing_m, graph)
+    if route is None or route.length_m > max_route_m:
+        return None
+    deviation = max_deviation(route.points, start, goal)
+    if (deviation >= config.min_detour_m) != (kind == "blocked"):
+        return None
+    return Episode(start_xy=start, goal_xy=goal, route=route, straight_cost=path_cost(grid, np.stack([start, goal])),
+                   straight_length_m=float(np.linalg.norm(goal - start)), deviation_m=deviation)
+
+
+def choose_balanced(world: World, grid: CostGrid, graph, rng: np.random.Generator, num: int,
+                    config: DemonstratorConfig, coverage: ClassCoverage, max_route_m: float, min_straight: float,
+                    max_straight: float) -> list[Episode]:
+    """`num` episodes, each the best of up to balance_candidates planned pairs by coverage gain.
+
+    The demonstrator knows the world's terrain (it is the person whose preferences are learned),
+    so it may aim its demos at the classes taught least so far. Every `straight_every`-th episode
+    is a straight-line route and every `blocked_every`-th one detours an obstacle (mining discards
+    both: no shorter path, no obstacle-free one); a world without such a pair gives a detour instead.
+    """
+    found: list[Episode] = []
+    clearance = constants.FOOTPRINT_RADIUS_M + config.obstacle_margin_m
+    for _ in range(num):
+        kind = coverage.next_kind(config)
+        pool = []
+        for k in dict.fromkeys((kind, "detour")):
+            candidates = candidate_pairs(grid, rng, max(20_000, 50 * config.pair_attempts), min_straight, max_straight,
+                                         clearance, kind=k, end_cost_quantile=config.end_cost_quantile, shuffle=True)
+            planned = 0
+            for start, goal in candidates:
+                if planned >= config.balance_candidates or (pool and k != "detour"):
+                    break
+                if any(np.linalg.norm(e.start_xy - start) < 1.0 and np.linalg.norm(e.goal_xy - goal) < 1.0
+                       for e in found):
+                    continue
+                planned += 1
+                episode = _evaluate_kind(grid, graph, start, goal, config, max_route_m, k)
+                if episode is not None:
+                    pool.append((episode, episode_class_metres(world, grid, episode, config.min_detour_m), k))
+            if pool:
+                break
+        if not pool:
+            raise VrlpapError(f"world {world.name!r} (seed {int(world.seed)}): no {kind} start/goal pair among "
+                              f"{config.balance_candidates} planned candidates; try a larger world or another seed")
+        if pool[0][2] == "detour":
+            episode, (driven, avoided), _ = max(pool, key=lambda p: coverage.gain(*p[1], config.balance_scale_m))
+            coverage.add(driven, avoided)
+        else:
+            episode = pool[0][0]
+            coverage.add({}, {})  # mining discards it: it teaches no class
+        found.append(episode)
+    return found
 
 
 # --------------------------------------------------------------------------- driver (JAX)

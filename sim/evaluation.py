@@ -84,6 +84,7 @@ class EvalConfig:
     extended_goals: int = 4  # sequential goals of the extended run
     extended_s: float = 600.0  # time limit of the extended run
     within_m: float = 1.0  # "within 1 m of the reference"
+    texture_seed: int | None = None  # texture seed of the evaluation worlds (None: sim.texture_seed, as training)
 
 
 @dataclasses.dataclass
@@ -314,6 +315,12 @@ def train_segmentation(config, demos, worlds: dict, class_names: tuple[str, ...]
 # --------------------------------------------------------------------------- the pipeline
 
 
+def eval_world_options(config, kind: str) -> dict:
+    """make_world options of an evaluation world: the demo worlds' with eval.texture_seed's textures."""
+    seed = config.sim.texture_seed if config.eval.texture_seed is None else config.eval.texture_seed
+    return {**world_options(dataclasses.replace(config.sim, world=kind)), "texture_seed": seed}
+
+
 def run_evaluation(config, out_dir: str | os.PathLike) -> dict:
     """Runs everything (see the module docstring) and writes the report into out_dir."""
     from sim import report as report_mod
@@ -355,7 +362,7 @@ def run_evaluation(config, out_dir: str | os.PathLike) -> dict:
     timings["segmentation_s"] = time.time() - t
     planners = contenders(config, camera, vrlpap_run, segmentation, training_tiles(config, camera, demos))
     log(f"cost calibration: {planners['vrlpap'].calibration} (VRL-PAP), {planners['segmentation'].calibration}")
-    opts = world_options(dataclasses.replace(config.sim, world="campus"))
+    opts = eval_world_options(config, "campus")
     steps = round(ev.trajectory_s * config.sim.camera_hz)
 
     # 3. Table 1 in campus.
@@ -374,7 +381,7 @@ def run_evaluation(config, out_dir: str | os.PathLike) -> dict:
                           "trials": len(rows)})
 
     # 4. Park CDF.
-    park_opts = world_options(dataclasses.replace(config.sim, world="park"))
+    park_opts = eval_world_options(config, "park")
     park = make_world("park", ev.world_seed, **park_opts)
     park_tasks = evaluation_tasks(park, config, ev.park_trajectories, ev.world_seed + 1, ev.trajectory_s)
     park_results = {}
@@ -391,7 +398,7 @@ def run_evaluation(config, out_dir: str | os.PathLike) -> dict:
 
     # 5. Adaptability.
     log(f"adaptability: {ev.adapt_demos} demos of <= {ev.adapt_demo_s:g} s in {ev.adapt_world}, fine-tuning")
-    adapt_opts = world_options(dataclasses.replace(config.sim, world=ev.adapt_world))
+    adapt_opts = eval_world_options(config, ev.adapt_world)
     novel_world = make_world(ev.adapt_world, ev.world_seed, **adapt_opts)
     adapt_demos, _ = simulate_demos(config, ev.adapt_world, ev.adapt_demos, config.seed * 10 + 7, ev.adapt_demo_s)
     t = time.time()

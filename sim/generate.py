@@ -46,6 +46,7 @@ from jax.sharding import Mesh, NamedSharding, PartitionSpec
 from sim import env
 from sim.config import SimConfig
 from sim.demonstrator import (
+    ClassCoverage,
     DriverState,
     Episode,
     Route,
@@ -142,16 +143,18 @@ def plan_demos(config, num_demos: int, seed: int | None = None,
     num_worlds = math.ceil(num_demos / per_world)
     batches = []
     index = 0
+    coverage = ClassCoverage() if sim.demonstrator.balance_classes else None
     for first in range(0, num_worlds, sim.num_worlds):
         worlds, tasks = [], []
         for w in range(first, min(first + sim.num_worlds, num_worlds)):
             world_seed = seed * WORLD_SEED_STRIDE + w
             if progress:
                 progress(f"world {w + 1}/{num_worlds}: {sim.world} seed {world_seed}")
-            world = make_world(sim.world, world_seed, **options)
+            world = make_world(sim.world, world_seed, **options,
+                               texture_seed=sim.texture_seed + 2 * (w % max(sim.texture_variants, 1)))
             count = min(per_world, num_demos - index)
             episodes = choose_episodes(world, world_seed, count, sim.demonstrator, sim.episode_s,
-                                       cost_grid(world, sim.demonstrator))
+                                       cost_grid(world, sim.demonstrator), coverage)
             for e, episode in enumerate(episodes):
                 tasks.append(DemoTask(index=index, world_index=len(worlds), world_seed=world_seed, episode_index=e,
                                       episode=episode))

@@ -204,18 +204,39 @@ def procedural_texture(class_name: str, size: int = 256, seed: int = 0) -> np.nd
     return _to_uint8(PROCEDURAL[class_name](rng, size))
 
 
+def photo_sample(grey: np.ndarray, seed: int) -> tuple[np.ndarray, float]:
+    """A sample of a photo (H, W) for texture seed != 0, and the share of the photo's side it spans.
+
+    Even seeds take a square from the top half of the photo, odd seeds from the bottom half, so
+    worlds of even and odd texture seeds never share a photo pixel (training worlds and
+    evaluation worlds see other samples of a class); the column offset, a quarter turn and a
+    flip come from the seed.
+    """
+    rng = np.random.default_rng([seed, 4211])
+    h, w = grey.shape[:2]
+    side = min(h // 2, w)
+    top = 0 if seed % 2 == 0 else h - side
+    left = int(rng.integers(w - side + 1))
+    crop = np.rot90(grey[top:top + side, left:left + side], k=int(rng.integers(4)))
+    return np.ascontiguousarray(crop[:, ::-1] if rng.integers(2) else crop), side / h
+
+
 def photo_texture(photo: str, size: int = 256, texture_m: float = 0.01,
-                  dark_rgb=(0, 0, 0), light_rgb=(255, 255, 255)) -> np.ndarray:
+                  dark_rgb=(0, 0, 0), light_rgb=(255, 255, 255), seed: int = 0) -> np.ndarray:
     """A scikit-image photo ("grass", "gravel", "brick") as a tileable coloured texture.
 
-    The photo is made seamless, resized so that it covers `PHOTO_M[photo]` metres at
-    `texture_m` metres per texel, and tiled to (size, size, 3) uint8.
+    The photo (seed 0: all of it; else `photo_sample`) is made seamless, resized so that the whole
+    photo would cover `PHOTO_M[photo]` metres at `texture_m` metres per texel, and tiled to
+    (size, size, 3) uint8.
     """
     import skimage.data
 
     grey = getattr(skimage.data, photo)().astype(float) / 255.0
+    span = 1.0
+    if seed:
+        grey, span = photo_sample(grey, seed)
     grey = make_seamless(grey)
-    px = max(4, round(PHOTO_M[photo] / texture_m))
+    px = max(4, round(PHOTO_M[photo] * span / texture_m))
     grey = _resize_wrap(grey, px)
     # Stretch contrast so that the colour endpoints are reached.
     lo, hi = np.percentile(grey, [1, 99])
@@ -229,7 +250,7 @@ def default_texture(class_name: str, size: int = 256, texture_m: float = 0.01, s
     """The embedded default texture of a class: a scikit-image photo where one fits, else procedural."""
     if class_name in PHOTO_DEFAULTS:
         photo, dark, light = PHOTO_DEFAULTS[class_name]
-        return photo_texture(photo, size, texture_m, dark, light)
+        return photo_texture(photo, size, texture_m, dark, light, seed)
     return procedural_texture(class_name, size, seed)
 
 

@@ -39,6 +39,7 @@ from jax.sharding import Mesh, NamedSharding
 from jax.sharding import PartitionSpec as P
 
 from vrlpap_jax import checkpoint as ckpt
+from vrlpap_jax.balance import BalanceConfig
 from vrlpap_jax.camera import Camera
 from vrlpap_jax.errors import ConfigError, VrlpapError
 from vrlpap_jax.models import (
@@ -81,6 +82,7 @@ class TrainConfig:
     frame_scale: float = 1.0  # resize demo frames (and calibration) by this before cutting patches
     distributed: bool = False  # call jax.distributed.initialize() first (multi-host runs)
     progress: bool = True  # print a progress line (steps, rate, ETA) to stderr
+    balance: BalanceConfig = BalanceConfig()  # label-free rebalancing of the mined triplets (vrlpap_jax/balance.py)
 
 
 class TrainData(NamedTuple):
@@ -304,7 +306,7 @@ def _step_settings(config: TrainConfig) -> TrainConfig:
     (so e.g. another checkpoint interval or step count reuses the compiled call)."""
     return dataclasses.replace(config, vis_steps=0, cost_steps=0, joint_steps=0, steps_per_call=0,
                                checkpoint_every_steps=0, keep_checkpoints=0, frame_scale=1.0, distributed=False,
-                               progress=False)
+                               progress=False, balance=BalanceConfig())
 
 
 # --------------------------------------------------------------------------- run
@@ -376,6 +378,16 @@ def _truncate_metrics(path: Path, step: int) -> None:
     atomic_write_text(path, "".join(ln + "\n" for ln in lines))
 
 
+def training_dataset(config, demos: Sequence) -> TripletDataset:
+    """The triplets `train` learns from: mined from `demos` (`vrlpap_jax.triplets.build_dataset`), then
+    rebalanced over appearance clusters when `train.balance.clusters` > 0 (`vrlpap_jax.balance`)."""
+    from vrlpap_jax.balance import balance_dataset
+    from vrlpap_jax.triplets import build_dataset
+
+    dataset = build_dataset(demos, config.tiles.patch, config.triplets, config.train.frame_scale)
+    return balance_dataset(dataset, config.tiles.patch, config.train.balance)[0]
+
+
 def train(config, demos: Sequence, run_dir: str | os.PathLike, *, resume: bool = False,
           init_run: str | os.PathLike | None = None, stop_after_steps: int | None = None,
           devices=None, demo_names: Sequence[str] | None = None) -> TrainResult:
@@ -388,7 +400,6 @@ def train(config, demos: Sequence, run_dir: str | os.PathLike, *, resume: bool =
     """
     from vrlpap_jax.config import save_config
     from vrlpap_jax.io.atomic import atomic_write_text
-    from vrlpap_jax.triplets import build_dataset
 
     tcfg: TrainConfig = config.train
     if tcfg.distributed:
@@ -399,7 +410,7 @@ def train(config, demos: Sequence, run_dir: str | os.PathLike, *, resume: bool =
     start_step = _prepare_run_dir(run_dir, resume)
 
     mesh = make_mesh(devices)
-    dataset = build_dataset(demos, spec, config.triplets, tcfg.frame_scale)
+    dataset = training_dataset(config, demos)
     data = device_data(dataset, mesh)
     root_key = jax.random.key(config.seed)
     key_init, key_batches = jax.random.split(root_key)

@@ -1,0 +1,438 @@
+"""What the learner is taught and what it learns: `vrlpap diagnose --out DIR`.
+
+Evaluation only: this reads ground truth (terrain labels, hidden costs) that training never sees.
+For the main job's training demos (the same worlds and seeds as `sim.evaluation.run_evaluation`)
+it measures
+
+- teaching: per terrain class, the driven and avoided patches of the mined triplets (distinct
+  ground locations and triplet shares) and the driven-vs-avoided pair matrix (which class the
+  triplets say is cheaper than which);
+- learning: in the campus evaluation world (`eval.world_seed`, never trained on), the
+  separation of the classes in f_vis (leave-one-out kNN accuracy on a class-balanced sample,
+  two-class kNN for the look-alike pairs, class-mean distances over the classes' spread), the
+  learned per-class cost against the hidden one (Kendall tau over all classes and over the
+  classes with >= `min_patches` patches) and whether every never-driven class is learned
+  dearer than every driven one.
+
+Variants (`--variant "NAME: field=value field=value"`) train on the same demos with other
+settings, or simulate new demos when they change `sim.*` or `eval.*`, and are compared in one
+table. Writes DIR/diagnosis.json, DIR/diagnosis.md and figures per variant.
+
+Triplet classes: a triplet's ground and dissimilar poses are in its demo's shifted odometry
+frame; they are mapped to the world with the rigid transform that best fits the demo's odometry
+to its true poses (least squares), and looked up in the world's class map at their centre.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import os
+import time
+from collections.abc import Sequence
+from pathlib import Path
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from vrlpap_jax.errors import VrlpapError
+from vrlpap_jax.io.atomic import atomic_write_text
+from vrlpap_jax.quality import kendall_tau, knn_accuracy, plot_class_costs, plot_embedding
+
+LOOK_ALIKE_PAIRS = (("brick", "mulch"), ("flowers", "grass"), ("concrete", "pavers"), ("dirt", "mulch"))
+
+
+@dataclasses.dataclass(frozen=True)
+class DiagnosisSettings:
+    """How the embedding and costs are probed (not part of the project config: diagnosis only)."""
+
+    min_patches: int = 100  # classes with at least this many probe patches count for "tau (>= N)"
+    knn_k: int = 5  # neighbours of the kNN accuracy
+    knn_per_class: int = 300  # class-balanced kNN sample: at most this many patches per class
+    survey_spacing_m: float = 3.0  # probe poses on a lattice this coarse over the evaluation world
+    survey_stride: int = 7  # every n-th lattice pose is rendered (the report's per-class costs use 7)
+    seed: int = 0
+
+
+# --------------------------------------------------------------------------- demos
+
+
+def training_demos(config, progress=print):
+    """The main job's training demos and their worlds {world seed: World} (as run_evaluation makes them)."""
+    from sim.evaluation import simulate_demos
+
+    demos, worlds = [], {}
+    for i, kind in enumerate(config.eval.train_worlds):
+        progress(f"simulating {config.eval.train_demos} {kind} demos")
+        d, w = simulate_demos(config, kind, config.eval.train_demos, config.seed * 10 + i)
+        demos += d
+        worlds.update(w)
+    return demos, worlds
+
+
+def rigid_fit(source_xy: np.ndarray, target_xy: np.ndarray) -> tuple[np.ndarray, np.ndarray, float]:
+    """Rotation R (2, 2) and translation t (2,) minimising sum |R s + t - q|^2 (Kabsch), and the RMS residual."""
+    s, q = np.asarray(source_xy, np.float64), np.asarray(target_xy, np.float64)
+    sc, qc = s.mean(0), q.mean(0)
+    u, _, vt = np.linalg.svd((s - sc).T @ (q - qc))
+    d = np.sign(np.linalg.det(vt.T @ u.T))
+    rotation = vt.T @ np.diag([1.0, d]) @ u.T
+    translation = qc - rotation @ sc
+    residual = float(np.sqrt(np.mean(np.sum((s @ rotation.T + translation - q) ** 2, axis=1))))
+    return rotation, translation, residual
+
+
+@dataclasses.dataclass(frozen=True)
+class TripletClasses:
+    """Ground-truth classes of mined triplets: driven (ground) and avoided (dissimilar) class ids (N,)
+    into `class_names`, their world positions (N, 2), and the odometry fit's worst RMS residual."""
+
+    class_names: tuple[str, ...]
+    driven: np.ndarray
+    avoided: np.ndarray
+    driven_xy: np.ndarray
+    avoided_xy: np.ndarray
+    demo: np.ndarray  # (N,) index into the demos given
+    fit_residual_m: float
+
+
+def triplet_classes(dataset, demos: Sequence, worlds: dict, class_names: Sequence[str]) -> TripletClasses:
+    """Looks up the terrain class under every triplet's ground and dissimilar pose (see module doc)."""
+    from sim.worlds import terrain_at
+
+    kept = [i for i, r in enumerate(dataset.reports) if r.kept]
+    t = dataset.triplets
+    demo_of = np.asarray(kept)[dataset.frame_demo[t.frame_a]]
+    driven = np.zeros(t.size, np.int32)
+    avoided = np.zeros(t.size, np.int32)
+    driven_xy = np.zeros((t.size, 2))
+    avoided_xy = np.zeros((t.size, 2))
+    worst = 0.0
+    for d in np.unique(demo_of):
+        demo = demos[d]
+        gt = demo.ground_truth()
+        world = worlds[int(gt["world_seed"])]
+        odom = np.asarray(demo.odom_poses, np.float64)
+        rotation, translation, residual = rigid_fit(odom[:, :2] - odom[0, :2], gt["true_poses"][:, :2])
+        worst = max(worst, residual)
+        rows = np.flatnonzero(demo_of == d)
+        gxy = t.ground_pose[rows, :2] @ rotation.T + translation
+        axy = t.dissimilar_pose[rows, :2] @ rotation.T + translation
+        ids = np.asarray([class_names.index(n) for n in world.class_names])
+        lookup = jax.jit(lambda xy, w=world: terrain_at(w, xy))
+        driven[rows] = ids[np.asarray(lookup(jnp.asarray(gxy, jnp.float32)))]
+        avoided[rows] = ids[np.asarray(lookup(jnp.asarray(axy, jnp.float32)))]
+        driven_xy[rows], avoided_xy[rows] = gxy, axy
+    return TripletClasses(tuple(class_names), driven, avoided, driven_xy, avoided_xy, demo_of, worst)
+
+
+def distinct_locations(xy: np.ndarray, classes: np.ndarray, num_classes: int, cell_m: float = 0.4) -> np.ndarray:
+    """(C,) number of distinct patch-sized ground cells (cell_m) per class among the points (N, 2)."""
+    cells = np.floor(np.asarray(xy) / cell_m).astype(np.int64)
+    keys = np.unique(np.stack([cells[:, 0], cells[:, 1], classes], -1), axis=0)
+    return np.bincount(keys[:, 2], minlength=num_classes)
+
+
+def teaching_summary(tc: TripletClasses, demos: Sequence, class_names: Sequence[str]) -> dict:
+    """Per-class driven / avoided counts, the pair matrix, and the demos' driving per class."""
+    C = len(class_names)
+    pairs = np.zeros((C, C), np.int64)
+    np.add.at(pairs, (tc.driven, tc.avoided), 1)
+    driven_s = np.zeros(C)
+    for demo in demos:
+        gt = demo.ground_truth()
+        ids = np.asarray([class_names.index(str(n)) for n in gt["class_names"]])
+        dt = np.diff(np.asarray(demo.timestamps_s), append=demo.timestamps_s[-1])
+        np.add.at(driven_s, ids[gt["terrain"]], dt)
+    n = max(tc.driven.size, 1)
+    return {
+        "class_names": list(class_names),
+        "triplets": int(tc.driven.size),
+        "driven_triplet_share": (np.bincount(tc.driven, minlength=C) / n).tolist(),
+        "avoided_triplet_share": (np.bincount(tc.avoided, minlength=C) / n).tolist(),
+        "driven_patches": distinct_locations(tc.driven_xy, tc.driven, C).tolist(),
+        "avoided_patches": distinct_locations(tc.avoided_xy, tc.avoided, C).tolist(),
+        "pair_matrix": pairs.tolist(),  # [driven class][avoided class] triplet counts
+        "demo_driving_s": driven_s.tolist(),
+        "odometry_fit_residual_m": tc.fit_residual_m,
+    }
+
+
+# --------------------------------------------------------------------------- the learned model
+
+
+def probe_patches(config, world, settings: DiagnosisSettings):
+    """Pure-class patches (N, S, S, 3) and class ids (N,) of world seen from survey poses."""
+    from sim.baselines import labelled_tiles
+    from sim.render import base_from_camera_of, camera_rays, render_rays
+    from sim.report import survey_poses
+    from vrlpap_jax.calibration import calibration_from_config
+
+    calibration = calibration_from_config(config.camera)
+    camera = calibration.camera()
+    rays = camera_rays(camera, jnp.asarray(base_from_camera_of(calibration)))
+    render = jax.jit(lambda p: render_rays(rays, world, p))
+    poses = survey_poses(world, settings.survey_spacing_m)[::settings.survey_stride]
+    frames = np.stack([np.asarray(render(jnp.asarray(p))) for p in poses])
+    return labelled_tiles(camera, frames, poses, world, config.tiles.centres(), config.tiles.patch)
+
+
+def balanced_sample(labels: np.ndarray, per_class: int, rng: np.random.Generator) -> np.ndarray:
+    """Indices of at most per_class items of each label, drawn without replacement."""
+    out = [rng.choice(np.flatnonzero(labels == c), min(per_class, int(np.sum(labels == c))), replace=False)
+           for c in np.unique(labels)]
+    return np.sort(np.concatenate(out))
+
+
+def class_mean_distances(phi: np.ndarray, labels: np.ndarray, classes: Sequence[int]) -> tuple[np.ndarray, np.ndarray]:
+    """(C, C) distances between class means and (C,) spreads (mean distance of a class's points to its mean)."""
+    means = np.stack([phi[labels == c].mean(0) for c in classes])
+    spreads = np.array([np.linalg.norm(phi[labels == c] - m, axis=1).mean() for c, m in zip(classes, means,
+                                                                                            strict=True)])
+    return np.linalg.norm(means[:, None] - means[None], axis=-1), spreads
+
+
+def learning_summary(run, patches: np.ndarray, labels: np.ndarray, world, driven_classes: set[str],
+                     settings: DiagnosisSettings) -> dict:
+    """Embedding separation and learned-vs-hidden cost of a trained run on probe patches."""
+    phi = np.concatenate([np.asarray(jax.jit(run.embed)(run.params, jnp.asarray(patches[i:i + 2048])))
+                          for i in range(0, len(patches), 2048)])
+    cost = np.concatenate([np.asarray(jax.jit(run.cost)(run.params, jnp.asarray(patches[i:i + 2048])))
+                           for i in range(0, len(patches), 2048)])
+    names = world.class_names
+    present = [int(c) for c in np.unique(labels)]
+    rng = np.random.default_rng(settings.seed)
+    sample = balanced_sample(labels, settings.knn_per_class, rng)
+    out = {"classes": [names[c] for c in present],
+           "patches": {names[c]: int(np.sum(labels == c)) for c in present},
+           "learned_cost": {names[c]: float(cost[labels == c].mean()) for c in present},
+           "hidden_cost": {names[c]: float(np.asarray(world.class_costs)[c]) for c in present},
+           "knn_accuracy_balanced": knn_accuracy(phi[sample], labels[sample], settings.knn_k)}
+    pair_acc = {}
+    for a, b in LOOK_ALIKE_PAIRS:
+        if a in names and b in names and names.index(a) in present and names.index(b) in present:
+            m = np.isin(labels[sample], [names.index(a), names.index(b)])
+            pair_acc[f"{a}/{b}"] = knn_accuracy(phi[sample][m], labels[sample][m], settings.knn_k)
+    out["knn_accuracy_pairs"] = pair_acc
+    dist, spread = class_mean_distances(phi, labels, present)
+    out["class_mean_distance"] = dist.tolist()
+    out["class_spread"] = spread.tolist()
+    learned, hidden = out["learned_cost"], out["hidden_cost"]
+    every = list(learned)
+    big = [n for n in every if out["patches"][n] >= settings.min_patches]
+    out["kendall_tau"] = kendall_tau([learned[n] for n in every], [hidden[n] for n in every])
+    out["kendall_tau_frequent"] = kendall_tau([learned[n] for n in big], [hidden[n] for n in big]) \
+        if len(big) > 1 else float("nan")
+    out["frequent_classes"] = big
+    never = [n for n in every if n not in driven_classes]
+    driven = [n for n in every if n in driven_classes]
+    out["never_driven"] = never
+    out["never_driven_dearer"] = bool(never and driven and min(learned[n] for n in never) >
+                                      max(learned[n] for n in driven))
+    out["_phi"], out["_labels"] = phi, labels  # for the plots; dropped before JSON
+    return out
+
+
+# --------------------------------------------------------------------------- plots
+
+
+def _pyplot():
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    return plt
+
+
+def _save(fig, path: Path) -> str:
+    fig.tight_layout()
+    tmp = path.with_name(f".{path.name}.tmp.png")
+    fig.savefig(tmp, dpi=110)
+    os.replace(tmp, path)
+    _pyplot().close(fig)
+    return path.name
+
+
+def plot_counts(path: Path, teaching: dict) -> str:
+    plt = _pyplot()
+    names = teaching["class_names"]
+    x = np.arange(len(names))
+    fig, axes = plt.subplots(1, 2, figsize=(11, 3.6))
+    axes[0].bar(x - 0.2, teaching["driven_patches"], 0.4, label="driven", color="tab:green")
+    axes[0].bar(x + 0.2, teaching["avoided_patches"], 0.4, label="avoided", color="tab:red")
+    axes[0].set_ylabel("distinct 0.4 m ground cells")
+    axes[0].set_title("patches in mined triplets")
+    axes[1].bar(x - 0.2, teaching["driven_triplet_share"], 0.4, label="driven", color="tab:green")
+    axes[1].bar(x + 0.2, teaching["avoided_triplet_share"], 0.4, label="avoided", color="tab:red")
+    axes[1].set_ylabel("share of triplets")
+    axes[1].set_title(f"{teaching['triplets']:,} triplets")
+    for ax in axes:
+        ax.set_xticks(x, names, rotation=30)
+        ax.legend(fontsize=8)
+    return _save(fig, path)
+
+
+def plot_matrix(path: Path, matrix: np.ndarray, row_names, col_names, title: str, xlabel: str, ylabel: str,
+                fmt: str = "{:.1%}") -> str:
+    plt = _pyplot()
+    fig, ax = plt.subplots(figsize=(0.75 * len(col_names) + 2.5, 0.6 * len(row_names) + 1.8))
+    ax.imshow(matrix, cmap="viridis")
+    for i in range(len(row_names)):
+        for j in range(len(col_names)):
+            v = matrix[i, j]
+            if np.isfinite(v) and v != 0:
+                ax.text(j, i, fmt.format(v), ha="center", va="center", fontsize=7,
+                        color="white" if v < 0.6 * np.nanmax(matrix) else "black")
+    ax.set_xticks(range(len(col_names)), col_names, rotation=30)
+    ax.set_yticks(range(len(row_names)), row_names)
+    ax.set_xlabel(xlabel)
+    ax.set_ylabel(ylabel)
+    ax.set_title(title)
+    return _save(fig, path)
+
+
+def write_figures(out: Path, teaching: dict, learning: dict, world) -> dict:
+    names = teaching["class_names"]
+    pairs = np.asarray(teaching["pair_matrix"], float)
+    figs = {"counts": plot_counts(out / "counts.png", teaching),
+            "pairs": plot_matrix(out / "pairs.png", pairs / max(pairs.sum(), 1), names, names,
+                                 "mined triplets: driven class vs avoided class", "avoided (dissimilar)",
+                                 "driven (anchor / similar)")}
+    present = learning["classes"]
+    dist = np.asarray(learning["class_mean_distance"])
+    spread = np.asarray(learning["class_spread"])
+    ratio = dist / (0.5 * (spread[:, None] + spread[None]))
+    figs["separation"] = plot_matrix(out / "separation.png", ratio, present, present,
+                                     "class-mean distance / mean spread (evaluation world)", "", "", "{:.1f}")
+    phi, labels = learning["_phi"], learning["_labels"]
+    sample = balanced_sample(labels, 200, np.random.default_rng(0))
+    plot_embedding(phi[sample], labels[sample], out / "embedding.png", world.class_names,
+                   f"f_vis, evaluation world (kNN {learning['knn_accuracy_balanced']:.2f})")
+    figs["embedding"] = "embedding.png"
+    ids = {n: i for i, n in enumerate(present)}
+    plot_class_costs({ids[n]: learning["learned_cost"][n] for n in present},
+                     {ids[n]: learning["hidden_cost"][n] for n in present}, out / "class_costs.png", present,
+                     f"learned vs hidden: tau {learning['kendall_tau']:.2f}, "
+                     f"{len(learning['frequent_classes'])} frequent classes {learning['kendall_tau_frequent']:.2f}")
+    figs["class_costs"] = "class_costs.png"
+    return figs
+
+
+# --------------------------------------------------------------------------- the command
+
+
+def parse_variant(text: str) -> tuple[str, list[str]]:
+    """"NAME: a.b=1 c.d=2" -> ("NAME", ["a.b=1", "c.d=2"]); raises VrlpapError on a bad form."""
+    name, sep, rest = text.partition(":")
+    if not sep or not name.strip() or any(c in name for c in " /\\"):
+        raise VrlpapError(f"--variant {text!r}: expected 'NAME: field=value ...' (NAME without spaces or slashes)")
+    overrides = rest.split()
+    if any("=" not in o for o in overrides):
+        raise VrlpapError(f"--variant {text!r}: every override must be field.path=value")
+    return name.strip(), overrides
+
+
+def _demo_key(config) -> str:
+    return json.dumps([dataclasses.asdict(config.sim), dataclasses.asdict(config.eval), config.seed,
+                       dataclasses.asdict(config.camera)], default=str, sort_keys=True)
+
+
+def diagnose_variant(config, demos, worlds, out: Path, settings: DiagnosisSettings, probe, progress=print) -> dict:
+    """Mines, trains and measures one variant into `out`; returns its summary."""
+    from vrlpap_jax.inference import load_run
+    from vrlpap_jax.training import train, training_dataset
+
+    out.mkdir(parents=True, exist_ok=True)
+    class_names = tuple(dict.fromkeys(n for w in worlds.values() for n in w.class_names))
+    t0 = time.time()
+    dataset = training_dataset(config, demos)
+    tc = triplet_classes(dataset, demos, worlds, class_names)
+    teaching = teaching_summary(tc, demos, class_names)
+    teaching["demos_kept"] = int(sum(r.kept for r in dataset.reports))
+    teaching["demos"] = len(dataset.reports)
+    teaching["discarded"] = {r.name: r.reason for r in dataset.reports if not r.kept}
+    progress(f"{out.name}: {tc.driven.size:,} triplets from {teaching['demos_kept']}/{len(demos)} demos; training")
+    t1 = time.time()
+    run_dir = out / "run"
+    train(config, demos, run_dir)
+    t2 = time.time()
+    run = load_run(run_dir)
+    world, patches, labels = probe
+    driven_names = {class_names[c] for c in np.flatnonzero(np.asarray(teaching["demo_driving_s"]) > 0)}
+    learning = learning_summary(run, patches, labels, world, driven_names, settings)
+    figs = write_figures(out, teaching, learning, world)
+    learning = {k: v for k, v in learning.items() if not k.startswith("_")}
+    summary = {"teaching": teaching, "learning": learning, "figures": figs,
+               "timings_s": {"mining": t1 - t0, "training": t2 - t1, "probe": time.time() - t2},
+               "driving_s": float(sum(d.duration_s for d in demos))}
+    atomic_write_text(out / "diagnosis.json", json.dumps(summary, indent=2, default=_json))
+    return summary
+
+
+def run_diagnosis(config, out_dir: str | os.PathLike, variants: Sequence[tuple[str, list[str]]] = (),
+                  settings: DiagnosisSettings = DiagnosisSettings(), progress=print) -> dict:
+    """The baseline (config as given) and every variant; writes DIR/diagnosis.json and DIR/diagnosis.md."""
+    from sim.evaluation import eval_world_options
+    from sim.worlds import make_world
+    from vrlpap_jax.config import apply_overrides, save_config
+
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    save_config(config, out / "config.json")
+    probe_world = make_world("campus", config.eval.world_seed, **eval_world_options(config, "campus"))
+    cache: dict[str, tuple] = {}
+    results = {}
+    for name, overrides in [("baseline", []), *variants]:
+        cfg = apply_overrides(config, overrides)
+        key = _demo_key(cfg)
+        if key not in cache:
+            cache[key] = training_demos(cfg, progress)
+        probe_key = ("probe", json.dumps(dataclasses.asdict(cfg.camera), default=str),
+                     json.dumps(dataclasses.asdict(cfg.tiles), default=str))
+        if probe_key not in cache:
+            progress("rendering probe patches in the evaluation world")
+            cache[probe_key] = (probe_world, *probe_patches(cfg, probe_world, settings))
+        demos, worlds = cache[key]
+        results[name] = diagnose_variant(cfg, demos, worlds, out / name, settings, cache[probe_key], progress)
+        results[name]["overrides"] = overrides
+        atomic_write_text(out / "diagnosis.json", json.dumps(results, indent=2, default=_json))
+        atomic_write_text(out / "diagnosis.md", summary_markdown(results))
+    return results
+
+
+def summary_markdown(results: dict) -> str:
+    lines = ["# Diagnosis\n", "| variant | demos kept | triplets | driving s | kNN (balanced) | "
+             + " | ".join(f"kNN {a}/{b}" for a, b in LOOK_ALIKE_PAIRS[:2])
+             + " | tau (all) | tau (frequent) | never-driven dearer | train s |",
+             "|---" * (9 + 2) + "|"]
+    for name, r in results.items():
+        t, lr = r["teaching"], r["learning"]
+        pairs = [lr["knn_accuracy_pairs"].get(f"{a}/{b}", float("nan")) for a, b in LOOK_ALIKE_PAIRS[:2]]
+        lines.append(f"| {name} | {t['demos_kept']}/{t['demos']} | {t['triplets']:,} | {r['driving_s']:.0f} | "
+                     f"{lr['knn_accuracy_balanced']:.2f} | " + " | ".join(f"{p:.2f}" for p in pairs)
+                     + f" | {lr['kendall_tau']:.2f} | {lr['kendall_tau_frequent']:.2f} | "
+                     f"{lr['never_driven_dearer']} | {r['timings_s']['training']:.0f} |")
+    for name, r in results.items():
+        t, lr = r["teaching"], r["learning"]
+        lines += ["", f"## {name}", "", f"Overrides: `{' '.join(r['overrides']) or '(none)'}`", "",
+                  "| class | driven patches | avoided patches | driven triplets | avoided triplets | demo driving s |",
+                  "|---|---|---|---|---|---|"]
+        for i, n in enumerate(t["class_names"]):
+            lines.append(f"| {n} | {t['driven_patches'][i]} | {t['avoided_patches'][i]} | "
+                         f"{t['driven_triplet_share'][i]:.1%} | {t['avoided_triplet_share'][i]:.1%} | "
+                         f"{t['demo_driving_s'][i]:.0f} |")
+        lines += ["", "| class | probe patches | learned J_c | hidden cost |", "|---|---|---|---|"]
+        for n in sorted(lr["classes"], key=lambda n: lr["hidden_cost"][n]):
+            lines.append(f"| {n} | {lr['patches'][n]} | {lr['learned_cost'][n]:.3f} | {lr['hidden_cost'][n]:.2f} |")
+        lines += ["", " ".join(f"![{k}]({name}/{v})" for k, v in r["figures"].items())]
+    return "\n".join(lines) + "\n"
+
+
+def _json(x):
+    if isinstance(x, np.generic):
+        return x.item()
+    if isinstance(x, np.ndarray):
+        return x.tolist()
+    return str(x)

@@ -1,0 +1,95 @@
+"""Label-free triplet balancing (vrlpap_jax/balance.py) against OpenCV, SciPy and brute-force references."""
+
+import cv2
+import jax.numpy as jnp
+import numpy as np
+import pytest
+import scipy.cluster.vq
+
+from vrlpap_jax.balance import BalanceConfig, assign, balance_dataset, kmeans, pair_weights, patch_features
+from vrlpap_jax.camera import jackal_calibration, scaled_calibration
+from vrlpap_jax.detour_demos import detour_poses, procedural_class_tiles, render_demo, square_world
+from vrlpap_jax.errors import ConfigError
+from vrlpap_jax.projection import PatchSpec
+from vrlpap_jax.triplets import TripletConfig, build_dataset
+
+SPEC = PatchSpec(size_px=16, resolution_m=0.025)
+FEATURE_TOL = 1e-5  # float32 statistics of 16x16 patches vs OpenCV's float64
+
+
+def test_patch_features_match_opencv():
+    rng = np.random.default_rng(0)
+    patches = rng.integers(0, 256, (5, 16, 16, 3), dtype=np.uint8)
+    ours = np.asarray(patch_features(jnp.asarray(patches)))
+    for p, f in zip(patches, ours, strict=True):
+        x = p.astype(np.float64) / 255.0
+        mean, _ = cv2.meanStdDev(x)
+        grey = x.mean(-1)
+        _, grey_std = cv2.meanStdDev(grey)
+        dx = cv2.filter2D(grey, -1, np.array([[-1.0, 1.0]]), anchor=(0, 0), borderType=cv2.BORDER_REPLICATE)
+        dy = cv2.filter2D(grey, -1, np.array([[-1.0], [1.0]]), anchor=(0, 0), borderType=cv2.BORDER_REPLICATE)
+        expected = [*mean.ravel(), *(mean.ravel()[:2] / mean.sum()), grey_std.item(),
+                    np.abs(dx[:, :-1]).mean(), np.abs(dy[:-1]).mean()]
+        np.testing.assert_allclose(f, expected, atol=FEATURE_TOL)
+
+
+def test_kmeans_finds_the_same_partition_as_scipy():
+    rng = np.random.default_rng(1)
+    centres = np.array([[0.0, 0.0], [6.0, 0.0], [0.0, 6.0], [6.0, 6.0]])
+    x = np.concatenate([c + rng.normal(0, 0.5, (100, 2)) for c in centres])
+    ours = assign(x, kmeans(x, 4, 20, np.random.default_rng(0)))
+    _, theirs = scipy.cluster.vq.kmeans2(x, 4, minit="++", seed=0)
+    # Same partition up to relabelling: every one of our clusters maps onto exactly one of SciPy's.
+    joint = np.zeros((4, 4), int)
+    np.add.at(joint, (ours, theirs), 1)
+    assert np.all(np.sort(joint, axis=1)[:, :-1] == 0) and len(set(np.argmax(joint, 1))) == 4
+
+
+def test_pair_weights_against_a_loop():
+    rng = np.random.default_rng(2)
+    driven, avoided = rng.integers(0, 3, 500), rng.integers(0, 3, 500)
+    driven[:400] = 0  # one big cell
+    avoided[:400] = 1
+    k, power, min_cell = 3, 0.25, 20
+    w = pair_weights(driven, avoided, k, power, min_cell)
+    for i in range(0, 500, 37):
+        n = int(np.sum((driven == driven[i]) & (avoided == avoided[i])))
+        expected = (n / min_cell) ** (power - 1) if n >= min_cell else 1.0
+        assert w[i] == pytest.approx(expected)
+    # Total weight of a cell of n >= min_cell triplets grows as n ** power.
+    big = (driven == 0) & (avoided == 1)
+    assert w[big].sum() == pytest.approx(min_cell * (big.sum() / min_cell) ** power)
+
+
+@pytest.fixture(scope="module")
+def lopsided_dataset():
+    """Three copies of one detour (class 0 around class 1) and one of another (class 2 around 3)."""
+    cal = scaled_calibration(jackal_calibration(), 0.125)  # 160x90
+    tiles = procedural_class_tiles(4)
+    poses = detour_poses(step_m=0.2)
+    common = square_world(0, 1, tiles)
+    rare = square_world(2, 3, tiles)
+    demos = [render_demo(f"common{i}", common, cal, poses) for i in range(3)] + [render_demo("rare", rare, cal, poses)]
+    return build_dataset(demos, SPEC, TripletConfig(max_frames_back=40, max_triples_per_demo=3000))
+
+
+def rare_share(dataset) -> float:
+    return float(np.mean(dataset.frame_demo[dataset.triplets.frame_a] == 3))
+
+
+def test_balancing_lifts_the_rare_ground_to_an_equal_share(lopsided_dataset):
+    before = rare_share(lopsided_dataset)
+    balanced, report = balance_dataset(lopsided_dataset, SPEC, BalanceConfig(clusters=4, power=0.0, min_cell=20))
+    after = rare_share(balanced)
+    assert before == pytest.approx(0.25, abs=0.03)
+    # The rare demo's ground forms its own clusters: balanced over cluster pairs, it gets about half.
+    assert 0.4 <= after <= 0.65, (before, after)
+    assert balanced.triplets.size == lopsided_dataset.triplets.size
+    assert np.sum(report["pairs_after"]) == balanced.triplets.size
+
+
+def test_no_balancing_is_the_identity_and_bad_settings_raise(lopsided_dataset):
+    same, report = balance_dataset(lopsided_dataset, SPEC, BalanceConfig(clusters=0))
+    assert same is lopsided_dataset and report == {}
+    with pytest.raises(ConfigError, match="power"):
+        balance_dataset(lopsided_dataset, SPEC, BalanceConfig(clusters=4, power=2.0))

@@ -1,0 +1,154 @@
+"""Label-free balancing of mined triplets: rare ground weighs as much as common ground.
+
+Demos drive mostly over a few kinds of ground and avoid mostly one (a campus demo is mostly
+sidewalk against grass), so uniform sampling of triplets teaches the common contrasts and
+hardly the rare ones. Without labels, the learner groups ground by appearance: every driven
+patch (anchor, seen from Γ(t1)) and avoided patch (dissimilar) gets simple colour and texture
+statistics (`patch_features`), k-means groups them into `clusters` appearance clusters, and
+each triplet is weighted by the pair (driven cluster, avoided cluster) it falls in:
+
+    w_i = n(c_d(i), c_a(i)) ** (power - 1)
+
+so a pair cell holding n triplets weighs n ** power in total: power 1 is uniform sampling (no
+balancing), power 0 gives every non-empty pair cell the same weight, whatever its size. The
+triplets are then resampled with replacement by these weights (same count), so the training
+step is unchanged. Cells with fewer than `min_cell` triplets keep their natural weight (w = 1
+per triplet), so a handful of stray triplets is not blown up.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import logging
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from vrlpap_jax.errors import ConfigError
+from vrlpap_jax.projection import PatchSpec, project_patches_from_frames
+from vrlpap_jax.triplets import TripletDataset, TripletSet
+
+log = logging.getLogger(__name__)
+
+
+@dataclasses.dataclass(frozen=True)
+class BalanceConfig:
+    """How triplets are rebalanced before training (vrlpap_jax/balance.py)."""
+
+    clusters: int = 0  # appearance clusters (k-means); 0: no balancing
+    power: float = 0.0  # a (driven, avoided) cluster pair of n triplets weighs n ** power (1: no balancing)
+    min_cell: int = 50  # pair cells with fewer triplets keep their natural weight
+    iterations: int = 30  # k-means iterations
+    feature_sample: int = 20_000  # patches k-means is fitted on (all are then assigned)
+    chunk: int = 4096  # patches cut per jitted call
+    seed: int = 0
+
+
+def patch_features(patches: jax.Array) -> jax.Array:
+    """(N, 8) appearance statistics of patches (N, S, S, 3) uint8: mean R, G, B and chromaticity
+    r, g (share of the sum), standard deviation of the grey level, and mean absolute horizontal
+    and vertical grey gradients (texture). All in [0, 1]-ish units of 255."""
+    x = patches.astype(jnp.float32) / 255.0
+    mean = jnp.mean(x, axis=(1, 2))
+    total = jnp.maximum(jnp.sum(mean, axis=-1, keepdims=True), 1e-3)
+    grey = jnp.mean(x, axis=-1)
+    grad_h = jnp.mean(jnp.abs(jnp.diff(grey, axis=2)), axis=(1, 2))
+    grad_v = jnp.mean(jnp.abs(jnp.diff(grey, axis=1)), axis=(1, 2))
+    return jnp.concatenate([mean, mean[:, :2] / total, jnp.std(grey, axis=(1, 2))[:, None], grad_h[:, None],
+                            grad_v[:, None]], axis=-1)
+
+
+def triplet_features(dataset: TripletDataset, spec: PatchSpec, chunk: int = 4096) -> tuple[np.ndarray, np.ndarray]:
+    """(N, 8) features of every triplet's driven patch (ground seen from frame_a) and avoided patch
+    (dissimilar seen from frame_a), cut with the training step's projection."""
+    from vrlpap_jax.training import stack_cameras
+
+    cameras = stack_cameras([c.camera() for c in dataset.calibrations])
+    frames = jnp.asarray(dataset.frames)
+    poses = jnp.asarray(dataset.frame_poses)
+    cam_of = jnp.asarray(dataset.frame_camera)
+
+    @jax.jit
+    def features(frame_ids, ground):
+        def one(frame, pose):
+            camera = jax.tree.map(lambda x: x[cam_of[frame]], cameras)
+            patch, _ = project_patches_from_frames(camera, frames, frame[None], poses[frame][None], pose[None], spec)
+            return patch[0]
+
+        return patch_features(jax.vmap(one)(frame_ids, ground))
+
+    t = dataset.triplets
+    out = []
+    for which in (t.ground_pose, t.dissimilar_pose):
+        parts = []
+        for start in range(0, t.size, chunk):
+            n = min(chunk, t.size - start)
+            ids = np.zeros(chunk, np.int32)
+            ground = np.zeros((chunk, 3), np.float32)
+            ids[:n], ground[:n] = t.frame_a[start:start + n], which[start:start + n]
+            parts.append(np.asarray(features(jnp.asarray(ids), jnp.asarray(ground)))[:n])
+        out.append(np.concatenate(parts))
+    return out[0], out[1]
+
+
+def kmeans(x: np.ndarray, k: int, iterations: int, rng: np.random.Generator) -> np.ndarray:
+    """(k, D) centres of Lloyd's k-means on standardised rows of x (N, D), k-means++ seeding."""
+    centres = [x[rng.integers(len(x))]]
+    for _ in range(1, k):
+        d2 = np.min(np.sum((x[:, None] - np.asarray(centres)[None]) ** 2, axis=-1), axis=1)
+        centres.append(x[rng.choice(len(x), p=d2 / d2.sum())] if d2.sum() > 0 else x[rng.integers(len(x))])
+    centres = np.asarray(centres)
+    for _ in range(iterations):
+        labels = assign(x, centres)
+        for j in range(k):
+            if np.any(labels == j):
+                centres[j] = x[labels == j].mean(0)
+    return centres
+
+
+def assign(x: np.ndarray, centres: np.ndarray) -> np.ndarray:
+    """(N,) index of the nearest centre of each row."""
+    d2 = np.sum(x * x, 1)[:, None] - 2 * x @ centres.T + np.sum(centres * centres, 1)[None]
+    return np.argmin(d2, axis=1)
+
+
+def pair_weights(driven: np.ndarray, avoided: np.ndarray, k: int, power: float, min_cell: int) -> np.ndarray:
+    """(N,) sampling weight of each triplet from its (driven, avoided) cluster pair (module docstring)."""
+    cell = driven * k + avoided
+    counts = np.bincount(cell, minlength=k * k).astype(np.float64)
+    n = counts[cell]
+    return np.where(n >= min_cell, n ** (power - 1.0) * min_cell ** (1.0 - power), 1.0)
+
+
+def balance_dataset(dataset: TripletDataset, spec: PatchSpec, config: BalanceConfig) -> tuple[TripletDataset, dict]:
+    """The dataset with its triplets resampled by `pair_weights` (module docstring) and a report
+    (cluster sizes, pair-cell counts before and after, effective sample size)."""
+    if config.clusters <= 0:
+        return dataset, {}
+    if config.clusters < 2 or not 0.0 <= config.power <= 1.0 or config.min_cell < 1:
+        raise ConfigError(f"triplet balance: clusters must be 0 or >= 2, power in [0, 1], min_cell >= 1; got "
+                          f"clusters={config.clusters}, power={config.power}, min_cell={config.min_cell}")
+    rng = np.random.default_rng(config.seed)
+    f_driven, f_avoided = triplet_features(dataset, spec, config.chunk)
+    both = np.concatenate([f_driven, f_avoided])
+    mu, sigma = both.mean(0), np.maximum(both.std(0), 1e-6)
+    z_driven, z_avoided = (f_driven - mu) / sigma, (f_avoided - mu) / sigma
+    both = (both - mu) / sigma
+    sample = both[rng.choice(len(both), min(config.feature_sample, len(both)), replace=False)]
+    centres = kmeans(sample, config.clusters, config.iterations, rng)
+    c_driven, c_avoided = assign(z_driven, centres), assign(z_avoided, centres)
+    weights = pair_weights(c_driven, c_avoided, config.clusters, config.power, config.min_cell)
+    p = weights / weights.sum()
+    t = dataset.triplets
+    chosen = np.sort(rng.choice(t.size, t.size, replace=True, p=p))
+    k = config.clusters
+    before = np.bincount(c_driven * k + c_avoided, minlength=k * k).reshape(k, k)
+    after = np.bincount(c_driven[chosen] * k + c_avoided[chosen], minlength=k * k).reshape(k, k)
+    report = {"clusters": k, "power": config.power, "pairs_before": before.tolist(), "pairs_after": after.tolist(),
+              "effective_samples": float(1.0 / np.sum(p * p)), "distinct_after": int(len(np.unique(chosen))),
+              "driven_cluster": c_driven, "avoided_cluster": c_avoided, "chosen": chosen}
+    log.info("balanced %d triplets over %d appearance clusters (effective sample size %.0f)", t.size, k,
+             report["effective_samples"])
+    balanced = TripletSet(*(np.asarray(a)[chosen] for a in t))
+    return dataclasses.replace(dataset, triplets=balanced), report
