@@ -245,6 +245,7 @@ class Episode:
     straight_cost: float  # hidden cost of the straight line start-goal
     straight_length_m: float
     deviation_m: float  # how far the route leaves the straight line
+    kind: str = "detour"  # "detour" (informative), "straight" (the line is the route), "blocked" (an obstacle on it)
 
     @property
     def start_heading(self) -> float:
@@ -304,7 +305,7 @@ def candidate_pairs(grid: CostGrid, rng: np.random.Generator, count: int, min_le
     within the length limits, never leaving the map, and by `kind`: "detour", clear of obstacles
     by clearance_m and its mean cost per metre at least 1.5x the ends' (it crosses undesirable
     terrain); "straight", clear and on the ends' cheap terrain all along (the line is the route);
-    "blocked", through an obstacle's footprint. Sorted by that cost contrast (shuffle: random order).
+    "blocked", where the robot's footprint would hit an obstacle. Sorted by that cost contrast (shuffle: random order).
     """
     allowed = ~grid.forbidden
     if not allowed.any():
@@ -328,7 +329,7 @@ def candidate_pairs(grid: CostGrid, rng: np.random.Generator, count: int, min_le
     contrast = line_cost.mean(1) / np.maximum(0.5 * (line_cost[:, 0] + line_cost[:, -1]), 1e-6)
     shape_ok = {"detour": clear & (contrast >= 1.5),
                 "straight": clear & np.all(line_cost <= cheap_cost + 1e-9, axis=1),
-                "blocked": closest <= 0.0}[kind]
+                "blocked": closest < constants.FOOTPRINT_RADIUS_M - grid.cell_m}[kind]
     ok = inside & ends_ok & shape_ok
     order = rng.permutation(int(ok.sum())) if shuffle else np.argsort(-contrast[ok], kind="stable")
     return np.stack([a[ok], b[ok]], 1)[order]
@@ -416,7 +417,7 @@ def _evaluate_kind(grid, graph, start, goal, config: DemonstratorConfig, max_rou
     if (deviation >= config.min_detour_m) != (kind == "blocked"):
         return None
     return Episode(start_xy=start, goal_xy=goal, route=route, straight_cost=path_cost(grid, np.stack([start, goal])),
-                   straight_length_m=float(np.linalg.norm(goal - start)), deviation_m=deviation)
+                   straight_length_m=float(np.linalg.norm(goal - start)), deviation_m=deviation, kind=kind)
 
 
 def choose_balanced(world: World, grid: CostGrid, graph, rng: np.random.Generator, num: int,

@@ -341,13 +341,15 @@ def _demo_key(config) -> str:
 
 def diagnose_variant(config, demos, worlds, out: Path, settings: DiagnosisSettings, probe, progress=print) -> dict:
     """Mines, trains and measures one variant into `out`; returns its summary."""
+    from sim.obstacle_checks import demo_obstacle_checks
     from vrlpap_jax.inference import load_run
     from vrlpap_jax.training import train, training_dataset
 
     out.mkdir(parents=True, exist_ok=True)
     class_names = tuple(dict.fromkeys(n for w in worlds.values() for n in w.class_names))
     t0 = time.time()
-    dataset = training_dataset(config, demos)
+    is_free = demo_obstacle_checks(demos, worlds)
+    dataset = training_dataset(config, demos, is_free)
     tc = triplet_classes(dataset, demos, worlds, class_names)
     teaching = teaching_summary(tc, demos, class_names)
     teaching["demos_kept"] = int(sum(r.kept for r in dataset.reports))
@@ -356,7 +358,7 @@ def diagnose_variant(config, demos, worlds, out: Path, settings: DiagnosisSettin
     progress(f"{out.name}: {tc.driven.size:,} triplets from {teaching['demos_kept']}/{len(demos)} demos; training")
     t1 = time.time()
     run_dir = out / "run"
-    train(config, demos, run_dir)
+    train(config, demos, run_dir, is_free=is_free)
     t2 = time.time()
     run = load_run(run_dir)
     world, patches, labels = probe

@@ -48,6 +48,7 @@ from sim.demonstrator import Episode, choose_episodes, cost_grid, grid_graph, pl
 from sim.episode import EpisodeSpec, episode_inputs, episode_summary, run_episode
 from sim.generate import generate_in_memory, plan_demos, world_options
 from sim.metrics import avoided_classes, distance_cdf, hausdorff, off_path_seconds, path_length_m, within_fraction
+from sim.obstacle_checks import demo_obstacle_checks
 from sim.operator import OperatorConfig
 from sim.worlds import DEFAULT_COSTS, World, make_world, terrain_at
 from vrlpap_jax.calibration import calibration_from_config
@@ -352,7 +353,7 @@ def run_evaluation(config, out_dir: str | os.PathLike) -> dict:
     log(f"{len(demos)} demos, {sum(d.duration_s for d in demos):.0f} s of driving; training VRL-PAP")
     run_dir = out / "run_vrlpap"
     t = time.time()
-    train(config, demos, run_dir)
+    train(config, demos, run_dir, is_free=demo_obstacle_checks(demos, worlds))
     vrlpap_run = load_run(run_dir)
     timings["train_s"] = time.time() - t
     class_names = tuple(dict.fromkeys(n for w in worlds.values() for n in w.class_names))
@@ -400,11 +401,13 @@ def run_evaluation(config, out_dir: str | os.PathLike) -> dict:
     log(f"adaptability: {ev.adapt_demos} demos of <= {ev.adapt_demo_s:g} s in {ev.adapt_world}, fine-tuning")
     adapt_opts = eval_world_options(config, ev.adapt_world)
     novel_world = make_world(ev.adapt_world, ev.world_seed, **adapt_opts)
-    adapt_demos, _ = simulate_demos(config, ev.adapt_world, ev.adapt_demos, config.seed * 10 + 7, ev.adapt_demo_s)
+    adapt_demos, adapt_worlds = simulate_demos(config, ev.adapt_world, ev.adapt_demos, config.seed * 10 + 7,
+                                               ev.adapt_demo_s)
     t = time.time()
     tune = dataclasses.replace(config, train=dataclasses.replace(config.train, vis_steps=ev.adapt_steps,
                                                                  cost_steps=ev.adapt_steps))
-    train(tune, adapt_demos, out / "run_vrlpap_augmented", init_run=run_dir)
+    train(tune, adapt_demos, out / "run_vrlpap_augmented", init_run=run_dir,
+          is_free=demo_obstacle_checks(adapt_demos, adapt_worlds))
     augmented_run = load_run(out / "run_vrlpap_augmented")
     timings["fine_tune_s"] = time.time() - t
     novel_tasks = evaluation_tasks(novel_world, config, ev.adapt_trajectories, ev.world_seed + 2, ev.trajectory_s)

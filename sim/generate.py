@@ -409,7 +409,7 @@ def _provenance(plan: Plan, task: DemoTask, world: World, reached: bool) -> dict
     return {
         "source": "vrlpap sim (MJX)", "world": world.name, "world_seed": task.world_seed,
         "episode": task.episode_index, "run_seed": plan.seed, "demo_index": task.index,
-        "reached_goal": bool(reached), "route_length_m": round(e.route.length_m, 3),
+        "reached_goal": bool(reached), "route_length_m": round(e.route.length_m, 3), "episode_kind": e.kind,
         "route_hidden_cost": round(e.route.cost, 4), "straight_hidden_cost": round(e.straight_cost, 4),
         "config": config_to_dict(plan.config), "created_unix_s": round(time.time(), 3),
         "jax_devices": len(jax.devices()), "jax_platform": jax.devices()[0].platform,

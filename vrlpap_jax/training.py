@@ -378,25 +378,26 @@ def _truncate_metrics(path: Path, step: int) -> None:
     atomic_write_text(path, "".join(ln + "\n" for ln in lines))
 
 
-def training_dataset(config, demos: Sequence) -> TripletDataset:
+def training_dataset(config, demos: Sequence, is_free=None) -> TripletDataset:
     """The triplets `train` learns from: mined from `demos` (`vrlpap_jax.triplets.build_dataset`), then
     rebalanced over appearance clusters when `train.balance.clusters` > 0 (`vrlpap_jax.balance`)."""
     from vrlpap_jax.balance import balance_dataset
     from vrlpap_jax.triplets import build_dataset
 
-    dataset = build_dataset(demos, config.tiles.patch, config.triplets, config.train.frame_scale)
+    dataset = build_dataset(demos, config.tiles.patch, config.triplets, config.train.frame_scale, is_free=is_free)
     return balance_dataset(dataset, config.tiles.patch, config.train.balance)[0]
 
 
 def train(config, demos: Sequence, run_dir: str | os.PathLike, *, resume: bool = False,
           init_run: str | os.PathLike | None = None, stop_after_steps: int | None = None,
-          devices=None, demo_names: Sequence[str] | None = None) -> TrainResult:
+          devices=None, demo_names: Sequence[str] | None = None, is_free=None) -> TrainResult:
     """Trains f_vis and J_c on `demos` (Demo / InMemoryDemo objects) into `run_dir`.
 
     config: the top-level Config (sections tiles, model, triplets, train, seed). resume: continue
     from the latest checkpoint in run_dir. init_run: start from another run's params (fine-tuning;
     same architecture). stop_after_steps: stop (with a checkpoint) once the global step reaches
-    it, as an interruption would. Returns the final params and the metrics of this invocation.
+    it, as an interruption would. is_free: obstacle checks for mining (`build_dataset`). Returns
+    the final params and the metrics of this invocation.
     """
     from vrlpap_jax.config import save_config
     from vrlpap_jax.io.atomic import atomic_write_text
@@ -410,7 +411,7 @@ def train(config, demos: Sequence, run_dir: str | os.PathLike, *, resume: bool =
     start_step = _prepare_run_dir(run_dir, resume)
 
     mesh = make_mesh(devices)
-    dataset = training_dataset(config, demos)
+    dataset = training_dataset(config, demos, is_free)
     data = device_data(dataset, mesh)
     root_key = jax.random.key(config.seed)
     key_init, key_batches = jax.random.split(root_key)

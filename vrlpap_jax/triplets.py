@@ -351,8 +351,13 @@ def _resized(frames: np.ndarray, size: tuple[int, int]) -> np.ndarray:
 
 def build_dataset(demos: Sequence, spec: PatchSpec, config: TripletConfig, frame_scale: float = 1.0,
                   extra_paths: dict[str, Sequence[np.ndarray]] | None = None,
-                  is_free: Callable[[np.ndarray], bool] | None = None) -> TripletDataset:
+                  is_free: Callable[[np.ndarray], bool] | dict[str, Callable[[np.ndarray], bool]] | None = None
+                  ) -> TripletDataset:
     """Mines every demo (`Demo` or `InMemoryDemo`) and gathers the frames the triplets use.
+
+    is_free: one obstacle check for every demo, or {demo name: check} (each demo its own map;
+    a demo without an entry has no check). A check gets states (M, 3) in the demo's odometry
+    frame shifted to its start and says whether a path through them is free of obstacles.
 
     Poses are shifted so each demo starts at the origin (float32 stays precise in large maps).
     frame_scale resizes the frames (and the calibration) before patches are cut, to save memory.
@@ -378,8 +383,9 @@ def build_dataset(demos: Sequence, spec: PatchSpec, config: TripletConfig, frame
                                   f"after scaling, the first demo's are {size[0]}x{size[1]}; train on one image size")
         poses = np.asarray(demo.odom_poses, np.float64).copy()
         poses[:, :2] -= poses[0, :2]
+        free = is_free.get(name) if isinstance(is_free, dict) else is_free
         mined, report = mine_demo(name, poses, calibration.camera(), spec, config, rng,
-                                  (extra_paths or {}).get(name, ()), is_free)
+                                  (extra_paths or {}).get(name, ()), free)
         reports.append(report)
         if mined is None:
             continue

@@ -1,0 +1,40 @@
+"""Obstacle checks for triplet mining from the simulator's obstacle map (a lidar map's stand-in).
+
+Mining keeps a hypothesised path only when it is free of geometric obstacles (DESIGN.md section
+1); a demo whose every hypothesis crosses an obstacle is discarded. Robot-side demos carry no
+map, so the simulator hands mining one check per demo: the demo's odometry starts at the true
+pose (sim.env), so a state in the demo's shifted odometry frame plus the first odometry pose is a
+world point, and the path is free when every state keeps `clearance_m` from every obstacle.
+Only obstacle geometry is read (what a lidar sees), never terrain labels or hidden costs.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable, Sequence
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from sim.jackal import constants
+from sim.worlds import World, obstacle_distance
+
+
+def obstacle_check(world: World, start_xy: np.ndarray, clearance_m: float) -> Callable[[np.ndarray], bool]:
+    """is_free(states (M, 3) in the shifted odometry frame) -> every state >= clearance_m from obstacles."""
+    distance = jax.jit(lambda xy: obstacle_distance(world, xy))
+    offset = np.asarray(start_xy, np.float64)
+
+    def is_free(states: np.ndarray) -> bool:
+        xy = np.asarray(states, np.float64)[:, :2] + offset
+        return bool(np.min(np.asarray(distance(jnp.asarray(xy, jnp.float32)))) >= clearance_m)
+
+    return is_free
+
+
+def demo_obstacle_checks(demos: Sequence, worlds: dict, clearance_m: float = constants.FOOTPRINT_RADIUS_M
+                         ) -> dict[str, Callable[[np.ndarray], bool]]:
+    """{demo name: is_free} for simulated demos; worlds is {world seed: World} (as simulated), and
+    each demo names its world seed in its provenance."""
+    return {d.name: obstacle_check(worlds[int(d.provenance["world_seed"])], np.asarray(d.odom_poses)[0, :2],
+                                   clearance_m) for d in demos}
