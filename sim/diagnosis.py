@@ -53,6 +53,7 @@ class DiagnosisSettings:
     survey_spacing_m: float = 3.0  # probe poses on a lattice this coarse over the evaluation world
     survey_stride: int = 7  # every n-th lattice pose is rendered (the report's per-class costs use 7)
     seed: int = 0
+    validation_world_seed: int = 4242  # a campus world neither trained nor evaluated on: settings are chosen here
 
 
 # --------------------------------------------------------------------------- demos
@@ -361,12 +362,14 @@ def diagnose_variant(config, demos, worlds, out: Path, settings: DiagnosisSettin
     train(config, demos, run_dir, is_free=is_free)
     t2 = time.time()
     run = load_run(run_dir)
-    world, patches, labels = probe
     driven_names = {class_names[c] for c in np.flatnonzero(np.asarray(teaching["demo_driving_s"]) > 0)}
+    world, patches, labels = probe["evaluation"]
     learning = learning_summary(run, patches, labels, world, driven_names, settings)
     figs = write_figures(out, teaching, learning, world)
     learning = {k: v for k, v in learning.items() if not k.startswith("_")}
-    summary = {"teaching": teaching, "learning": learning, "figures": figs,
+    validation = learning_summary(run, *probe["validation"][1:], probe["validation"][0], driven_names, settings)
+    validation = {k: v for k, v in validation.items() if not k.startswith("_")}
+    summary = {"teaching": teaching, "learning": learning, "validation": validation, "figures": figs,
                "timings_s": {"mining": t1 - t0, "training": t2 - t1, "probe": time.time() - t2},
                "driving_s": float(sum(d.duration_s for d in demos))}
     atomic_write_text(out / "diagnosis.json", json.dumps(summary, indent=2, default=_json))
@@ -383,7 +386,12 @@ def run_diagnosis(config, out_dir: str | os.PathLike, variants: Sequence[tuple[s
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     save_config(config, out / "config.json")
-    probe_world = make_world("campus", config.eval.world_seed, **eval_world_options(config, "campus"))
+    def probe_worlds(cfg):
+        opts = eval_world_options(cfg, "campus")
+        held_out = {**opts, "texture_seed": opts["texture_seed"] + 2 if opts["texture_seed"] else 0}
+        return {"evaluation": make_world("campus", cfg.eval.world_seed, **opts),
+                "validation": make_world("campus", settings.validation_world_seed, **held_out)}
+
     cache: dict[str, tuple] = {}
     results = {}
     for name, overrides in [("baseline", []), *variants]:
@@ -391,11 +399,11 @@ def run_diagnosis(config, out_dir: str | os.PathLike, variants: Sequence[tuple[s
         key = _demo_key(cfg)
         if key not in cache:
             cache[key] = training_demos(cfg, progress)
-        probe_key = ("probe", json.dumps(dataclasses.asdict(cfg.camera), default=str),
-                     json.dumps(dataclasses.asdict(cfg.tiles), default=str))
+        probe_key = json.dumps(["probe", dataclasses.asdict(cfg.camera), dataclasses.asdict(cfg.tiles),
+                                eval_world_options(cfg, "campus")], default=str)
         if probe_key not in cache:
-            progress("rendering probe patches in the evaluation world")
-            cache[probe_key] = (probe_world, *probe_patches(cfg, probe_world, settings))
+            progress("rendering probe patches in the evaluation and validation worlds")
+            cache[probe_key] = {k: (w, *probe_patches(cfg, w, settings)) for k, w in probe_worlds(cfg).items()}
         demos, worlds = cache[key]
         results[name] = diagnose_variant(cfg, demos, worlds, out / name, settings, cache[probe_key], progress)
         results[name]["overrides"] = overrides
@@ -405,17 +413,23 @@ def run_diagnosis(config, out_dir: str | os.PathLike, variants: Sequence[tuple[s
 
 
 def summary_markdown(results: dict) -> str:
-    lines = ["# Diagnosis\n", "| variant | demos kept | triplets | driving s | kNN (balanced) | "
+    lines = ["# Diagnosis\n",
+             "Validation world (campus seed held out from training and evaluation: settings are chosen on it) "
+             "and evaluation world (campus, eval.world_seed: reported only).\n",
+             "| variant | demos kept | triplets | driving s | world | kNN (balanced) | "
              + " | ".join(f"kNN {a}/{b}" for a, b in LOOK_ALIKE_PAIRS[:2])
              + " | tau (all) | tau (frequent) | never-driven dearer | train s |",
-             "|---" * (9 + 2) + "|"]
+             "|---" * (10 + 2) + "|"]
     for name, r in results.items():
-        t, lr = r["teaching"], r["learning"]
-        pairs = [lr["knn_accuracy_pairs"].get(f"{a}/{b}", float("nan")) for a, b in LOOK_ALIKE_PAIRS[:2]]
-        lines.append(f"| {name} | {t['demos_kept']}/{t['demos']} | {t['triplets']:,} | {r['driving_s']:.0f} | "
-                     f"{lr['knn_accuracy_balanced']:.2f} | " + " | ".join(f"{p:.2f}" for p in pairs)
-                     + f" | {lr['kendall_tau']:.2f} | {lr['kendall_tau_frequent']:.2f} | "
-                     f"{lr['never_driven_dearer']} | {r['timings_s']['training']:.0f} |")
+        t = r["teaching"]
+        for world_name in ("validation", "learning"):
+            lr = r[world_name]
+            pairs = [lr["knn_accuracy_pairs"].get(f"{a}/{b}", float("nan")) for a, b in LOOK_ALIKE_PAIRS[:2]]
+            lines.append(f"| {name} | {t['demos_kept']}/{t['demos']} | {t['triplets']:,} | {r['driving_s']:.0f} | "
+                         f"{'validation' if world_name == 'validation' else 'evaluation'} | "
+                         f"{lr['knn_accuracy_balanced']:.2f} | " + " | ".join(f"{p:.2f}" for p in pairs)
+                         + f" | {lr['kendall_tau']:.2f} | {lr['kendall_tau_frequent']:.2f} | "
+                         f"{lr['never_driven_dearer']} | {r['timings_s']['training']:.0f} |")
     for name, r in results.items():
         t, lr = r["teaching"], r["learning"]
         lines += ["", f"## {name}", "", f"Overrides: `{' '.join(r['overrides']) or '(none)'}`", "",
@@ -425,9 +439,14 @@ def summary_markdown(results: dict) -> str:
             lines.append(f"| {n} | {t['driven_patches'][i]} | {t['avoided_patches'][i]} | "
                          f"{t['driven_triplet_share'][i]:.1%} | {t['avoided_triplet_share'][i]:.1%} | "
                          f"{t['demo_driving_s'][i]:.0f} |")
-        lines += ["", "| class | probe patches | learned J_c | hidden cost |", "|---|---|---|---|"]
-        for n in sorted(lr["classes"], key=lambda n: lr["hidden_cost"][n]):
-            lines.append(f"| {n} | {lr['patches'][n]} | {lr['learned_cost'][n]:.3f} | {lr['hidden_cost'][n]:.2f} |")
+        va = r["validation"]
+        lines += ["", "| class | hidden cost | evaluation patches | learned J_c | validation patches | learned J_c |",
+                  "|---|---|---|---|---|---|"]
+        hidden = {**lr["hidden_cost"], **va["hidden_cost"]}
+        nan = float("nan")
+        for n in sorted(hidden, key=hidden.get):
+            lines.append(f"| {n} | {hidden[n]:.2f} | {lr['patches'].get(n, 0)} | {lr['learned_cost'].get(n, nan):.3f}"
+                         f" | {va['patches'].get(n, 0)} | {va['learned_cost'].get(n, nan):.3f} |")
         lines += ["", " ".join(f"![{k}]({name}/{v})" for k, v in r["figures"].items())]
     return "\n".join(lines) + "\n"
 

@@ -80,6 +80,7 @@ class EvalConfig:
     adapt_demos: int = 3  # fine-tuning demos in it (the paper: 3)
     adapt_demo_s: float = 20.0  # length limit of each, so the total stays <= 60 s
     adapt_steps: int = 300  # fine-tuning steps per phase (f_vis, then J_c)
+    adapt_replay: bool = False  # replay the training demos while fine-tuning (train.replay_share of the triplets)
     adapt_trajectories: int = 2  # evaluation trajectories across the novel terrain
     extended_world_size_m: float = 80.0  # side of the park of the extended run
     extended_goals: int = 4  # sequential goals of the extended run
@@ -406,8 +407,9 @@ def run_evaluation(config, out_dir: str | os.PathLike) -> dict:
     t = time.time()
     tune = dataclasses.replace(config, train=dataclasses.replace(config.train, vis_steps=ev.adapt_steps,
                                                                  cost_steps=ev.adapt_steps))
-    train(tune, adapt_demos, out / "run_vrlpap_augmented", init_run=run_dir,
-          is_free=demo_obstacle_checks(adapt_demos, adapt_worlds))
+    replay = demos if ev.adapt_replay else ()
+    train(tune, adapt_demos, out / "run_vrlpap_augmented", init_run=run_dir, replay_demos=replay,
+          is_free=demo_obstacle_checks([*adapt_demos, *replay], {**adapt_worlds, **worlds}))
     augmented_run = load_run(out / "run_vrlpap_augmented")
     timings["fine_tune_s"] = time.time() - t
     novel_tasks = evaluation_tasks(novel_world, config, ev.adapt_trajectories, ev.world_seed + 2, ev.trajectory_s)

@@ -93,3 +93,15 @@ def test_no_balancing_is_the_identity_and_bad_settings_raise(lopsided_dataset):
     assert same is lopsided_dataset and report == {}
     with pytest.raises(ConfigError, match="power"):
         balance_dataset(lopsided_dataset, SPEC, BalanceConfig(clusters=4, power=2.0))
+
+
+def test_replay_mix_gives_the_replayed_demos_their_share(lopsided_dataset):
+    from vrlpap_jax.training import replay_mix
+
+    # The first demo is "new", the other three are replayed old demos: 30 % replay asked for.
+    mixed = replay_mix(lopsided_dataset, 1, 0.3, seed=0)
+    new_share = float(np.mean(mixed.frame_demo[mixed.triplets.frame_a] == 0))
+    assert new_share == pytest.approx(0.7, abs=0.02)
+    assert mixed.triplets.size == lopsided_dataset.triplets.size
+    with pytest.raises(ConfigError, match="replay_share"):
+        replay_mix(lopsided_dataset, 1, 1.0, seed=0)

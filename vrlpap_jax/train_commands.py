@@ -22,6 +22,9 @@ def register_train(sub) -> None:
     p.add_argument("--out", type=Path, required=True, metavar="RUN", help="run directory to write")
     p.add_argument("--resume", action="store_true", help="continue RUN from its latest checkpoint")
     p.add_argument("--init", type=Path, metavar="RUN", help="start from another run's params (fine-tuning)")
+    p.add_argument("--replay", type=Path, nargs="+", default=[], metavar="DIR",
+                   help="old demos replayed while fine-tuning, train.replay_share of the triplets (keeps what "
+                        "the --init run knew)")
     add_config_arguments(p)
     p.set_defaults(run=run_train)
 
@@ -31,7 +34,8 @@ def run_train(args: argparse.Namespace) -> int:
 
     config = config_from_args(args)
     demos = load_demos(args.demos)
-    result = train(config, demos, args.out, resume=args.resume, init_run=args.init)
+    result = train(config, demos, args.out, resume=args.resume, init_run=args.init,
+                   replay_demos=load_demos(args.replay) if args.replay else ())
     last = result.metrics[-1] if result.metrics else {}
     summary = ", ".join(f"{k} {last[k]:.4f}" for k in ("loss_vis", "loss_cost", "cost_order") if k in last)
     print(f"trained {result.step} steps into {result.run_dir}" + (f" ({summary})" if summary else ""))

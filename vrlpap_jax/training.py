@@ -83,6 +83,7 @@ class TrainConfig:
     distributed: bool = False  # call jax.distributed.initialize() first (multi-host runs)
     progress: bool = True  # print a progress line (steps, rate, ETA) to stderr
     balance: BalanceConfig = BalanceConfig()  # label-free rebalancing of the mined triplets (vrlpap_jax/balance.py)
+    replay_share: float = 0.5  # fine-tuning with replayed old demos: share of triplets drawn from them
 
 
 class TrainData(NamedTuple):
@@ -306,7 +307,7 @@ def _step_settings(config: TrainConfig) -> TrainConfig:
     (so e.g. another checkpoint interval or step count reuses the compiled call)."""
     return dataclasses.replace(config, vis_steps=0, cost_steps=0, joint_steps=0, steps_per_call=0,
                                checkpoint_every_steps=0, keep_checkpoints=0, frame_scale=1.0, distributed=False,
-                               progress=False, balance=BalanceConfig())
+                               progress=False, balance=BalanceConfig(), replay_share=0.5)
 
 
 # --------------------------------------------------------------------------- run
@@ -378,26 +379,51 @@ def _truncate_metrics(path: Path, step: int) -> None:
     atomic_write_text(path, "".join(ln + "\n" for ln in lines))
 
 
-def training_dataset(config, demos: Sequence, is_free=None) -> TripletDataset:
+def training_dataset(config, demos: Sequence, is_free=None, replay_demos: Sequence = ()) -> TripletDataset:
     """The triplets `train` learns from: mined from `demos` (`vrlpap_jax.triplets.build_dataset`), then
-    rebalanced over appearance clusters when `train.balance.clusters` > 0 (`vrlpap_jax.balance`)."""
+    rebalanced over appearance clusters when `train.balance.clusters` > 0 (`vrlpap_jax.balance`).
+
+    replay_demos (fine-tuning): old demos mined alongside, resampled so that their triplets are
+    `train.replay_share` of the whole, so the old preferences keep constraining the model.
+    """
     from vrlpap_jax.balance import balance_dataset
     from vrlpap_jax.triplets import build_dataset
 
-    dataset = build_dataset(demos, config.tiles.patch, config.triplets, config.train.frame_scale, is_free=is_free)
-    return balance_dataset(dataset, config.tiles.patch, config.train.balance)[0]
+    dataset = build_dataset([*demos, *replay_demos], config.tiles.patch, config.triplets, config.train.frame_scale,
+                            is_free=is_free)
+    dataset = balance_dataset(dataset, config.tiles.patch, config.train.balance)[0]
+    return replay_mix(dataset, len(demos), config.train.replay_share, config.seed) if replay_demos else dataset
+
+
+def replay_mix(dataset: TripletDataset, num_new_demos: int, replay_share: float, seed: int) -> TripletDataset:
+    """The dataset resampled (same size, with replacement) so that triplets of the demos after the
+    first `num_new_demos` make up `replay_share` of it (within each part, uniformly)."""
+    from vrlpap_jax.triplets import TripletSet
+
+    if not 0.0 <= replay_share < 1.0:
+        raise ConfigError(f"train.replay_share must be in [0, 1), got {replay_share}")
+    kept_new = sum(r.kept for r in dataset.reports[:num_new_demos])
+    t = dataset.triplets
+    is_replay = dataset.frame_demo[t.frame_a] >= kept_new
+    if kept_new == 0 or not is_replay.any():
+        return dataset
+    weights = np.where(is_replay, replay_share / is_replay.sum(), (1.0 - replay_share) / (~is_replay).sum())
+    chosen = np.sort(np.random.default_rng(seed).choice(t.size, t.size, replace=True, p=weights / weights.sum()))
+    return dataclasses.replace(dataset, triplets=TripletSet(*(np.asarray(a)[chosen] for a in t)))
 
 
 def train(config, demos: Sequence, run_dir: str | os.PathLike, *, resume: bool = False,
           init_run: str | os.PathLike | None = None, stop_after_steps: int | None = None,
-          devices=None, demo_names: Sequence[str] | None = None, is_free=None) -> TrainResult:
+          devices=None, demo_names: Sequence[str] | None = None, is_free=None,
+          replay_demos: Sequence = ()) -> TrainResult:
     """Trains f_vis and J_c on `demos` (Demo / InMemoryDemo objects) into `run_dir`.
 
     config: the top-level Config (sections tiles, model, triplets, train, seed). resume: continue
     from the latest checkpoint in run_dir. init_run: start from another run's params (fine-tuning;
     same architecture). stop_after_steps: stop (with a checkpoint) once the global step reaches
-    it, as an interruption would. is_free: obstacle checks for mining (`build_dataset`). Returns
-    the final params and the metrics of this invocation.
+    it, as an interruption would. is_free: obstacle checks for mining (`build_dataset`).
+    replay_demos: old demos replayed while fine-tuning (`training_dataset`). Returns the final
+    params and the metrics of this invocation.
     """
     from vrlpap_jax.config import save_config
     from vrlpap_jax.io.atomic import atomic_write_text
@@ -411,7 +437,7 @@ def train(config, demos: Sequence, run_dir: str | os.PathLike, *, resume: bool =
     start_step = _prepare_run_dir(run_dir, resume)
 
     mesh = make_mesh(devices)
-    dataset = training_dataset(config, demos, is_free)
+    dataset = training_dataset(config, demos, is_free, replay_demos)
     data = device_data(dataset, mesh)
     root_key = jax.random.key(config.seed)
     key_init, key_batches = jax.random.split(root_key)
@@ -429,6 +455,7 @@ def train(config, demos: Sequence, run_dir: str | os.PathLike, *, resume: bool =
         save_config(config, run_dir / "config.json")
         run_info = {"architecture": arch, "patch": dataclasses.asdict(spec), "init_run": str(init_run or ""),
                     "demos": list(demo_names or [str(getattr(d, "path", d.name)) for d in demos]),
+                    "replay_demos": [str(getattr(d, "path", d.name)) for d in replay_demos],
                     "num_triplets": int(dataset.triplets.size), "num_frames": int(len(dataset.frames)),
                     "devices": [str(d) for d in mesh.devices.ravel()],
                     "mining": [dataclasses.asdict(r) for r in dataset.reports]}
