@@ -440,7 +440,9 @@ def choose_balanced(world: World, grid: CostGrid, graph, rng: np.random.Generato
                                          clearance, kind=k, end_cost_quantile=config.end_cost_quantile, shuffle=True)
             planned = 0
             for start, goal in candidates:
-                if planned >= config.balance_candidates or (pool and k != "detour"):
+                # At least balance_candidates planned, more (up to pair_attempts) until one is valid.
+                if (pool and (planned >= config.balance_candidates or k != "detour")) or planned >= max(
+                        config.pair_attempts, config.balance_candidates):
                     break
                 if any(np.linalg.norm(e.start_xy - start) < 1.0 and np.linalg.norm(e.goal_xy - goal) < 1.0
                        for e in found):
@@ -452,8 +454,9 @@ def choose_balanced(world: World, grid: CostGrid, graph, rng: np.random.Generato
             if pool:
                 break
         if not pool:
-            raise VrlpapError(f"world {world.name!r} (seed {int(world.seed)}): no {kind} start/goal pair among "
-                              f"{config.balance_candidates} planned candidates; try a larger world or another seed")
+            raise VrlpapError(f"world {world.name!r} (seed {int(world.seed)}): no {kind} or detour start/goal pair "
+                              f"among {max(config.pair_attempts, config.balance_candidates)} planned candidates; try "
+                              "a longer episode, a larger world or another seed")
         if pool[0][2] == "detour":
             episode, (driven, avoided), _ = max(pool, key=lambda p: coverage.gain(*p[1], config.balance_scale_m))
             coverage.add(driven, avoided)
