@@ -155,3 +155,36 @@ def test_distinct_locations_and_variant_parsing():
         parse_variant("no colon here")
     with pytest.raises(VrlpapError, match="field.path=value"):
         parse_variant("x: novalue")
+
+
+def test_build_dataset_applies_each_demo_its_own_obstacle_check():
+    from vrlpap_jax.camera import jackal_calibration, scaled_calibration
+    from vrlpap_jax.detour_demos import detour_poses, procedural_class_tiles, render_demo, square_world
+    from vrlpap_jax.projection import PatchSpec
+    from vrlpap_jax.triplets import TripletConfig, build_dataset
+
+    cal = scaled_calibration(jackal_calibration(), 0.125)
+    world = square_world(0, 1, procedural_class_tiles(2))
+    demos = [render_demo(n, world, cal, detour_poses(step_m=0.25)) for n in ("blocked", "free")]
+    dataset = build_dataset(demos, PatchSpec(size_px=16, resolution_m=0.025),
+                            TripletConfig(max_frames_back=30, max_triples_per_demo=500),
+                            is_free={"blocked": lambda states: False})
+    kept = {r.name: r.kept for r in dataset.reports}
+    assert kept == {"blocked": False, "free": True}
+
+
+@pytest.mark.slow
+def test_diagnose_command_end_to_end(tmp_path):
+    import json
+
+    from vrlpap_jax.cli import main
+
+    assert main(["diagnose", "--config", "tiny", "--out", str(tmp_path), "--variant",
+                 "balanced: train.balance.clusters=4 train.joint_steps=20"]) == 0
+    results = json.loads((tmp_path / "diagnosis.json").read_text())
+    for name in ("baseline", "balanced"):
+        teaching, learning = results[name]["teaching"], results[name]["learning"]
+        assert teaching["triplets"] == sum(map(sum, teaching["pair_matrix"]))
+        assert -1.0 <= learning["kendall_tau"] <= 1.0 and 0.0 <= learning["knn_accuracy_balanced"] <= 1.0
+        assert (tmp_path / name / "pairs.png").is_file()
+    assert "| balanced |" in (tmp_path / "diagnosis.md").read_text()
