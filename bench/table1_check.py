@@ -1,0 +1,107 @@
+"""Table 1 of the main job for one trained run, without the rest of the main job (a cheap check).
+
+    python bench/table1_check.py --run RUN --out DIR [--config default] [--planners vrlpap,pure_geometric,...]
+
+Drives the main job's four campus evaluation trajectories (same world, tasks, trials, operator
+and keys as `sim.evaluation.run_evaluation`) with the trained run and the geometric baselines,
+and writes DIR/table1.json with the main job's per-trajectory metrics. One difference: the
+cost calibration (median and spread over typical ground, `calibrated_cost_fn`) is taken over
+tiles of a held-out campus world (seed 4242, the diagnosis' validation world) instead of the
+training demos' tiles, which this script does not have.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import sys
+from pathlib import Path
+
+import numpy as np
+
+REPO = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(REPO))
+
+
+def main(argv=None) -> int:
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("--run", type=Path, required=True)
+    p.add_argument("--out", type=Path, required=True)
+    p.add_argument("--config", default="default")
+    p.add_argument("--planners", default="vrlpap,annotated_geometric,pure_geometric")
+    args = p.parse_args(argv)
+
+    import jax
+    import jax.numpy as jnp
+
+    from sim import env
+    from sim.evaluation import (
+        TABLE_METRICS,
+        Contender,
+        calibrated_cost_fn,
+        cost_statistics,
+        eval_world_options,
+        evaluation_tasks,
+        mean_std,
+        run_tasks,
+        trial_metrics,
+    )
+    from sim.render import base_from_camera_of, camera_rays, render_rays
+    from sim.report import survey_poses
+    from sim.worlds import make_world
+    from vrlpap_jax.calibration import calibration_from_config
+    from vrlpap_jax.config import load_config
+    from vrlpap_jax.inference import load_run
+    from vrlpap_jax.planner import make_planner
+    from vrlpap_jax.projection import tile_frame
+
+    config = load_config(args.config)
+    if config.sim.lidar != config.planner.lidar:
+        config = dataclasses.replace(config, sim=dataclasses.replace(config.sim, lidar=config.planner.lidar))
+    ev = config.eval
+    calibration = calibration_from_config(config.camera)
+    camera = calibration.camera()
+    sim = env.make_sim(config.sim, calibration)
+    campus = make_world("campus", ev.world_seed, **eval_world_options(config, "campus"))
+    tasks = evaluation_tasks(campus, config, ev.trajectories, ev.world_seed, ev.trajectory_s)
+    campus_key = jax.random.split(jax.random.key(config.seed), 5)[1]  # as run_evaluation splits its key
+
+    held_out = make_world("campus", 4242, **eval_world_options(config, "campus"))
+    rays = camera_rays(camera, jnp.asarray(base_from_camera_of(calibration)))
+    tile = jax.jit(lambda pose: tile_frame(camera, render_rays(rays, held_out, pose), config.tiles))
+    tiles = []
+    for pose in survey_poses(held_out, 3.0)[::7]:
+        t = tile(jnp.asarray(pose))
+        tiles.append(np.asarray(t.patches)[np.asarray(t.validity) >= config.tiles.patch.min_validity])
+    tiles = np.concatenate(tiles)
+
+    run = load_run(args.run)
+    stats = cost_statistics(run.cost, run.params, tiles)
+    geometric = make_planner(config, None)
+    contenders = {
+        "vrlpap": Contender("vrlpap", make_planner(config, camera, calibrated_cost_fn(run.cost,
+                                                                                      config.planner.uncertainty_cost)),
+                            {"model": run.params, **stats}, calibration=stats),
+        "annotated_geometric": Contender("annotated_geometric", geometric, None, carrot_m=ev.carrot_m),
+        "pure_geometric": Contender("pure_geometric", geometric, None),
+    }
+    steps = round(ev.trajectory_s * config.sim.camera_hz)
+    table = []
+    for name in args.planners.split(","):
+        results = run_tasks(sim, campus, contenders[name], tasks, ev.trials, steps, ev.operator, campus_key)
+        for i, (task, trials) in enumerate(zip(tasks, results, strict=True)):
+            rows = [trial_metrics(s, task, campus, ev.within_m) for s in trials]
+            table.append({"planner": name, "trajectory": i + 1, **mean_std(rows, (*TABLE_METRICS, "reached")),
+                          "trials": len(rows)})
+            r = table[-1]
+            print(f"{name:20s} {i + 1}  Hausdorff {r['hausdorff_m']:.2f}  off-path {r['off_path_s']:.1f} s  "
+                  f"interventions {r['interventions']:.1f}", flush=True)
+    args.out.mkdir(parents=True, exist_ok=True)
+    (args.out / "table1.json").write_text(json.dumps({"run": str(args.run), "calibration": stats, "table": table},
+                                                     indent=2))
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
