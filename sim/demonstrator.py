@@ -305,7 +305,8 @@ def candidate_pairs(grid: CostGrid, rng: np.random.Generator, count: int, min_le
     within the length limits, never leaving the map, and by `kind`: "detour", clear of obstacles
     by clearance_m and its mean cost per metre at least 1.5x the ends' (it crosses undesirable
     terrain); "straight", clear and on the ends' cheap terrain all along (the line is the route);
-    "blocked", where the robot's footprint would hit an obstacle. Sorted by that cost contrast (shuffle: random order).
+    "blocked", through an obstacle (BLOCKED_DEPTH_M deep, so odometry drift cannot clear it).
+    Sorted by that cost contrast (shuffle: random order).
     """
     allowed = ~grid.forbidden
     if not allowed.any():
@@ -329,7 +330,7 @@ def candidate_pairs(grid: CostGrid, rng: np.random.Generator, count: int, min_le
     contrast = line_cost.mean(1) / np.maximum(0.5 * (line_cost[:, 0] + line_cost[:, -1]), 1e-6)
     shape_ok = {"detour": clear & (contrast >= 1.5),
                 "straight": clear & np.all(line_cost <= cheap_cost + 1e-9, axis=1),
-                "blocked": closest < constants.FOOTPRINT_RADIUS_M - grid.cell_m}[kind]
+                "blocked": closest < -BLOCKED_DEPTH_M}[kind]
     ok = inside & ends_ok & shape_ok
     order = rng.permutation(int(ok.sum())) if shuffle else np.argsort(-contrast[ok], kind="stable")
     return np.stack([a[ok], b[ok]], 1)[order]
@@ -349,6 +350,11 @@ def _evaluate_pair(grid, graph, start, goal, config: DemonstratorConfig, max_rou
 
 
 # --------------------------------------------------------------------------- class-balanced choice (host)
+
+# A "blocked" demo's straight line runs at least this far inside an obstacle footprint, so that
+# mining's obstacle check (clearance 0 in the drifting odometry frame, sim/obstacle_checks.py)
+# still finds it blocked after a few decimetres of drift.
+BLOCKED_DEPTH_M = 0.1
 
 
 @dataclasses.dataclass

@@ -6,6 +6,11 @@ map, so the simulator hands mining one check per demo: the demo's odometry start
 pose (sim.env), so a state in the demo's shifted odometry frame plus the first odometry pose is a
 world point, and the path is free when every state keeps `clearance_m` from every obstacle.
 Only obstacle geometry is read (what a lidar sees), never terrain labels or hidden costs.
+
+The default clearance is 0 (the path does not run into an obstacle footprint): the demo's
+odometry drifts by a few decimetres over a demo, so the hypothesised straight line, drawn
+between odometry poses, is that far off its world position; a clearance of the robot's radius
+(0.33 m) discarded 2 of 22 informative default demos whose lines pass 0.5 m from a tree.
 """
 
 from __future__ import annotations
@@ -16,7 +21,6 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from sim.jackal import constants
 from sim.worlds import World, obstacle_distance
 
 
@@ -32,7 +36,7 @@ def obstacle_check(world: World, start_xy: np.ndarray, clearance_m: float) -> Ca
     return is_free
 
 
-def demo_obstacle_checks(demos: Sequence, worlds: dict, clearance_m: float = constants.FOOTPRINT_RADIUS_M
+def demo_obstacle_checks(demos: Sequence, worlds: dict, clearance_m: float = 0.0
                          ) -> dict[str, Callable[[np.ndarray], bool]]:
     """{demo name: is_free} for simulated demos; worlds is {world seed: World} (as simulated), and
     each demo names its world seed in its provenance."""

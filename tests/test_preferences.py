@@ -16,7 +16,6 @@ from sim.demonstrator import (
     resample_polyline,
 )
 from sim.diagnosis import distinct_locations, parse_variant, rigid_fit
-from sim.jackal import constants
 from sim.obstacle_checks import obstacle_check
 from sim.textures import photo_sample, photo_texture
 from sim.worlds import make_world, obstacle_distance, terrain_at
@@ -82,8 +81,8 @@ def test_balanced_choice_mixes_detour_blocked_and_straight_demos(world, balanced
     assert detour.straight_cost >= BALANCED.min_cost_ratio * detour.route.cost
     assert max_deviation(straight.route.points, straight.start_xy, straight.goal_xy) < BALANCED.min_detour_m
     line = resample_polyline(np.stack([blocked.start_xy, blocked.goal_xy]), 0.05).astype(np.float32)
-    # Its straight line comes closer to an obstacle than the robot's footprint allows.
-    assert np.min(np.asarray(obstacle_distance(world, line))) < constants.FOOTPRINT_RADIUS_M
+    # Its straight line runs into an obstacle.
+    assert np.min(np.asarray(obstacle_distance(world, line))) < 0.0
     assert blocked.deviation_m >= BALANCED.min_detour_m
     assert sum(coverage.driven_m.values()) > 0 and sum(coverage.avoided_m.values()) > 0
 
@@ -99,7 +98,7 @@ def test_mining_skips_the_blocked_and_straight_demos(world, balanced):
     for e in episodes:
         poses = np.concatenate([e.route.points, np.zeros((len(e.route.points), 1))], 1)
         poses[:, 2] = np.arctan2(*np.gradient(e.route.points, axis=0).T[::-1])
-        free = obstacle_check(world, poses[0, :2], constants.FOOTPRINT_RADIUS_M)
+        free = obstacle_check(world, poses[0, :2], 0.0)
         shifted = poses.copy()
         shifted[:, :2] -= poses[0, :2]
         _, report = mine_demo("e", shifted[::3], camera, PatchSpec(size_px=16, resolution_m=0.025),
