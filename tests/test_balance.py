@@ -105,3 +105,9 @@ def test_replay_mix_gives_the_replayed_demos_their_share(lopsided_dataset):
     assert mixed.triplets.size == lopsided_dataset.triplets.size
     with pytest.raises(ConfigError, match="replay_share"):
         replay_mix(lopsided_dataset, 1, 1.0, seed=0)
+
+
+def test_balancing_a_subset_keeps_the_dataset_size(lopsided_dataset):
+    balanced, report = balance_dataset(lopsided_dataset, SPEC, BalanceConfig(clusters=4, max_triplets=1000))
+    assert balanced.triplets.size == lopsided_dataset.triplets.size
+    assert report["distinct_after"] <= 1000 and np.sum(report["pairs_before"]) == 1000

@@ -5,14 +5,15 @@ sidewalk against grass), so uniform sampling of triplets teaches the common cont
 hardly the rare ones. Without labels, the learner groups ground by appearance: every driven
 patch (anchor, seen from Γ(t1)) and avoided patch (dissimilar) gets simple colour and texture
 statistics (`patch_features`), k-means groups them into `clusters` appearance clusters, and
-each triplet is weighted by the pair (driven cluster, avoided cluster) it falls in:
+each triplet is weighted by the pair (driven cluster, avoided cluster) it falls in (of a uniform
+subset of at most `max_triplets`, so the patch statistics stay cheap on a CPU):
 
     w_i = n(c_d(i), c_a(i)) ** (power - 1)
 
 so a pair cell holding n triplets weighs n ** power in total: power 1 is uniform sampling (no
 balancing), power 0 gives every non-empty pair cell the same weight, whatever its size. The
-triplets are then resampled with replacement by these weights (same count), so the training
-step is unchanged. Cells with fewer than `min_cell` triplets keep their natural weight (w = 1
+subset is then resampled with replacement by these weights to the dataset's size, so the
+training step is unchanged. Cells with fewer than `min_cell` triplets keep their natural weight (w = 1
 per triplet), so a handful of stray triplets is not blown up.
 """
 
@@ -41,6 +42,7 @@ class BalanceConfig:
     min_cell: int = 50  # pair cells with fewer triplets keep their natural weight
     iterations: int = 30  # k-means iterations
     feature_sample: int = 20_000  # patches k-means is fitted on (all are then assigned)
+    max_triplets: int = 65_536  # uniform subset of the mined triplets that is clustered and resampled
     chunk: int = 4096  # patches cut per jitted call
     seed: int = 0
 
@@ -130,6 +132,10 @@ def balance_dataset(dataset: TripletDataset, spec: PatchSpec, config: BalanceCon
         raise ConfigError(f"triplet balance: clusters must be 0 or >= 2, power in [0, 1], min_cell >= 1; got "
                           f"clusters={config.clusters}, power={config.power}, min_cell={config.min_cell}")
     rng = np.random.default_rng(config.seed)
+    full = dataset.triplets
+    if full.size > config.max_triplets:
+        subset = np.sort(rng.choice(full.size, config.max_triplets, replace=False))
+        dataset = dataclasses.replace(dataset, triplets=TripletSet(*(np.asarray(a)[subset] for a in full)))
     f_driven, f_avoided = triplet_features(dataset, spec, config.chunk)
     both = np.concatenate([f_driven, f_avoided])
     mu, sigma = both.mean(0), np.maximum(both.std(0), 1e-6)
@@ -141,7 +147,7 @@ def balance_dataset(dataset: TripletDataset, spec: PatchSpec, config: BalanceCon
     weights = pair_weights(c_driven, c_avoided, config.clusters, config.power, config.min_cell)
     p = weights / weights.sum()
     t = dataset.triplets
-    chosen = np.sort(rng.choice(t.size, t.size, replace=True, p=p))
+    chosen = np.sort(rng.choice(t.size, full.size, replace=True, p=p))
     k = config.clusters
     before = np.bincount(c_driven * k + c_avoided, minlength=k * k).reshape(k, k)
     after = np.bincount(c_driven[chosen] * k + c_avoided[chosen], minlength=k * k).reshape(k, k)
