@@ -359,7 +359,7 @@ def diagnose_variant(config, demos, worlds, out: Path, settings: DiagnosisSettin
     progress(f"{out.name}: {tc.driven.size:,} triplets from {teaching['demos_kept']}/{len(demos)} demos; training")
     t1 = time.time()
     run_dir = out / "run"
-    train(config, demos, run_dir, is_free=is_free)
+    train(config, demos, run_dir, is_free=is_free, dataset=dataset)
     t2 = time.time()
     run = load_run(run_dir)
     driven_names = {class_names[c] for c in np.flatnonzero(np.asarray(teaching["demo_driving_s"]) > 0)}

@@ -71,8 +71,10 @@ def triplet_features(dataset: TripletDataset, spec: PatchSpec, chunk: int = 4096
     poses = jnp.asarray(dataset.frame_poses)
     cam_of = jnp.asarray(dataset.frame_camera)
 
+    # The frame stack is an argument, not a closure constant: XLA would fold a constant of
+    # gigabytes into the program (minutes of compiling on a CPU).
     @jax.jit
-    def features(frame_ids, ground):
+    def features(cameras, frames, poses, cam_of, frame_ids, ground):
         def one(frame, pose):
             camera = jax.tree.map(lambda x: x[cam_of[frame]], cameras)
             patch, _ = project_patches_from_frames(camera, frames, frame[None], poses[frame][None], pose[None], spec)
@@ -89,7 +91,8 @@ def triplet_features(dataset: TripletDataset, spec: PatchSpec, chunk: int = 4096
             ids = np.zeros(chunk, np.int32)
             ground = np.zeros((chunk, 3), np.float32)
             ids[:n], ground[:n] = t.frame_a[start:start + n], which[start:start + n]
-            parts.append(np.asarray(features(jnp.asarray(ids), jnp.asarray(ground)))[:n])
+            parts.append(np.asarray(features(cameras, frames, poses, cam_of, jnp.asarray(ids),
+                                             jnp.asarray(ground)))[:n])
         out.append(np.concatenate(parts))
     return out[0], out[1]
 

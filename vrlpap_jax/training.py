@@ -415,15 +415,16 @@ def replay_mix(dataset: TripletDataset, num_new_demos: int, replay_share: float,
 def train(config, demos: Sequence, run_dir: str | os.PathLike, *, resume: bool = False,
           init_run: str | os.PathLike | None = None, stop_after_steps: int | None = None,
           devices=None, demo_names: Sequence[str] | None = None, is_free=None,
-          replay_demos: Sequence = ()) -> TrainResult:
+          replay_demos: Sequence = (), dataset: TripletDataset | None = None) -> TrainResult:
     """Trains f_vis and J_c on `demos` (Demo / InMemoryDemo objects) into `run_dir`.
 
     config: the top-level Config (sections tiles, model, triplets, train, seed). resume: continue
     from the latest checkpoint in run_dir. init_run: start from another run's params (fine-tuning;
     same architecture). stop_after_steps: stop (with a checkpoint) once the global step reaches
     it, as an interruption would. is_free: obstacle checks for mining (`build_dataset`).
-    replay_demos: old demos replayed while fine-tuning (`training_dataset`). Returns the final
-    params and the metrics of this invocation.
+    replay_demos: old demos replayed while fine-tuning (`training_dataset`). dataset: the
+    `training_dataset` of these arguments when the caller has it already (not mined again).
+    Returns the final params and the metrics of this invocation.
     """
     from vrlpap_jax.config import save_config
     from vrlpap_jax.io.atomic import atomic_write_text
@@ -437,7 +438,7 @@ def train(config, demos: Sequence, run_dir: str | os.PathLike, *, resume: bool =
     start_step = _prepare_run_dir(run_dir, resume)
 
     mesh = make_mesh(devices)
-    dataset = training_dataset(config, demos, is_free, replay_demos)
+    dataset = training_dataset(config, demos, is_free, replay_demos) if dataset is None else dataset
     data = device_data(dataset, mesh)
     root_key = jax.random.key(config.seed)
     key_init, key_batches = jax.random.split(root_key)
