@@ -13,7 +13,7 @@ What the learner is taught (issue 13, measured in docs/preferences.md with `vrlp
 - the demonstrator picks its start/goal pairs class-balanced (each world's classes driven on and
   avoided, diminishing returns per class), and 1 in 12 demos is a straight-line route and 1 in
   12 detours an obstacle (mining discards both, as the paper does);
-- training worlds use 4 texture samples (even texture seeds, top halves of the photos), the
+- training worlds use 4 texture samples (texture seeds 2-8, top halves of the photos), the
   evaluation worlds another (texture seed 1, bottom halves);
 - triplets are rebalanced over 8 appearance clusters (square-root balancing, power 0.5), and a
   joint phase of L_vis + L_c trains f_vis with the cost loss after the paper's two phases;
@@ -42,7 +42,7 @@ def get_config() -> Config:
         planner=PlannerConfig(samples_per_arc=40, weight_preference=8.0),
         train=TrainConfig(batch_size=128, vis_steps=500, cost_steps=300, joint_steps=300, progress=False,
                           balance=BalanceConfig(clusters=8, power=0.5)),
-        sim=SimConfig(episode_s=40.0, num_worlds=4, texture_px=128, texture_variants=4,
+        sim=SimConfig(episode_s=40.0, num_worlds=4, texture_px=128, texture_seed=2, texture_variants=4,
                       demonstrator=DemonstratorConfig(balance_classes=True, balance_candidates=12,
                                                       end_cost_quantile=0.5, straight_every=12, blocked_every=12)),
         eval=EvalConfig(train_demos=12, trajectories=4, trials=2, trajectory_s=60.0, park_trajectories=2,
