@@ -187,3 +187,14 @@ def test_diagnose_command_end_to_end(tmp_path):
         assert -1.0 <= learning["kendall_tau"] <= 1.0 and 0.0 <= learning["knn_accuracy_balanced"] <= 1.0
         assert (tmp_path / name / "pairs.png").is_file()
     assert "| balanced |" in (tmp_path / "diagnosis.md").read_text()
+
+
+def test_default_config_trains_and_evaluates_on_other_photo_halves():
+    from vrlpap_jax.config import load_config
+
+    config = load_config("default")
+    sim = config.sim
+    training = {sim.texture_seed + 2 * (w % sim.texture_variants) for w in range(16)}
+    # Seed 0 is the whole photo; even seeds the top half, odd seeds the bottom half.
+    assert 0 not in training and all(s % 2 == 0 for s in training) and len(training) == sim.texture_variants
+    assert config.eval.texture_seed % 2 == 1
