@@ -15,8 +15,9 @@ What the learner is taught (issue 13, measured in docs/preferences.md with `vrlp
   12 detours an obstacle (mining discards both, as the paper does);
 - training worlds use 4 texture samples (texture seeds 2-8, top halves of the photos), the
   evaluation worlds another (texture seed 1, bottom halves);
-- triplets are rebalanced over 8 appearance clusters (square-root balancing, power 0.5), and a
-  joint phase of L_vis + L_c trains f_vis with the cost loss after the paper's two phases;
+- triplets are rebalanced over 8 appearance clusters (square-root balancing, power 0.5); a joint
+  phase of L_vis + L_c (train.joint_steps=300) was measured and left off: it lowered Kendall tau
+  on the validation world from 0.67 to 0.33 (docs/preferences.md);
 - fine-tuning on the novel terrain replays the training demos (half of its triplets).
 """
 
@@ -40,7 +41,7 @@ def get_config() -> Config:
         tiles=TileSpec(x_range_m=(0.6, 4.2), y_range_m=(-2.0, 2.0), patch=PatchSpec(size_px=16, resolution_m=0.025)),
         model=ModelConfig(conv_features=(8, 16), dense_features=(64, 64), cost_features=(16, 16, 8)),
         planner=PlannerConfig(samples_per_arc=40, weight_preference=8.0),
-        train=TrainConfig(batch_size=128, vis_steps=500, cost_steps=300, joint_steps=300, progress=False,
+        train=TrainConfig(batch_size=128, vis_steps=500, cost_steps=300, progress=False,
                           balance=BalanceConfig(clusters=8, power=0.5)),
         sim=SimConfig(episode_s=40.0, num_worlds=4, texture_px=128, texture_seed=2, texture_variants=4,
                       demonstrator=DemonstratorConfig(balance_classes=True, balance_candidates=12,
