@@ -39,6 +39,7 @@ from jax.sharding import Mesh, NamedSharding
 from jax.sharding import PartitionSpec as P
 
 from vrlpap_jax import checkpoint as ckpt
+from vrlpap_jax.balance import BalanceConfig
 from vrlpap_jax.camera import Camera
 from vrlpap_jax.errors import ConfigError, VrlpapError
 from vrlpap_jax.models import (
@@ -90,6 +91,8 @@ class TrainConfig:
     frame_scale: float = 1.0  # resize demo frames (and calibration) by this before cutting patches
     distributed: bool = False  # call jax.distributed.initialize() first (multi-host runs)
     progress: bool = True  # print a progress line (steps, rate, ETA) to stderr
+    balance: BalanceConfig = BalanceConfig()  # label-free rebalancing of the mined triplets (vrlpap_jax/balance.py)
+    replay_share: float = 0.5  # fine-tuning with replayed old demos: share of triplets drawn from them
 
 
 class TrainData(NamedTuple):
@@ -313,7 +316,7 @@ def _step_settings(config: TrainConfig) -> TrainConfig:
     (so e.g. another checkpoint interval or step count reuses the compiled call)."""
     return dataclasses.replace(config, vis_steps=0, cost_steps=0, joint_steps=0, steps_per_call=0,
                                checkpoint_every_steps=0, keep_checkpoints=0, frame_scale=1.0, distributed=False,
-                               progress=False)
+                               progress=False, balance=BalanceConfig(), replay_share=0.5)
 
 
 # --------------------------------------------------------------------------- run
@@ -449,6 +452,39 @@ def _truncate_metrics(path: Path, step: int) -> None:
     atomic_write_text(path, "".join(ln + "\n" for ln in lines))
 
 
+def training_dataset(config, demos: Sequence, is_free=None, replay_demos: Sequence = ()) -> TripletDataset:
+    """The triplets `train` learns from: mined from `demos` (`vrlpap_jax.triplets.build_dataset`), then
+    rebalanced over appearance clusters when `train.balance.clusters` > 0 (`vrlpap_jax.balance`).
+
+    replay_demos (fine-tuning): old demos mined alongside, resampled so that their triplets are
+    `train.replay_share` of the whole, so the old preferences keep constraining the model.
+    """
+    from vrlpap_jax.balance import balance_dataset
+    from vrlpap_jax.triplets import build_dataset
+
+    dataset = build_dataset([*demos, *replay_demos], config.tiles.patch, config.triplets, config.train.frame_scale,
+                            is_free=is_free)
+    dataset = balance_dataset(dataset, config.tiles.patch, config.train.balance)[0]
+    return replay_mix(dataset, len(demos), config.train.replay_share, config.seed) if replay_demos else dataset
+
+
+def replay_mix(dataset: TripletDataset, num_new_demos: int, replay_share: float, seed: int) -> TripletDataset:
+    """The dataset resampled (same size, with replacement) so that triplets of the demos after the
+    first `num_new_demos` make up `replay_share` of it (within each part, uniformly)."""
+    from vrlpap_jax.triplets import TripletSet
+
+    if not 0.0 <= replay_share < 1.0:
+        raise ConfigError(f"train.replay_share must be in [0, 1), got {replay_share}")
+    kept_new = sum(r.kept for r in dataset.reports[:num_new_demos])
+    t = dataset.triplets
+    is_replay = dataset.frame_demo[t.frame_a] >= kept_new
+    if kept_new == 0 or not is_replay.any():
+        return dataset
+    weights = np.where(is_replay, replay_share / is_replay.sum(), (1.0 - replay_share) / (~is_replay).sum())
+    chosen = np.sort(np.random.default_rng(seed).choice(t.size, t.size, replace=True, p=weights / weights.sum()))
+    return dataclasses.replace(dataset, triplets=TripletSet(*(np.asarray(a)[chosen] for a in t)))
+
+
 @dataclasses.dataclass
 class _Run:
     """Host-side bookkeeping of one `train` invocation: where the run is, the device data, and the
@@ -480,18 +516,23 @@ class _Run:
 
 def train(config, demos: Sequence, run_dir: str | os.PathLike, *, resume: bool = False,
           init_run: str | os.PathLike | None = None, stop_after_steps: int | None = None,
-          devices=None, demo_names: Sequence[str] | None = None) -> TrainResult:
+          devices=None, demo_names: Sequence[str] | None = None, is_free=None,
+          replay_demos: Sequence = (), dataset: TripletDataset | None = None) -> TrainResult:
     """Trains f_vis and J_c on `demos` (Demo / InMemoryDemo objects) into `run_dir`.
 
     config: a robot config (sections tiles, model, triplets, train, seed). resume: continue from the
     latest checkpoint in run_dir. init_run: start from another run's params (fine-tuning; same
     architecture). stop_after_steps: stop (with a checkpoint) once the global step reaches it, as an
-    interruption would. Returns the final params and the metrics of this invocation.
+    interruption would. is_free: obstacle checks for mining (`build_dataset`). replay_demos: old demos
+    replayed while fine-tuning (`training_dataset`). dataset: the `training_dataset` of these arguments
+    when the caller has it already (not mined again). Returns the final params and the metrics of this
+    invocation.
     """
     if config.train.distributed:
         jax.distributed.initialize()
     _check_model_fits_patch(config.tiles.patch, config.model)
-    run = _init_or_restore(config, demos, Path(run_dir), resume, init_run, devices, demo_names)
+    run = _init_or_restore(config, demos, Path(run_dir), resume, init_run, devices, demo_names,
+                           _Data(is_free, tuple(replay_demos), dataset))
     is_main = jax.process_index() == 0
     progress = Progress(run.plan[-1][2] if run.plan else 0, config.train.batch_size, config.train.progress and is_main)
     phase = run.opt_phase
@@ -518,15 +559,23 @@ def train(config, demos: Sequence, run_dir: str | os.PathLike, *, resume: bool =
     return TrainResult(run.run_dir, jax.device_get(run.params), run.step, run.history)
 
 
-def _init_or_restore(config, demos: Sequence, run_dir: Path, resume: bool, init_run, devices, demo_names) -> _Run:
+class _Data(NamedTuple):
+    """What `train` learns from besides the demos: obstacle checks, replayed old demos, a ready dataset."""
+
+    is_free: object = None
+    replay_demos: tuple = ()
+    dataset: TripletDataset | None = None
+
+
+def _init_or_restore(config, demos: Sequence, run_dir: Path, resume: bool, init_run, devices, demo_names,
+                     data: _Data) -> _Run:
     """Mines the triplets, puts them on the devices and sets up the params: fresh, from `init_run`
     (fine-tuning) or from run_dir's latest checkpoint (resume). Writes config.json and run.json."""
-    from vrlpap_jax.triplets import build_dataset
-
     spec: PatchSpec = config.tiles.patch
     start_step = _prepare_run_dir(run_dir, resume)
     mesh = make_mesh(devices)
-    dataset = build_dataset(demos, spec, config.triplets, config.train.frame_scale)
+    dataset = training_dataset(config, demos, data.is_free, data.replay_demos) if data.dataset is None \
+        else data.dataset
     key_init, key_batches = jax.random.split(jax.random.key(config.seed))
     params = init_params(key_init, spec.size_px, config.model)
     arch = architecture(spec, config.model, params)
@@ -540,7 +589,7 @@ def _init_or_restore(config, demos: Sequence, run_dir: Path, resume: bool, init_
     if start_step is not None:  # refuse a resume that cannot continue this run before rewriting its records
         _check_resumable(run_dir, start_step, arch, names)
     if jax.process_index() == 0:
-        _write_run_records(run_dir, config, arch, init_run, names, dataset, mesh)
+        _write_run_records(run_dir, config, arch, init_run, names, data.replay_demos, dataset, mesh)
     run = _Run(run_dir, config, mesh, device_data(dataset, mesh), arch, phase_plan(config.train),
                ckpt.manager(run_dir, config.train.keep_checkpoints), replicate(params, mesh), key=key_batches)
     if start_step is not None:
@@ -548,13 +597,14 @@ def _init_or_restore(config, demos: Sequence, run_dir: Path, resume: bool, init_
     return run
 
 
-def _write_run_records(run_dir: Path, config, arch: dict, init_run, names: list[str], dataset, mesh) -> None:
+def _write_run_records(run_dir: Path, config, arch: dict, init_run, names: list[str], replay_demos, dataset,
+                       mesh) -> None:
     from vrlpap_jax.config import save_config
     from vrlpap_jax.io.atomic import atomic_write_text
 
     save_config(config, run_dir / "config.json")
     run_info = {"architecture": arch, "patch": dataclasses.asdict(config.tiles.patch), "init_run": str(init_run or ""),
-                "demos": names,
+                "demos": names, "replay_demos": [str(getattr(d, "path", d.name)) for d in replay_demos],
                 "num_triplets": int(dataset.triplets.size), "num_frames": int(len(dataset.frames)),
                 "devices": [str(d) for d in mesh.devices.ravel()],
                 "mining": [dataclasses.asdict(r) for r in dataset.reports]}

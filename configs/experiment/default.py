@@ -1,16 +1,28 @@
-"""The embedded default experiment: the main job (`vrlpap eval`) end to end in <= 30 minutes on a 2-core
-CPU. The robot is configs/robot/default.py; here: 2 x 8 demos of <= 40 s, 4 evaluation trajectories x 2
-trials, a 140 m park for the extended run (one lap, reference >= 440 m)."""
+"""The embedded default experiment: the main job (`vrlpap eval`) end to end on a 2-core CPU. The robot is
+configs/robot/default.py; here: 2 x 12 demos of <= 40 s, 4 evaluation trajectories x 2 trials, a 140 m
+park for the extended run (one lap, reference >= 440 m).
+
+What the demonstrations teach (issue 13, measured in docs/preferences.md with `vrlpap diagnose`):
+- the demonstrator picks its start/goal pairs class-balanced (each world's classes driven on and
+  avoided, diminishing returns per class), and 1 in 12 demos is a straight-line route and 1 in
+  12 detours an obstacle (mining discards both, as the paper does);
+- training worlds use 4 texture samples (texture seeds 2-8, top halves of the photos), the
+  evaluation worlds another (texture seed 1, bottom halves); the segmentation baseline's labelled
+  site a third (eval.segmentation.labelled_texture_seed 10);
+- fine-tuning on the novel terrain replays the training demos (half of its triplets).
+"""
 
 from configs.robot import default as robot
-from sim.config import EvalConfig, ExperimentConfig, SimConfig
+from sim.config import DemonstratorConfig, EvalConfig, ExperimentConfig, SimConfig
 
 
 def get_config() -> ExperimentConfig:
     return ExperimentConfig.extend(
         robot.get_config(),
-        sim=SimConfig(episode_s=40.0, num_worlds=4, texture_px=128),
-        eval=EvalConfig(train_demos=8, trajectories=4, trials=2, trajectory_s=60.0, park_trajectories=2,
-                        adapt_demos=3, adapt_demo_s=20.0, adapt_steps=300, adapt_trajectories=2,
-                        extended_world_size_m=140.0, extended_s=900.0),
+        sim=SimConfig(episode_s=40.0, num_worlds=4, texture_px=128, texture_seed=2, texture_variants=4,
+                      demonstrator=DemonstratorConfig(balance_classes=True, balance_candidates=12,
+                                                      end_cost_quantile=0.5, straight_every=12, blocked_every=12)),
+        eval=EvalConfig(train_demos=12, trajectories=4, trials=2, trajectory_s=60.0, park_trajectories=2,
+                        adapt_demos=3, adapt_demo_s=20.0, adapt_steps=300, adapt_trajectories=2, adapt_replay=True,
+                        extended_world_size_m=140.0, extended_s=900.0, texture_seed=1),
     )

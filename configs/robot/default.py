@@ -8,11 +8,15 @@ configs/robot/full.py, for a GPU. What is smaller here and why:
   has about 2 cm/px at 3 m, so 1 cm patches would only interpolate;
 - f_vis with the reference layout but narrower (8/16 channels, 64-wide dense layers), trained
   for 500 + 300 steps of 128 triplets: XLA's CPU convolutions train the reference net at under
-  100 triplets/s on 2 cores, so the reference net is for the GPU.
+  100 triplets/s on 2 cores, so the reference net is for the GPU;
+- triplets are rebalanced over 8 appearance clusters (square-root balancing, power 0.5; label-free,
+  vrlpap_jax/balance.py); a joint phase of L_vis + L_c (train.joint_steps=300) was measured and left
+  off: it lowered Kendall tau on the validation world from 0.67 to 0.33 (docs/preferences.md).
 """
 
 import dataclasses
 
+from vrlpap_jax.balance import BalanceConfig
 from vrlpap_jax.calibration import CameraConfig
 from vrlpap_jax.config import RobotConfig
 from vrlpap_jax.models import ModelConfig
@@ -28,5 +32,6 @@ def get_config() -> RobotConfig:
         tiles=TileSpec(x_range_m=(0.6, 4.2), y_range_m=(-2.0, 2.0), patch=PatchSpec(size_px=16, resolution_m=0.025)),
         model=ModelConfig(conv_features=(8, 16), dense_features=(64, 64), cost_features=(16, 16, 8)),
         planner=PlannerConfig(samples_per_arc=40, weight_preference=8.0),
-        train=TrainConfig(batch_size=128, vis_steps=500, cost_steps=300, progress=False),
+        train=TrainConfig(batch_size=128, vis_steps=500, cost_steps=300, progress=False,
+                          balance=BalanceConfig(clusters=8, power=0.5)),
     )

@@ -45,6 +45,7 @@ from jax.sharding import Mesh, NamedSharding, PartitionSpec
 
 from sim.config import SimConfig
 from sim.demos.demonstrator import (
+    ClassCoverage,
     DriverState,
     Episode,
     Route,
@@ -136,16 +137,18 @@ def plan_demos(config, num_demos: int, seed: int | None = None,
     num_worlds = math.ceil(num_demos / per_world)
     batches = []
     index = 0
+    coverage = ClassCoverage() if sim.demonstrator.balance_classes else None
     for first in range(0, num_worlds, sim.num_worlds):
         worlds, tasks = [], []
         for w in range(first, min(first + sim.num_worlds, num_worlds)):
             world_seed = seed * WORLD_SEED_STRIDE + w
             if progress:
                 progress(f"world {w + 1}/{num_worlds}: {sim.world} seed {world_seed}")
-            world = make_world(sim.world, world_seed, **options)
+            world = make_world(sim.world, world_seed, **options,
+                               texture_seed=sim.texture_seed + 2 * (w % max(sim.texture_variants, 1)))
             count = min(per_world, num_demos - index)
             episodes = choose_episodes(world, world_seed, count, sim.demonstrator, sim.episode_s,
-                                       cost_grid(world, sim.demonstrator))
+                                       cost_grid(world, sim.demonstrator), coverage)
             for e, episode in enumerate(episodes):
                 tasks.append(DemoTask(index=index, world_index=len(worlds), world_seed=world_seed, episode_index=e,
                                       episode=episode))
@@ -400,7 +403,7 @@ def _provenance(plan: Plan, task: DemoTask, world: World, reached: bool) -> dict
     return {
         "source": "vrlpap sim (MJX)", "world": world.name, "world_seed": task.world_seed,
         "episode": task.episode_index, "run_seed": plan.seed, "demo_index": task.index,
-        "reached_goal": bool(reached), "route_length_m": round(e.route.length_m, 3),
+        "reached_goal": bool(reached), "route_length_m": round(e.route.length_m, 3), "episode_kind": e.kind,
         "route_hidden_cost": round(e.route.cost, 4), "straight_hidden_cost": round(e.straight_cost, 4),
         "config": config_to_dict(plan.config), "created_unix_s": round(time.time(), 3),
         "jax_devices": len(jax.devices()), "jax_platform": jax.devices()[0].platform,

@@ -62,7 +62,7 @@ class SegmentationConfig:
     labelled_worlds: tuple[str, ...] = ("campus", "park")  # world kinds of the labelled set
     worlds_per_kind: int = 2  # labelled worlds of each kind
     labelled_seed: int = 50_000  # their seeds: labelled_seed + i (never an evaluation or demo world's)
-    labelled_texture_seed: int = 1  # their texture samples (every other world uses texture seed 0)
+    labelled_texture_seed: int = 10  # their texture samples: none of the demo (2-8) or evaluation (1) worlds'
     frames_per_world: int = 40  # labelled camera frames rendered in each, at random poses on free ground
 
 

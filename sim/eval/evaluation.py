@@ -38,6 +38,7 @@ import numpy as np
 
 from sim.demos.demonstrator import Episode, choose_episodes, cost_grid, grid_graph, plan_route
 from sim.demos.generate import generate_in_memory, plan_demos, world_options
+from sim.demos.obstacle_checks import demo_obstacle_checks
 from sim.eval.baselines import (
     labelled_set,
     navigation_graph,
@@ -416,7 +417,7 @@ def train_contenders(bench: Bench) -> Trained:
     log(f"{len(demos)} demos, {sum(d.duration_s for d in demos):.0f} s of driving; training VRL-PAP")
     run_dir = bench.out / "run_vrlpap"
     t = time.time()
-    train(config, demos, run_dir)
+    train(config, demos, run_dir, is_free=demo_obstacle_checks(demos, worlds))
     vrlpap_run = load_run(run_dir)
     timings["train_s"] = time.time() - t
     log("training the segmentation baseline on its own labelled site")
@@ -434,9 +435,16 @@ def train_contenders(bench: Bench) -> Trained:
     return Trained(demos, worlds, run_dir, vrlpap_run, segmentation, planners, tiles, summary)
 
 
+def eval_world_options(config, kind: str) -> dict:
+    """make_world options of an evaluation world of `kind`: the demo worlds' options with the texture
+    samples of eval.texture_seed (None: the training worlds' sim.texture_seed)."""
+    texture_seed = config.sim.texture_seed if config.eval.texture_seed is None else config.eval.texture_seed
+    return world_options(dataclasses.replace(config.sim, world=kind)) | {"texture_seed": texture_seed}
+
+
 def eval_world(config, kind: str, seed: int, **changes) -> World:
     """An evaluation world of `kind` (seeds other than the training worlds')."""
-    return make_world(kind, seed, **(world_options(dataclasses.replace(config.sim, world=kind)) | changes))
+    return make_world(kind, seed, **(eval_world_options(config, kind) | changes))
 
 
 def campus_table(bench: Bench, trained: Trained) -> dict:
@@ -489,11 +497,14 @@ def adaptability(bench: Bench, trained: Trained) -> dict:
     config, ev = bench.config, bench.config.eval
     log(f"adaptability: {ev.adapt_demos} demos of <= {ev.adapt_demo_s:g} s in {ev.adapt_world}, fine-tuning")
     novel_world = eval_world(config, ev.adapt_world, ev.world_seed)
-    adapt_demos, _ = simulate_demos(config, ev.adapt_world, ev.adapt_demos, config.seed * 10 + 7, ev.adapt_demo_s)
+    adapt_demos, adapt_worlds = simulate_demos(config, ev.adapt_world, ev.adapt_demos, config.seed * 10 + 7,
+                                               ev.adapt_demo_s)
     t = time.time()
     tune = dataclasses.replace(config, train=dataclasses.replace(config.train, vis_steps=ev.adapt_steps,
                                                                  cost_steps=ev.adapt_steps))
-    train(tune, adapt_demos, bench.out / "run_vrlpap_augmented", init_run=trained.run_dir)
+    replay = trained.demos if ev.adapt_replay else ()
+    train(tune, adapt_demos, bench.out / "run_vrlpap_augmented", init_run=trained.run_dir, replay_demos=replay,
+          is_free=demo_obstacle_checks([*adapt_demos, *replay], {**adapt_worlds, **trained.worlds}))
     augmented_run = load_run(bench.out / "run_vrlpap_augmented")
     bench.timings["fine_tune_s"] = time.time() - t
     tasks = evaluation_tasks(novel_world, config, ev.adapt_trajectories, ev.world_seed + 2, ev.trajectory_s)

@@ -27,6 +27,9 @@ def register_train(sub) -> None:
     p.add_argument("--overwrite", action="store_true",
                    help="start RUN afresh: remove its checkpoints, metrics and records first")
     p.add_argument("--init", type=Path, metavar="RUN", help="start from another run's params (fine-tuning)")
+    p.add_argument("--replay", type=Path, nargs="+", default=[], metavar="DIR",
+                   help="old demos replayed while fine-tuning, train.replay_share of the triplets (keeps what "
+                        "the --init run knew)")
     add_config_arguments(p)
     p.set_defaults(run=run_train)
 
@@ -44,7 +47,8 @@ def run_train(args: argparse.Namespace) -> int:
     if args.overwrite:
         clear_run_dir(args.out)
     try:
-        result = train(config, demos, args.out, resume=args.resume, init_run=args.init)
+        result = train(config, demos, args.out, resume=args.resume, init_run=args.init,
+                       replay_demos=load_demos(args.replay) if args.replay else ())
     except KeyboardInterrupt:
         print(interrupted_message(args), file=sys.stderr, flush=True)
         raise
