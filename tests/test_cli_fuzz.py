@@ -108,7 +108,7 @@ def assert_refused(argv: list[str], capsys, out: Path) -> str:
 
 def test_the_fuzz_covers_every_subcommand():
     assert subcommands() == {"bag-info", "bag-reindex", "bench", "bev", "cost", "demos", "eval", "export-costmap",
-                             "import-bag", "plan", "train", "ros2", "sim-ros2"} | set(CONFIG_COMMANDS)
+                             "import-bag", "plan", "train", "ros2", "sim-ros2", "diagnose", "curves"} | set(CONFIG_COMMANDS)
 
 
 def test_every_config_field_refuses_bad_values_on_every_command(tmp_path, capsys):
