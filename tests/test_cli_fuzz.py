@@ -32,9 +32,17 @@ WORLD_COMMANDS = ("demos", "plan", "eval")  # ... an experiment config: the sim 
 
 
 def subcommands() -> set[str]:
+    return set(_subparsers())
+
+
+def _subparsers() -> dict:
     parser = build_parser()
-    action = next(a for a in parser._actions if a.dest == "command")
-    return set(action.choices)
+    return next(a for a in parser._actions if a.dest == "command").choices
+
+
+def commands_with_required_arguments() -> set[str]:
+    """The subcommands that cannot start without an argument (the others, e.g. bench, start working)."""
+    return {name for name, sub in _subparsers().items() if any(a.required for a in sub._actions)}
 
 
 def config_command_argv(command: str, out: Path) -> list[str]:
@@ -108,7 +116,8 @@ def assert_refused(argv: list[str], capsys, out: Path) -> str:
 
 def test_the_fuzz_covers_every_subcommand():
     assert subcommands() == {"bag-info", "bag-reindex", "bench", "bev", "cost", "demos", "eval", "export-costmap",
-                             "import-bag", "plan", "train", "ros2", "sim-ros2", "diagnose", "curves"} | set(CONFIG_COMMANDS)
+                             "import-bag", "plan", "train", "ros2", "sim-ros2", "diagnose",
+                             "curves"} | set(CONFIG_COMMANDS)
 
 
 def test_every_config_field_refuses_bad_values_on_every_command(tmp_path, capsys):
@@ -169,7 +178,7 @@ def test_every_numeric_flag_refuses_bad_values(tmp_path, capsys):
         *(["bench", "--out", str(out / "b.json"), "--timeout-s", v] for v in ("0", "-1", "nan")),
         ["bag-info", str(tmp_path / "no.bag")],
         ["bag-reindex", str(tmp_path / "no.bag"), "--out", str(out / "fixed.bag")],
-        *([c] for c in subcommands()),  # required arguments missing
+        *([c] for c in sorted(commands_with_required_arguments())),  # required arguments missing
         ["no-such-command"],
     ]
     for argv in others:
