@@ -219,8 +219,10 @@ def test_an_existing_output_is_refused_by_every_command_unless_overwrite(tmp_pat
         "export-costmap": ["export-costmap", str(inputs / "cost.npy"), "--out", "{out}", "--resolution", "0.1"],
         "bag-reindex": ["bag-reindex", str(inputs / "no.bag"), "--out", "{out}"],
         "bench": ["bench", "--out", "{out}"],
+        "diagnose": ["diagnose", "--out", "{out}", "--config", "tiny"],
+        "curves": ["curves", "--out", "{out}", "--axis", "minutes", "--config", "tiny"],
     }
-    assert set(outputs) == subcommands() - {"bag-info"}  # bag-info writes nothing
+    assert set(outputs) == subcommands() - {"bag-info", "ros2", "sim-ros2"}  # these write no files
     for command, argv in outputs.items():
         for kind in ("file", "dir"):
             out = tmp_path / command / kind / ("map.png" if command == "export-costmap" else "output")

@@ -6,6 +6,7 @@ import argparse
 from pathlib import Path
 
 from sim.commands import add_experiment_arguments, experiment_config_from_args
+from vrlpap_jax.arguments import add_overwrite_argument, check_output
 
 
 def register_diagnose(sub) -> None:
@@ -17,6 +18,7 @@ def register_diagnose(sub) -> None:
     p.add_argument("--out", type=Path, required=True, help="output directory (created)")
     p.add_argument("--variant", action="append", default=[], metavar="'NAME: FIELD=VALUE ...'",
                    help="also train and measure with these overrides on top of the config (repeatable)")
+    add_overwrite_argument(p)
     add_experiment_arguments(p)
     p.set_defaults(run=run_diagnose)
 
@@ -25,7 +27,9 @@ def run_diagnose(args: argparse.Namespace) -> int:
     from sim.eval.diagnosis import parse_variant, run_diagnosis
 
     variants = [parse_variant(v) for v in args.variant]
-    results = run_diagnosis(experiment_config_from_args(args), args.out, variants)
+    config = experiment_config_from_args(args)
+    check_output(args.out, args.overwrite)
+    results = run_diagnosis(config, args.out, variants)
     for name, r in results.items():
         lr = r["learning"]
         print(f"{name}: tau {lr['kendall_tau']:.2f} (frequent classes {lr['kendall_tau_frequent']:.2f}), kNN "
