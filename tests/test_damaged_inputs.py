@@ -17,6 +17,7 @@ import numpy as np
 import pytest
 from fake_bag import write_drive_bag
 
+from sim.config import load_experiment_config
 from vrlpap_jax.calibration import load_calibration, save_calibration
 from vrlpap_jax.camera import base_from_camera_mounting, jackal_calibration, scaled_calibration
 from vrlpap_jax.checkpoint import CheckpointError
@@ -59,13 +60,14 @@ def test_config_errors_name_the_field_the_value_and_the_range():
              "planner.weight_progress=.inf": "config field planner.weight_progress = inf: expected a finite number"}
     for override, message in cases.items():
         with pytest.raises(ConfigError) as info:
-            load_config("tiny", [override])
+            load_experiment_config("tiny", [override])  # robot sections and the world side's
         assert str(info.value).startswith(message) and "\n" not in str(info.value), (override, str(info.value))
 
 
 def test_every_shipped_config_passes_its_own_rules():
     for name in ("tiny", "default", "full"):
         validate_config(load_config(name))
+        validate_config(load_experiment_config(name))
 
 
 def test_a_model_that_does_not_fit_the_patch_is_refused_before_training(tmp_path):
