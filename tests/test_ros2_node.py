@@ -129,7 +129,7 @@ def test_planner_loop_is_the_readme_loop_compiled_once(tiny_run):
     assert (loop.traces, loop.compiles) == (1, 1)
     # The README's loop, as written there, is the reference.
     run = loop.run
-    planner = make_planner(config, loop.camera, run.cost, dataclasses.replace(config.tiles, patch=run.patch))
+    planner = make_planner(config.planner, loop.camera, run.cost, dataclasses.replace(config.tiles, patch=run.patch))
     state, step = planner.init(), jax.jit(planner.step)
     rng = np.random.default_rng(0)
     w, h = loop.image_size
