@@ -13,7 +13,6 @@ training demos' tiles, which this script does not have.
 from __future__ import annotations
 
 import argparse
-import dataclasses
 import json
 import sys
 from pathlib import Path
@@ -36,8 +35,10 @@ def main(argv=None) -> int:
     import jax.numpy as jnp
 
     from sim.config import load_experiment_config
+    from sim.eval.episode import closed_loop_config
     from sim.eval.evaluation import (
         TABLE_METRICS,
+        Bench,
         Contender,
         calibrated_cost_fn,
         cost_statistics,
@@ -56,13 +57,11 @@ def main(argv=None) -> int:
     from vrlpap_jax.planner import make_planner
     from vrlpap_jax.projection import tile_frame
 
-    config = load_experiment_config(args.config)
-    if config.sim.lidar != config.planner.lidar:
-        config = dataclasses.replace(config, sim=dataclasses.replace(config.sim, lidar=config.planner.lidar))
+    config = closed_loop_config(load_experiment_config(args.config))
     ev = config.eval
     calibration = calibration_from_config(config.camera)
     camera = calibration.camera()
-    sim = env.make_sim(config.sim, calibration)
+    bench = Bench(config, args.out, env.make_sim(config.sim, calibration), camera, {}, {})
     campus = make_world("campus", ev.world_seed, **eval_world_options(config, "campus"))
     tasks = evaluation_tasks(campus, config, ev.trajectories, ev.world_seed, ev.trajectory_s)
     campus_key = jax.random.split(jax.random.key(config.seed), 5)[1]  # as run_evaluation splits its key
@@ -78,18 +77,19 @@ def main(argv=None) -> int:
 
     run = load_run(args.run)
     stats = cost_statistics(run.cost, run.params, tiles)
-    geometric = make_planner(config, None)
+    geometric = make_planner(config.planner, None, None, config.tiles)
     contenders = {
-        "vrlpap": Contender("vrlpap", make_planner(config, camera, calibrated_cost_fn(run.cost,
-                                                                                      config.planner.uncertainty_cost)),
-                            {"model": run.params, **stats}, calibration=stats),
-        "annotated_geometric": Contender("annotated_geometric", geometric, None, carrot_m=ev.carrot_m),
-        "pure_geometric": Contender("pure_geometric", geometric, None),
+        "vrlpap": Contender("vrlpap", make_planner(config.planner, camera,
+                                                   calibrated_cost_fn(run.cost, config.planner.uncertainty_cost),
+                                                   config.tiles),
+                            {"model": run.params, **stats}, carrot_m=ev.carrot_m, calibration=stats),
+        "annotated_geometric": Contender("annotated_geometric", geometric, None, carrot_m=ev.carrot_m,
+                                         route="annotated"),
+        "pure_geometric": Contender("pure_geometric", geometric, None, carrot_m=ev.carrot_m),
     }
-    steps = round(ev.trajectory_s * config.sim.camera_hz)
     table = []
     for name in args.planners.split(","):
-        results = run_tasks(sim, campus, contenders[name], tasks, ev.trials, steps, ev.operator, campus_key)
+        results = run_tasks(bench, campus, contenders[name], tasks, ev.trials, ev.trajectory_s, campus_key)
         for i, (task, trials) in enumerate(zip(tasks, results, strict=True)):
             rows = [trial_metrics(s, task, campus, ev.within_m) for s in trials]
             table.append({"planner": name, "trajectory": i + 1, **mean_std(rows, (*TABLE_METRICS, "reached")),

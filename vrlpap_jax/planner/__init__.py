@@ -1,7 +1,7 @@
 """The arc planner: constant-curvature arcs scored by progress, free path length, clearance and
 the learned preference cost read from a local cost map; one jitted step per control tick.
 
-    planner = make_planner(config, camera, cost_fn)   # static settings, built once
+    planner = make_planner(config.planner, camera, cost_fn, config.tiles)   # static settings, built once
     state = planner.init()
     step = jax.jit(planner.step)
     state, (v, omega) = step(params, state, image, odometry, scan, goal)
