@@ -50,7 +50,7 @@ def test_loading_every_robot_config_loads_no_simulator():
     (["train", "--help"], "vrlpap_jax.commands.train"), (["bev", "--help"], "vrlpap_jax.commands.bev"),
     (["cost", "--help"], "vrlpap_jax.commands.train"), (["import-bag", "--help"], "vrlpap_jax.commands.bags"),
     (["train", "--config", "tiny", "--demos", "no-such-dir", "--out", "no-such-run"], "vrlpap_jax.training"),
-    (["bev", "--config", "tiny", "--out", "/nonexistent-dir/x.png", "--resolution", "-1"], "vrlpap_jax.config"),
+    (["bev", "--config", "tiny", "--set", "train.batch_size=0", "--out", "no-such-dir/x.png"], "vrlpap_jax.config"),
 ])
 def test_robot_commands_import_no_mujoco(argv, reached):
     loaded = _imports_after("from vrlpap_jax.cli import main\ntry:\n"
