@@ -52,7 +52,7 @@ from vrlpap_jax.models import (
     param_shapes,
 )
 from vrlpap_jax.projection import PatchSpec, project_patches_from_frames
-from vrlpap_jax.triplets import TripletDataset
+from vrlpap_jax.triplets import RoutePairs, TripletDataset
 from vrlpap_jax.validate import Relation, above, at_least, checked, one_of
 
 PHASES = ("vis", "cost", "joint")
@@ -65,7 +65,8 @@ DISTANCE_EPS = 1e-12  # squared distances are floored here so the gradient of sq
          Relation("vis_steps", lambda t: t.vis_steps + t.cost_steps + t.joint_steps >= 1,
                   "at least one training step over vis_steps, cost_steps and joint_steps"),
          above(0, "learning_rate", "grad_clip_norm", "margin_vis", "margin_cost", "frame_scale"),
-         at_least(0.0, "weight_decay", "cost_weight"),
+         at_least(0.0, "weight_decay", "cost_weight", "local_cost_weight", "route_weight", "route_margin"),
+         at_least(1, "route_batch"),
          one_of(("cosine", "constant"), "schedule"),
          one_of(("float32", "bfloat16"), "compute_dtype"))
 @dataclasses.dataclass(frozen=True)
@@ -85,6 +86,10 @@ class TrainConfig:
     margin_vis: float = 1.0  # delta of L_vis (embedding units)
     margin_cost: float = 1.0  # delta_c of L_c (cost units)
     cost_weight: float = 1.0  # weight of L_c in the joint phase
+    local_cost_weight: float = 1.0  # weight of the paper's per-triplet L_c within the cost loss
+    route_weight: float = 0.0  # weight of the route ranking loss L_r within the cost loss (needs route pairs)
+    route_margin: float = 1.0  # delta_r of L_r (cost per metre), scaled by each pair's far share
+    route_batch: int = 32  # route pairs per gradient step
     compute_dtype: str = "float32"  # "float32" or "bfloat16" (mixed precision: float32 master params)
     checkpoint_every_steps: int = 500  # save at least this often (and at every phase end)
     keep_checkpoints: int = 3  # orbax max_to_keep
@@ -106,6 +111,7 @@ class TrainData(NamedTuple):
     frame_s: jax.Array  # (N,) int32
     ground_pose: jax.Array  # (N, 3) float32
     dissimilar_pose: jax.Array  # (N, 3) float32
+    routes: RoutePairs  # route pairs (R >= 1: a dataset without any carries one pair with no views)
 
 
 class TrainState(NamedTuple):
@@ -140,6 +146,21 @@ def cost_loss(c_a: jax.Array, c_s: jax.Array, c_d: jax.Array, margin: float) -> 
     return jax.nn.relu(c_a - c_d + margin) + jax.nn.relu(c_s - c_d + margin)
 
 
+def route_costs(costs: jax.Array, seen: jax.Array, length: jax.Array) -> tuple[jax.Array, jax.Array]:
+    """Integrated cost (R, 2) of each side of route pairs from point costs (R, 2, K): the mean over
+    the points in view (`seen`) times the side's length; and (R,) whether both sides are half seen."""
+    w = seen.astype(jnp.float32)
+    count = jnp.sum(w, axis=-1)
+    mean = jnp.sum(w * costs, axis=-1) / jnp.maximum(count, 1.0)
+    return mean * length, jnp.all(count >= 0.5 * costs.shape[-1], axis=-1)
+
+
+def route_loss(route_cost: jax.Array, length: jax.Array, far_share: jax.Array, margin: float) -> jax.Array:
+    """(R,) L_r = max((C_stretch - C_shortcut) / len_shortcut + margin * far_share, 0): the driven
+    stretch must cost less than its shortcut, by a margin that grows with how far the shortcut leaves it."""
+    return jax.nn.relu((route_cost[:, 0] - route_cost[:, 1]) / jnp.maximum(length[:, 1], 1e-3) + margin * far_share)
+
+
 # --------------------------------------------------------------------------- data on device
 
 
@@ -164,31 +185,55 @@ def replicate(tree, mesh: Mesh):
 
 
 def device_data(dataset: TripletDataset, mesh: Mesh) -> TrainData:
-    t = dataset.triplets
+    t, routes = dataset.triplets, dataset.routes
+    if not routes.size:  # one pair nobody sees: the route loss masks it out
+        routes = RoutePairs(np.zeros((1, *routes.pose.shape[1:]), np.float32),
+                            np.full((1, *routes.frame.shape[1:]), -1, np.int32), np.ones((1, 2), np.float32),
+                            np.zeros((1,), np.float32))
     host = TrainData(dataset.frames, dataset.frame_poses.astype(np.float32), dataset.frame_camera.astype(np.int32),
                      jax.tree.map(np.asarray, stack_cameras([c.camera() for c in dataset.calibrations])),
-                     t.frame_a, t.frame_s, t.ground_pose, t.dissimilar_pose)
+                     t.frame_a, t.frame_s, t.ground_pose, t.dissimilar_pose, routes)
     return replicate(host, mesh)
 
 
-def cut_triplet(data: TrainData, index: jax.Array, spec: PatchSpec) -> tuple[jax.Array, jax.Array]:
-    """The three patches of triplet `index`: (3, S, S, 3) uint8 (anchor, similar, dissimilar) and
-    their validity (3,). Anchor and dissimilar come from frame_a, similar from frame_s.
+def cut_views(data: TrainData, frames: jax.Array, ground_poses: jax.Array, spec: PatchSpec
+              ) -> tuple[jax.Array, jax.Array]:
+    """Patches P(ground_pose, pose of frame) (M, S, S, 3) uint8 and their validity (M,), each cut
+    from its own frame with that frame's camera.
 
     Pixels are read straight from the frame stack (`project_patches_from_frames`, one flat gather):
-    no per-triplet copy of a whole frame, whatever the batch size.
+    no per-patch copy of a whole frame, whatever the batch size.
     """
-    fa, fs = data.frame_a[index], data.frame_s[index]
-    frame_ids = jnp.stack([fa, fs, fa])
-    ground = jnp.stack([data.ground_pose[index], data.ground_pose[index], data.dissimilar_pose[index]])
-
     def view(frame, ground_pose):
         camera = jax.tree.map(lambda x: x[data.frame_camera[frame]], data.cameras)
         patch, validity = project_patches_from_frames(camera, data.frames, frame[None], data.frame_poses[frame][None],
                                                       ground_pose[None], spec)
         return patch[0], validity[0]
 
-    return jax.vmap(view)(frame_ids, ground)
+    return jax.vmap(view)(frames, ground_poses)
+
+
+def cut_triplet(data: TrainData, index: jax.Array, spec: PatchSpec) -> tuple[jax.Array, jax.Array]:
+    """The three patches of triplet `index`: (3, S, S, 3) uint8 (anchor, similar, dissimilar) and
+    their validity (3,). Anchor and dissimilar come from frame_a, similar from frame_s."""
+    fa, fs = data.frame_a[index], data.frame_s[index]
+    ground = jnp.stack([data.ground_pose[index], data.ground_pose[index], data.dissimilar_pose[index]])
+    return cut_views(data, jnp.stack([fa, fs, fa]), ground, spec)
+
+
+def cut_route_batch(data: TrainData, key: jax.Array, batch: int, spec: PatchSpec) -> tuple[jax.Array, ...]:
+    """A random batch of route pairs: patches (B, 2, K, S, S, 3), whether each point is seen (B, 2, K)
+    (it has a view and its patch is valid), lengths (B, 2) and far shares (B,). Each point is cut
+    from one of its frames, drawn at random."""
+    key_pairs, key_views = jax.random.split(key)
+    r = data.routes
+    index = jax.random.randint(key_pairs, (batch,), 0, r.length.shape[0])
+    frames = r.frame[index]  # (B, 2, K, V)
+    pick = jnp.argmax(jnp.where(frames >= 0, jax.random.uniform(key_views, frames.shape), -1.0), axis=-1)
+    frame = jnp.take_along_axis(frames, pick[..., None], -1)[..., 0]  # (B, 2, K)
+    patches, validity = cut_views(data, jnp.maximum(frame, 0).reshape(-1), r.pose[index].reshape(-1, 3), spec)
+    seen = (frame >= 0) & (validity.reshape(frame.shape) >= spec.min_validity)
+    return patches.reshape(*frame.shape, *patches.shape[1:]), seen, r.length[index], r.far_share[index]
 
 
 def cut_batch(data: TrainData, indices: jax.Array, spec: PatchSpec) -> tuple[jax.Array, jax.Array]:
@@ -232,9 +277,25 @@ def _dtype(config: TrainConfig):
     return jnp.dtype(config.compute_dtype)
 
 
+def route_losses(fns: ModelFunctions, compute: Params, route_batch: tuple, phase: str, config: TrainConfig
+                 ) -> tuple[jax.Array, dict]:
+    """Mean L_r over a route batch (`cut_route_batch`) and its metrics."""
+    patches, seen, length, far_share = route_batch
+    phi = fns.embed(compute, patches.reshape(-1, *patches.shape[3:]))
+    phi = jax.lax.stop_gradient(phi) if phase == "cost" else phi
+    costs = fns.cost_of_embedding(compute, phi).reshape(seen.shape)
+    integrated, ok = route_costs(costs, seen, length)
+    ok = ok.astype(jnp.float32)
+    count = jnp.maximum(jnp.sum(ok), 1.0)
+    loss = jnp.sum(ok * route_loss(integrated, length, far_share, config.route_margin)) / count
+    return loss, {"loss_route": loss, "route_order": jnp.sum(ok * (integrated[:, 0] < integrated[:, 1])) / count,
+                  "route_valid_fraction": jnp.mean(ok)}
+
+
 def batch_losses(fns: ModelFunctions, params: Params, patches: jax.Array, validity: jax.Array, phase: str,
-                 config: TrainConfig, min_validity: float) -> tuple[jax.Array, dict]:
-    """Scalar loss of a batch of triplet patches (B, 3, S, S, 3) and its metrics.
+                 config: TrainConfig, min_validity: float, route_batch: tuple | None = None) -> tuple[jax.Array, dict]:
+    """Scalar loss of a batch of triplet patches (B, 3, S, S, 3) and its metrics; with a route batch
+    the cost loss is local_cost_weight * L_c + route_weight * L_r.
 
     Triplets with any patch below min_validity (rare: mining checked them) are masked out.
     """
@@ -249,8 +310,12 @@ def batch_losses(fns: ModelFunctions, params: Params, patches: jax.Array, validi
     l_c = cost_loss(costs[:, 0], costs[:, 1], costs[:, 2], config.margin_cost)
     mean_vis = jnp.sum(mask * l_vis) / count
     mean_c = jnp.sum(mask * l_c) / count
-    loss = {"vis": mean_vis, "cost": mean_c, "joint": mean_vis + config.cost_weight * mean_c}[phase]
-    metrics = {
+    cost_term, route_metrics = config.local_cost_weight * mean_c, {}
+    if route_batch is not None:
+        mean_r, route_metrics = route_losses(fns, compute, route_batch, phase, config)
+        cost_term = cost_term + config.route_weight * mean_r
+    loss = {"vis": mean_vis, "cost": cost_term, "joint": mean_vis + config.cost_weight * cost_term}[phase]
+    metrics = {**route_metrics,
         "loss": loss, "loss_vis": mean_vis, "loss_cost": mean_c, "valid_fraction": jnp.mean(mask),
         # Share of triplets already ordered: d(a, s) < d(a, d), and c_a, c_s < c_d.
         "vis_order": jnp.sum(mask * (l2_distance(phi[:, 0], phi[:, 1]) < l2_distance(phi[:, 0], phi[:, 2]))) / count,
@@ -273,10 +338,12 @@ def make_train_call(fns: ModelFunctions, spec: PatchSpec, config: TrainConfig, p
         indices = jax.random.randint(key, (config.batch_size,), 0, data.frame_a.shape[0])
         indices = jax.lax.with_sharding_constraint(indices, batch_sharding)
         patches, validity = cut_batch(data, indices, spec)
+        routes = cut_route_batch(data, jax.random.fold_in(key, 1), config.route_batch, spec) \
+            if phase != "vis" and config.route_weight > 0 else None
 
         def loss_fn(trainable):
             return batch_losses(fns, {**state.params, **trainable}, patches, validity, phase, config,
-                                spec.min_validity)
+                                spec.min_validity, routes)
 
         grads, metrics = jax.grad(loss_fn, has_aux=True)(trainable_part(state.params, phase))
         updates, opt_state = optimizer.update(grads, state.opt_state, trainable_part(state.params, phase))
@@ -605,7 +672,8 @@ def _write_run_records(run_dir: Path, config, arch: dict, init_run, names: list[
     save_config(config, run_dir / "config.json")
     run_info = {"architecture": arch, "patch": dataclasses.asdict(config.tiles.patch), "init_run": str(init_run or ""),
                 "demos": names, "replay_demos": [str(getattr(d, "path", d.name)) for d in replay_demos],
-                "num_triplets": int(dataset.triplets.size), "num_frames": int(len(dataset.frames)),
+                "num_triplets": int(dataset.triplets.size), "num_route_pairs": int(dataset.routes.size),
+                "num_frames": int(len(dataset.frames)),
                 "devices": [str(d) for d in mesh.devices.ravel()],
                 "mining": [dataclasses.asdict(r) for r in dataset.reports]}
     atomic_write_text(run_dir / "run.json", json.dumps(run_info, indent=2, default=_json_default))

@@ -15,6 +15,16 @@ Sampling: every (t1, t2, t3) with both views valid and at least one dissimilar s
 `max_triples_per_demo`, a uniform random subset without replacement is kept. Each kept triple gets
 `dissimilars_per_triple` dissimilar states drawn uniformly from those in view from Γ(t1).
 
+Route pairs (optional, `route_pairs_per_demo`): the paper's triplets compare local ground, a
+driven patch against an avoided one in view; but a person minimises the cost of a whole route,
+and a route that detours a bed may drive on ground locally dearer than the straight line beside
+it. So the mined triplets contradict the person's costs wherever that happens. Route pairs state what a
+demonstration does imply: every stretch Γ(ti..tj) of a demo is at most as dear as the straight
+shortcut Γ(ti) -> Γ(tj) (a stretch of a cheapest route is a cheapest route between its ends), as
+long as the shortcut is free of obstacles and leaves the stretch by more than T somewhere. Each pair
+holds K points along the stretch and along the shortcut, each with up to V frames that see it;
+`vrlpap_jax.training` ranks their integrated costs.
+
 Hypothesised paths and obstacles: the robot-side demo format has no obstacle map (a camera and
 odometry only), so by default the one hypothesis is the straight segment from start to end,
 assumed free of geometric obstacles: demonstrators detour for terrain, and a segment through an
@@ -40,7 +50,7 @@ from vrlpap_jax.errors import DemoFormatError, VrlpapError
 from vrlpap_jax.geometry import base_to_world, polyline_length, resample_poses, world_to_base
 from vrlpap_jax.io.demo import validate_poses
 from vrlpap_jax.projection import PatchSpec, patch_offsets
-from vrlpap_jax.validate import above, at_least, checked
+from vrlpap_jax.validate import Relation, above, at_least, checked
 
 log = logging.getLogger(__name__)
 
@@ -50,8 +60,12 @@ class NoTripletsError(VrlpapError):
 
 
 @checked(above(0, "separation_m", "path_step_m", "max_length_ratio", "max_view_distance_m"),
-         at_least(2, "max_frames_back"),
-         at_least(1, "max_triples_per_demo", "dissimilars_per_triple"))
+         at_least(2, "max_frames_back", "route_points"),
+         at_least(1, "max_triples_per_demo", "dissimilars_per_triple", "route_views"),
+         at_least(0, "route_pairs_per_demo"),
+         above(0, "route_min_span_m"),
+         Relation("route_max_span_m", lambda t: t.route_max_span_m > t.route_min_span_m,
+                  "route_max_span_m above route_min_span_m"))
 @dataclasses.dataclass(frozen=True)
 class TripletConfig:
     """How triplets are mined from each demo."""
@@ -65,6 +79,11 @@ class TripletConfig:
     max_triples_per_demo: int = 200_000  # uniform subset of (t1, t2, t3) triples when a demo has more
     dissimilars_per_triple: int = 1  # dissimilar states drawn per (t1, t2, t3) triple
     seed: int = 0  # seed of the host-side subsampling (NumPy)
+    route_pairs_per_demo: int = 0  # (stretch, shortcut) pairs per demo for the route ranking loss; 0: none
+    route_points: int = 12  # K: points sampled along each side of a route pair
+    route_views: int = 4  # V: frames kept per point that see it (one is drawn per training step)
+    route_min_span_m: float = 2.0  # a stretch is at least this long along the demo (metres)
+    route_max_span_m: float = 12.0  # ... and at most this long (its ground must be in view of the demo)
 
 
 class TripletSet(NamedTuple):
@@ -100,6 +119,31 @@ class MiningReport:
     num_similar_pairs: int = 0  # valid (t1, t3) views
     num_triples: int = 0  # (t1, t2, t3) triples enumerated (before subsampling)
     num_triplets: int = 0  # triplets kept
+    num_route_pairs: int = 0  # (stretch, shortcut) pairs kept for the route ranking loss
+
+
+class RoutePairs(NamedTuple):
+    """(stretch, shortcut) pairs as indices. R pairs, side 0 the driven stretch, side 1 its shortcut.
+
+    pose: (R, 2, K, 3) float32 ground poses along each side, in the demo's shifted odometry frame;
+    frame: (R, 2, K, V) int32 frames that see each point (-1: no more views);
+    length: (R, 2) float32 metres of each side;
+    far_share: (R,) float32 share of the shortcut farther than T from the stretch (the pair's margin scale).
+    """
+
+    pose: np.ndarray
+    frame: np.ndarray
+    length: np.ndarray
+    far_share: np.ndarray
+
+    @property
+    def size(self) -> int:
+        return len(self.length)
+
+
+def no_route_pairs(points: int = 2, views: int = 1) -> RoutePairs:
+    return RoutePairs(np.zeros((0, 2, points, 3), np.float32), np.zeros((0, 2, points, views), np.int32),
+                      np.zeros((0, 2), np.float32), np.zeros((0,), np.float32))
 
 
 @dataclasses.dataclass(frozen=True)
@@ -117,6 +161,7 @@ class TripletDataset:
     triplets: TripletSet
     reports: tuple[MiningReport, ...]
     frame_demo: np.ndarray  # (F,) int32: which kept demo each frame came from (for held-out splits)
+    routes: RoutePairs = no_route_pairs()  # route pairs (TripletConfig.route_pairs_per_demo), frames global
 
 
 # --------------------------------------------------------------------------- geometry
@@ -312,6 +357,70 @@ def mine_demo(name: str, poses: np.ndarray, camera: Camera, spec: PatchSpec, con
     return result, MiningReport(kept=True, reason="", **report, **counts)
 
 
+def _seeing_frames(camera: Camera, poses: np.ndarray, points: np.ndarray, candidates: np.ndarray, spec: PatchSpec,
+                   config: TripletConfig, rng: np.random.Generator) -> np.ndarray:
+    """(M, V) frames that see each point (M, 3), drawn from its `candidates` (M, T) bool mask of
+    frames; -1 pads. At most 3 V random candidates within view distance are tested exactly."""
+    V = config.route_views
+    distance = np.linalg.norm(poses[None, :, :2] - points[:, None, :2], axis=-1)
+    near = candidates & (distance <= config.max_view_distance_m)
+    score = np.where(near, rng.random(near.shape), -1.0)
+    tries = np.argsort(-score, axis=1)[:, :3 * V]
+    tried = np.take_along_axis(score, tries, 1) >= 0
+    m, t = np.nonzero(tried)
+    ok = np.zeros(tried.shape, bool)
+    ok[m, t] = pair_validity(camera, poses[tries[m, t]], points[m], spec) >= spec.min_validity
+    order = np.argsort(~ok, axis=1, kind="stable")[:, :V]  # valid tries first, in their random order
+    return np.where(np.take_along_axis(ok, order, 1), np.take_along_axis(tries, order, 1), -1).astype(np.int32)
+
+
+def mine_routes(poses: np.ndarray, camera: Camera, spec: PatchSpec, config: TripletConfig, rng: np.random.Generator,
+                is_free: Callable[[np.ndarray], bool] | None = None) -> RoutePairs:
+    """(stretch, shortcut) pairs of one demo (poses (T, 3), frames local to the demo): stretches of
+    route_min_span_m..route_max_span_m between poses 0.5 m apart along the demo, whose straight
+    shortcut leaves the stretch by more than T and passes `is_free`; both sides need at least half
+    their K points in view of some frame (stretch points: an earlier frame, as anchors are seen)."""
+    K, want = config.route_points, config.route_pairs_per_demo
+    poses = np.asarray(poses, np.float64)
+    s = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(poses[:, :2], axis=0), axis=1))])
+    anchors = np.unique(np.searchsorted(s, np.arange(0.0, s[-1], 0.5)))
+    i, j = np.triu_indices(len(anchors), 1)
+    span = s[anchors[j]] - s[anchors[i]]
+    keep = (span >= config.route_min_span_m) & (span <= config.route_max_span_m)
+    candidates = rng.permutation(np.stack([anchors[i[keep]], anchors[j[keep]]], -1))[:20 * want]
+    sides, far_shares = [], []
+    for a, b in candidates:
+        stretch = poses[a:b + 1]
+        u = np.linspace(0.0, 1.0, K)[:, None]
+        chord = stretch[-1, :2] - stretch[0, :2]
+        shortcut = np.concatenate([stretch[0, :2] * (1 - u) + stretch[-1, :2] * u,
+                                   np.full((K, 1), np.arctan2(chord[1], chord[0]))], 1)
+        far = distance_to_path(shortcut[:, :2], stretch[:, :2]) > config.separation_m
+        if not far.any() or (is_free is not None and not is_free(resample_poses(shortcut[:, :2], config.path_step_m))):
+            continue
+        along = a + np.searchsorted(s[a:b + 1] - s[a], np.linspace(0.0, s[b] - s[a], K)).clip(0, b - a)
+        sides.append((poses[along], along, shortcut, s[b] - s[a], np.linalg.norm(chord)))
+        far_shares.append(far.mean())
+        if len(sides) == want:
+            break
+    if not sides:
+        return no_route_pairs(K, config.route_views)
+    T = len(poses)
+    driven = np.stack([d for d, *_ in sides])
+    driven_index = np.stack([t for _, t, *_ in sides])
+    shortcut = np.stack([c for _, _, c, *_ in sides])
+    earlier = np.arange(T)[None, :] < driven_index.reshape(-1, 1)
+    frame_d = _seeing_frames(camera, poses, driven.reshape(-1, 3), earlier, spec, config, rng)
+    frame_c = _seeing_frames(camera, poses, shortcut.reshape(-1, 3), np.ones((len(earlier), T), bool), spec,
+                             config, rng)
+    frame = np.stack([frame_d.reshape(len(sides), K, -1), frame_c.reshape(len(sides), K, -1)], 1)
+    seen = np.mean(frame[..., 0] >= 0, axis=2)  # (R, 2) share of each side's points in view
+    ok = np.all(seen >= 0.5, axis=1)
+    length = np.array([[d, c] for *_, d, c in sides], np.float32)
+    return RoutePairs(np.stack([driven, shortcut], 1)[ok].astype(np.float32), frame[ok], length[ok],
+                      np.asarray(far_shares, np.float32)[ok])
+
+
 def _check_demo(demo, index: int) -> str:
     name = str(getattr(demo, "name", f"demo {index}"))
     where = str(getattr(demo, "path", name))
@@ -359,7 +468,7 @@ def build_dataset(demos: Sequence, spec: PatchSpec, config: TripletConfig, frame
         raise NoTripletsError("no demonstrations given (expected at least one demo directory)")
     rng = np.random.default_rng(config.seed)
     frames, frame_poses, frame_camera, frame_demo, calibrations, reports = [], [], [], [], [], []
-    parts = []
+    parts, route_parts = [], []
     offset = 0
     size = None
     for index, demo in enumerate(demos):
@@ -375,12 +484,17 @@ def build_dataset(demos: Sequence, spec: PatchSpec, config: TripletConfig, frame
         free = is_free.get(name) if isinstance(is_free, dict) else is_free
         mined, report = mine_demo(name, poses, calibration.camera(), spec, config, rng,
                                   (extra_paths or {}).get(name, ()), free)
-        reports.append(report)
         if mined is None:
+            reports.append(report)
             continue
-        used = np.unique(np.concatenate([mined.t1, mined.t2]))
-        remap = np.full(len(poses), -1, np.int64)
+        routes = mine_routes(poses, calibration.camera(), spec, config, rng, free) if config.route_pairs_per_demo \
+            else no_route_pairs()
+        reports.append(dataclasses.replace(report, num_route_pairs=routes.size))
+        route_frames = routes.frame[routes.frame >= 0]
+        used = np.unique(np.concatenate([mined.t1, mined.t2, route_frames]))
+        remap = np.full(len(poses) + 1, -1, np.int64)  # index -1 (no view) stays -1
         remap[used] = offset + np.arange(len(used))
+        route_parts.append(routes._replace(frame=remap[routes.frame].astype(np.int32)))
         frames.append(_resized(np.asarray(demo.frames(used.tolist())), size))
         frame_poses.append(poses[used].astype(np.float32))
         cam_index = next((i for i, c in enumerate(calibrations) if _same_calibration(c, calibration)), None)
@@ -396,8 +510,10 @@ def build_dataset(demos: Sequence, spec: PatchSpec, config: TripletConfig, frame
         reasons = "; ".join(f"{r.name}: {r.reason}" for r in reports)
         raise NoTripletsError(f"no demo yielded triplets, all {len(reports)} were discarded ({reasons})")
     triplets = TripletSet(*(np.concatenate(f) for f in zip(*parts, strict=True)))
+    routes = [r for r in route_parts if r.size]
+    routes = RoutePairs(*(np.concatenate(f) for f in zip(*routes, strict=True))) if routes else no_route_pairs()
     return TripletDataset(np.concatenate(frames), np.concatenate(frame_poses), np.concatenate(frame_camera),
-                          tuple(calibrations), triplets, tuple(reports), np.concatenate(frame_demo))
+                          tuple(calibrations), triplets, tuple(reports), np.concatenate(frame_demo), routes)
 
 
 def _same_calibration(a: Calibration, b: Calibration) -> bool:
