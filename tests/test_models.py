@@ -1,5 +1,7 @@
 """f_vis and J_c against an independent NumPy forward pass; shapes of the reference architecture."""
 
+import dataclasses
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -56,8 +58,11 @@ def numpy_forward(params, patches: np.ndarray, config: ModelConfig) -> tuple[np.
         if i < len(denses) - 1:
             x = prelu(x, p["vis"]["dense_acts"][i]["negative_slope"])
     phi = x
-    for layer in p["cost"]["layers"].values():
+    layers = list(p["cost"]["layers"].values())
+    for layer in layers[:-1]:
         x = np.maximum(x @ layer["kernel"] + layer["bias"], 0.0)
+    x = x @ layers[-1]["kernel"] + layers[-1]["bias"]
+    x = np.logaddexp(x, 0.0) if config.cost_output == "softplus" else np.maximum(x, 0.0)
     return phi, x[:, 0]
 
 
@@ -77,6 +82,30 @@ def test_forward_matches_numpy_reference(small):
     phi = np.asarray(fns.embed(params, patches))
     np.testing.assert_allclose(phi, phi_ref, atol=FORWARD_TOL, rtol=FORWARD_TOL)
     np.testing.assert_allclose(np.asarray(fns.cost(params, patches)), cost_ref, atol=FORWARD_TOL, rtol=FORWARD_TOL)
+
+
+def test_softplus_cost_output_matches_numpy_and_keeps_a_gradient_below_zero(small):
+    params, _, patches = small
+    config = dataclasses.replace(SMALL, cost_output="softplus")
+    fns = model_functions(SMALL_PX, config)
+    _, cost_ref = numpy_forward(params, patches, config)
+    np.testing.assert_allclose(np.asarray(fns.cost(params, patches)), cost_ref, atol=FORWARD_TOL, rtol=FORWARD_TOL)
+    phi = jnp.asarray(np.random.default_rng(1).normal(0, 50, (200, SMALL.embedding_dim)), jnp.float32)
+    grads = jax.grad(lambda p: jnp.sum(fns.cost_of_embedding(p, phi)))(params)["cost"]
+    relu_grads = jax.grad(lambda p: jnp.sum(model_functions(SMALL_PX, SMALL).cost_of_embedding(p, phi)))(params)
+    assert np.all(np.asarray(fns.cost_of_embedding(params, phi)) > 0.0)
+    last = len(SMALL.cost_features)  # the output layer
+    assert abs(float(grads["layers"][last]["bias"][0])) > abs(float(relu_grads["cost"]["layers"][last]["bias"][0]))
+
+
+def test_a_checkpoint_from_before_a_model_field_existed_has_that_field_s_default():
+    from vrlpap_jax.checkpoint import ArchitectureError, check_architecture
+
+    old = {"model": {k: v for k, v in dataclasses.asdict(SMALL).items() if k != "cost_output"}, "patch_px": 16}
+    check_architecture("run", old, {"model": dataclasses.asdict(SMALL), "patch_px": 16})
+    with pytest.raises(ArchitectureError, match="cost_output"):
+        check_architecture("run", old, {"model": dataclasses.asdict(dataclasses.replace(SMALL, cost_output="softplus")),
+                                        "patch_px": 16})
 
 
 def test_uint8_and_float_inputs_agree_and_normalisation_is_inside(small):

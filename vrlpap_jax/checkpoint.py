@@ -16,6 +16,7 @@ should exist (using a model: an older checkpoint may predate the cost head's tra
 from __future__ import annotations
 
 import contextlib
+import dataclasses
 import json
 import os
 import sys
@@ -163,6 +164,11 @@ def _first_line(e: BaseException) -> str:
 def check_architecture(run_dir, saved: dict, expected: dict) -> None:
     """Raises CheckpointError naming every architecture field that differs."""
     saved, expected = json.loads(json.dumps(saved)), json.loads(json.dumps(expected))  # tuples vs lists
+    if isinstance(saved.get("model"), dict):
+        # A model field added since the checkpoint was written had its default value then.
+        from vrlpap_jax.models import ModelConfig
+
+        saved["model"] = {**json.loads(json.dumps(dataclasses.asdict(ModelConfig()))), **saved["model"]}
     diffs = []
     for key in sorted(set(saved) | set(expected)):
         if saved.get(key) != expected.get(key):

@@ -24,13 +24,14 @@ import jax
 import jax.numpy as jnp
 from flax import nnx
 
-from vrlpap_jax.validate import at_least, checked, each
+from vrlpap_jax.validate import at_least, checked, each, one_of
 
 Params = dict[str, Any]  # {"vis": nested dict of arrays, "cost": nested dict of arrays}
 
 
 @checked(each(at_least(1, "conv_features", "dense_features", "cost_features"), non_empty=True),
-         at_least(1, "kernel_size", "embedding_dim"))
+         at_least(1, "kernel_size", "embedding_dim"),
+         one_of(("relu", "softplus"), "cost_output"))
 @dataclasses.dataclass(frozen=True)
 class ModelConfig:
     """Network dimensions (the reference values are the defaults)."""
@@ -42,6 +43,9 @@ class ModelConfig:
     cost_features: tuple[int, ...] = (32, 32, 16)  # hidden widths of J_c (ReLU after each)
     prelu_slope_init: float = 0.25  # initial negative slope of every PReLU (PyTorch's default)
     cost_bias_init: float = 0.5  # initial bias of J_c's output: costs start > 0, so the output ReLU is not dead
+    # J_c's output non-linearity. "relu" (the reference): a cost pushed below 0 stays at 0 with no
+    # gradient, so cheap classes collapse together; "softplus" keeps them ordered (docs/preferences.md).
+    cost_output: str = "relu"
 
 
 # Inputs in [0, 255] map to [-1, 1]: one constant pair shared by every caller.
@@ -100,11 +104,13 @@ class CostHead(nnx.Module):
         widths = (config.embedding_dim, *config.cost_features, 1)
         self.layers = nnx.List([nnx.Linear(a, b, rngs=rngs) for a, b in itertools.pairwise(widths)])
         self.layers[-1].bias[...] = jnp.full((1,), config.cost_bias_init, jnp.float32)
+        self.output = {"relu": jax.nn.relu, "softplus": jax.nn.softplus}[config.cost_output]
 
     def __call__(self, phi: jax.Array) -> jax.Array:
         x = phi.astype(self.layers[0].kernel.dtype)
-        for layer in self.layers:
+        for layer in self.layers[:-1]:
             x = jax.nn.relu(layer(x))
+        x = self.output(self.layers[-1](x))
         return x[..., 0].astype(jnp.float32)
 
 

@@ -374,6 +374,13 @@ def _seeing_frames(camera: Camera, poses: np.ndarray, points: np.ndarray, candid
     return np.where(np.take_along_axis(ok, order, 1), np.take_along_axis(tries, order, 1), -1).astype(np.int32)
 
 
+def _densified(segment: np.ndarray, config: TripletConfig) -> np.ndarray:
+    """States along a straight segment (K, 3) at most path_step_m apart, as many for every segment
+    (an obstacle check compiled for one size serves them all)."""
+    u = np.linspace(0.0, 1.0, int(np.ceil(config.route_max_span_m / config.path_step_m)) + 1)[:, None]
+    return np.concatenate([segment[0, :2] * (1 - u) + segment[-1, :2] * u, np.full((len(u), 1), segment[0, 2])], 1)
+
+
 def mine_routes(poses: np.ndarray, camera: Camera, spec: PatchSpec, config: TripletConfig, rng: np.random.Generator,
                 is_free: Callable[[np.ndarray], bool] | None = None) -> RoutePairs:
     """(stretch, shortcut) pairs of one demo (poses (T, 3), frames local to the demo): stretches of
@@ -396,7 +403,7 @@ def mine_routes(poses: np.ndarray, camera: Camera, spec: PatchSpec, config: Trip
         shortcut = np.concatenate([stretch[0, :2] * (1 - u) + stretch[-1, :2] * u,
                                    np.full((K, 1), np.arctan2(chord[1], chord[0]))], 1)
         far = distance_to_path(shortcut[:, :2], stretch[:, :2]) > config.separation_m
-        if not far.any() or (is_free is not None and not is_free(resample_poses(shortcut[:, :2], config.path_step_m))):
+        if not far.any() or (is_free is not None and not is_free(_densified(shortcut, config))):
             continue
         along = a + np.searchsorted(s[a:b + 1] - s[a], np.linspace(0.0, s[b] - s[a], K)).clip(0, b - a)
         sides.append((poses[along], along, shortcut, s[b] - s[a], np.linalg.norm(chord)))

@@ -7,11 +7,14 @@ configs/robot/full.py, for a GPU. What is smaller here and why:
 - patches of 16 px at 2.5 cm (still 0.4 m of ground, the paper's size): at 320x180 the camera
   has about 2 cm/px at 3 m, so 1 cm patches would only interpolate;
 - f_vis with the reference layout but narrower (8/16 channels, 64-wide dense layers), trained
-  for 500 + 300 steps of 128 triplets: XLA's CPU convolutions train the reference net at under
+  for 500 + 2000 steps of 128 triplets: XLA's CPU convolutions train the reference net at under
   100 triplets/s on 2 cores, so the reference net is for the GPU;
 - triplets are rebalanced over 8 appearance clusters (square-root balancing, power 0.5; label-free,
   vrlpap_jax/balance.py); a joint phase of L_vis + L_c (train.joint_steps=300) was measured and left
-  off: it lowered Kendall tau on the validation world from 0.67 to 0.33 (docs/preferences.md).
+  off: it lowered Kendall tau on the validation world from 0.67 to 0.33 (docs/preferences.md);
+- the cost phase also ranks route pairs (200 per demo: a demo's stretch against its straight shortcut,
+  route_weight 4), runs 2000 steps, and J_c ends in a softplus: chosen on the validation world
+  (Kendall tau 0.43 -> 0.79, docs/preferences.md).
 """
 
 import dataclasses
@@ -23,6 +26,7 @@ from vrlpap_jax.models import ModelConfig
 from vrlpap_jax.planner.config import PlannerConfig
 from vrlpap_jax.projection import PatchSpec, TileSpec
 from vrlpap_jax.training import TrainConfig
+from vrlpap_jax.triplets import TripletConfig
 
 
 def get_config() -> RobotConfig:
@@ -30,8 +34,10 @@ def get_config() -> RobotConfig:
         RobotConfig(),
         camera=CameraConfig(image_scale=0.25),
         tiles=TileSpec(x_range_m=(0.6, 4.2), y_range_m=(-2.0, 2.0), patch=PatchSpec(size_px=16, resolution_m=0.025)),
-        model=ModelConfig(conv_features=(8, 16), dense_features=(64, 64), cost_features=(16, 16, 8)),
+        model=ModelConfig(conv_features=(8, 16), dense_features=(64, 64), cost_features=(16, 16, 8),
+                          cost_output="softplus"),
         planner=PlannerConfig(samples_per_arc=40, weight_preference=8.0),
-        train=TrainConfig(batch_size=128, vis_steps=500, cost_steps=300, progress=False,
+        triplets=TripletConfig(route_pairs_per_demo=200),
+        train=TrainConfig(batch_size=128, vis_steps=500, cost_steps=2000, progress=False, route_weight=4.0,
                           balance=BalanceConfig(clusters=8, power=0.5)),
     )

@@ -31,6 +31,8 @@ def obstacle_check(world: World, start_xy: np.ndarray, clearance_m: float) -> Ca
 
     def is_free(states: np.ndarray) -> bool:
         xy = np.asarray(states, np.float64)[:, :2] + offset
+        # Padded with its last point to a power of two: one compile per size class, not per path length.
+        xy = np.concatenate([xy, np.repeat(xy[-1:], (1 << max(len(xy) - 1, 1).bit_length()) - len(xy), axis=0)])
         return bool(np.min(np.asarray(distance(jnp.asarray(xy, jnp.float32)))) >= clearance_m)
 
     return is_free

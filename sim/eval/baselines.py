@@ -22,10 +22,10 @@ import jax.numpy as jnp
 import numpy as np
 import optax
 from flax import nnx
-from scipy.sparse import coo_matrix
 from scipy.sparse.csgraph import dijkstra
 from skimage.morphology import skeletonize
 
+from sim.eval.route import grid_graph_edges
 from sim.world.render import RenderSpec, render_rays
 from sim.world.textures import parse_assignments
 from sim.world.worlds import World, obstacle_distance, terrain_at, world_bounds
@@ -217,24 +217,9 @@ def navigation_graph(world: World, classes: Sequence[str] | None = None, clearan
     base = world.name.replace("-novel", "")
     classes = ANNOTATED_PATH_CLASSES[base] if classes is None else classes
     skeleton = skeletonize(path_mask(world, classes, clearance_m))
-    r, c = np.nonzero(skeleton)
-    index = -np.ones(skeleton.shape, int)
-    index[r, c] = np.arange(len(r))
+    cells, adjacency = grid_graph_edges(skeleton, world.cell_m)
     x0, y0, _, _ = world_bounds(world)
-    nodes = np.stack([x0 + (c + 0.5) * world.cell_m, y0 + (r + 0.5) * world.cell_m], -1)
-    src, dst, w = [], [], []
-    for dr, dc in ((0, 1), (1, 0), (1, 1), (1, -1)):
-        rr, cc = r + dr, c + dc
-        ok = (rr >= 0) & (rr < skeleton.shape[0]) & (cc >= 0) & (cc < skeleton.shape[1])
-        j = np.full(len(r), -1)
-        j[ok] = index[rr[ok], cc[ok]]
-        keep = j >= 0
-        src.append(np.arange(len(r))[keep])
-        dst.append(j[keep])
-        w.append(np.full(keep.sum(), np.hypot(dr, dc) * world.cell_m))
-    src, dst, w = np.concatenate(src), np.concatenate(dst), np.concatenate(w)
-    adjacency = coo_matrix((np.concatenate([w, w]), (np.concatenate([src, dst]), np.concatenate([dst, src]))),
-                           shape=(len(nodes), len(nodes))).tocsr()
+    nodes = np.stack([x0 + (cells[:, 1] + 0.5) * world.cell_m, y0 + (cells[:, 0] + 0.5) * world.cell_m], -1)
     return nodes, adjacency
 
 
