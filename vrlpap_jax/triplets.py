@@ -374,11 +374,10 @@ def _seeing_frames(camera: Camera, poses: np.ndarray, points: np.ndarray, candid
     return np.where(np.take_along_axis(ok, order, 1), np.take_along_axis(tries, order, 1), -1).astype(np.int32)
 
 
-def _densified(segment: np.ndarray, config: TripletConfig) -> np.ndarray:
-    """States along a straight segment (K, 3) at most path_step_m apart, as many for every segment
-    (an obstacle check compiled for one size serves them all)."""
-    u = np.linspace(0.0, 1.0, int(np.ceil(config.route_max_span_m / config.path_step_m)) + 1)[:, None]
-    return np.concatenate([segment[0, :2] * (1 - u) + segment[-1, :2] * u, np.full((len(u), 1), segment[0, 2])], 1)
+def _segment_states(start_xy: np.ndarray, end_xy: np.ndarray, num: int) -> np.ndarray:
+    """(num, 3) evenly spaced states from start to end, heading along the segment."""
+    chord = end_xy - start_xy
+    return np.concatenate([straight_path(start_xy, end_xy, num), np.full((num, 1), np.arctan2(chord[1], chord[0]))], 1)
 
 
 def mine_routes(poses: np.ndarray, camera: Camera, spec: PatchSpec, config: TripletConfig, rng: np.random.Generator,
@@ -395,37 +394,31 @@ def mine_routes(poses: np.ndarray, camera: Camera, spec: PatchSpec, config: Trip
     span = s[anchors[j]] - s[anchors[i]]
     keep = (span >= config.route_min_span_m) & (span <= config.route_max_span_m)
     candidates = rng.permutation(np.stack([anchors[i[keep]], anchors[j[keep]]], -1))[:20 * want]
-    sides, far_shares = [], []
+    # The obstacle check sees every shortcut with as many states (one compile), at most path_step_m apart.
+    dense = int(np.ceil(config.route_max_span_m / config.path_step_m)) + 1
+    along, shortcuts, lengths, far_shares = [], [], [], []
     for a, b in candidates:
-        stretch = poses[a:b + 1]
-        u = np.linspace(0.0, 1.0, K)[:, None]
-        chord = stretch[-1, :2] - stretch[0, :2]
-        shortcut = np.concatenate([stretch[0, :2] * (1 - u) + stretch[-1, :2] * u,
-                                   np.full((K, 1), np.arctan2(chord[1], chord[0]))], 1)
-        far = distance_to_path(shortcut[:, :2], stretch[:, :2]) > config.separation_m
-        if not far.any() or (is_free is not None and not is_free(_densified(shortcut, config))):
+        shortcut = _segment_states(poses[a, :2], poses[b, :2], K)
+        far = distance_to_path(shortcut[:, :2], poses[a:b + 1, :2]) > config.separation_m
+        if not far.any() or (is_free is not None and not is_free(_segment_states(poses[a, :2], poses[b, :2], dense))):
             continue
-        along = a + np.searchsorted(s[a:b + 1] - s[a], np.linspace(0.0, s[b] - s[a], K)).clip(0, b - a)
-        sides.append((poses[along], along, shortcut, s[b] - s[a], np.linalg.norm(chord)))
+        along.append(a + np.searchsorted(s[a:b + 1] - s[a], np.linspace(0.0, s[b] - s[a], K)).clip(0, b - a))
+        shortcuts.append(shortcut)
+        lengths.append((s[b] - s[a], np.linalg.norm(poses[b, :2] - poses[a, :2])))
         far_shares.append(far.mean())
-        if len(sides) == want:
+        if len(along) == want:
             break
-    if not sides:
+    if not along:
         return no_route_pairs(K, config.route_views)
-    T = len(poses)
-    driven = np.stack([d for d, *_ in sides])
-    driven_index = np.stack([t for _, t, *_ in sides])
-    shortcut = np.stack([c for _, _, c, *_ in sides])
-    earlier = np.arange(T)[None, :] < driven_index.reshape(-1, 1)
-    frame_d = _seeing_frames(camera, poses, driven.reshape(-1, 3), earlier, spec, config, rng)
-    frame_c = _seeing_frames(camera, poses, shortcut.reshape(-1, 3), np.ones((len(earlier), T), bool), spec,
-                             config, rng)
-    frame = np.stack([frame_d.reshape(len(sides), K, -1), frame_c.reshape(len(sides), K, -1)], 1)
-    seen = np.mean(frame[..., 0] >= 0, axis=2)  # (R, 2) share of each side's points in view
-    ok = np.all(seen >= 0.5, axis=1)
-    length = np.array([[d, c] for *_, d, c in sides], np.float32)
-    return RoutePairs(np.stack([driven, shortcut], 1)[ok].astype(np.float32), frame[ok], length[ok],
-                      np.asarray(far_shares, np.float32)[ok])
+    along, shortcuts = np.stack(along), np.stack(shortcuts)
+    T, R = len(poses), len(along)
+    earlier = np.arange(T)[None, :] < along.reshape(-1, 1)
+    frame_d = _seeing_frames(camera, poses, poses[along].reshape(-1, 3), earlier, spec, config, rng)
+    frame_c = _seeing_frames(camera, poses, shortcuts.reshape(-1, 3), np.ones_like(earlier), spec, config, rng)
+    frame = np.stack([frame_d.reshape(R, K, -1), frame_c.reshape(R, K, -1)], 1)
+    ok = np.all(np.mean(frame[..., 0] >= 0, axis=2) >= 0.5, axis=1)  # half of each side's points in view
+    return RoutePairs(np.stack([poses[along], shortcuts], 1)[ok].astype(np.float32), frame[ok],
+                      np.asarray(lengths, np.float32)[ok], np.asarray(far_shares, np.float32)[ok])
 
 
 def _check_demo(demo, index: int) -> str:
