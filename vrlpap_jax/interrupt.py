@@ -47,7 +47,8 @@ def _process_alive(pid: int) -> bool:
     return True
 
 
-# What interrupted runs leave: staging folders (.staging-PID) and atomic-write temps (.NAME.pidPID.XXXX.tmp).
+# What interrupted runs leave: staging folders (.staging-PID) and atomic-write temps
+# (.NAME.pidPID.<mkstemp suffix>.tmp).
 STALE = re.compile(r"^\.(?:staging-(\d+)|.+\.pid(\d+)\..*\.tmp)$")
 
 

@@ -482,12 +482,12 @@ def build_dataset(demos: Sequence, spec: PatchSpec, config: TripletConfig, frame
         poses = np.asarray(demo.odom_poses, np.float64).copy()
         poses[:, :2] -= poses[0, :2]
         free = is_free.get(name) if isinstance(is_free, dict) else is_free
-        mined, report = mine_demo(name, poses, calibration.camera(), spec, config, rng,
-                                  (extra_paths or {}).get(name, ()), free)
+        camera = calibration.camera()
+        mined, report = mine_demo(name, poses, camera, spec, config, rng, (extra_paths or {}).get(name, ()), free)
         if mined is None:
             reports.append(report)
             continue
-        routes = mine_routes(poses, calibration.camera(), spec, config, rng, free) if config.route_pairs_per_demo \
+        routes = mine_routes(poses, camera, spec, config, rng, free) if config.route_pairs_per_demo \
             else no_route_pairs()
         reports.append(dataclasses.replace(report, num_route_pairs=routes.size))
         route_frames = routes.frame[routes.frame >= 0]
