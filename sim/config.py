@@ -66,7 +66,7 @@ class DemonstratorConfig:
 
 
 @checked(above(0, "world_size_m"),  # world: checked by sim.worlds.world_class_names before any work
-         at_least(0, "max_obstacles", "box_slots", "cylinder_slots"),
+         at_least(0, "max_obstacles", "box_slots", "cylinder_slots", "wheel_speed_std"),
          Rule(("texture_px",), lambda n: n >= 8 and n & (n - 1) == 0, "a power of two >= 8", refused=100),
          at_least(100, "physics_hz"),
          at_least(1, "camera_hz", "num_worlds", "episodes_per_world", "frames_per_chunk"),
@@ -104,6 +104,7 @@ class SimConfig:
     lidar: LidarSpec = LidarSpec(num_beams=180, angle_max_rad=float(np.pi * (1 - 2 / 180)))  # 2-D scan
     odometry: OdometryNoise = OdometryNoise()  # wheel-odometry drift, terrain-dependent slip (sim/world/odometry.py)
     lidar_noise: LidarNoise = LidarNoise()  # lidar range noise and dropouts, drawn per scan (sim/world/lidar.py)
+    wheel_speed_std: float = 0.03  # each wheel's speed error per control period, relative to its command
 
 
 @checked(each(one_of(WORLD_NAMES, "train_worlds"), non_empty=True),

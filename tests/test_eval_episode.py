@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 
 from sim.config import load_experiment_config
-from sim.eval.episode import EpisodeSpec, episode_inputs, episode_summary, run_episode
+from sim.eval.episode import EpisodeSpec, concat_inputs, episode_inputs, episode_summary, run_episode
 from sim.eval.operator import UNSAFE_TERRAIN, OperatorConfig
 from sim.world import env
 from sim.world.worlds import make_world, obstacle_distance, terrain_at, world_bounds
@@ -95,3 +95,18 @@ def test_trials_differ_by_their_sensor_noise(setup):
     log = jax.device_get(run(inputs))
     a, b = np.asarray(log.pose[0]), np.asarray(log.pose[1])
     assert np.max(np.linalg.norm(a[:, :2] - b[:, :2], axis=1)) > 1e-3
+
+
+def test_concat_inputs_pads_polylines_with_their_last_point():
+    """Two batches with routes of different lengths join into one batch that drives the same routes."""
+    keys = jax.random.split(jax.random.key(0), 3)
+    short = episode_inputs([np.zeros(3)], [np.ones((1, 2))], [np.zeros((2, 2))], keys[:1], carrot_m=2.0)
+    long_route = np.stack([np.arange(5.0), np.zeros(5)], -1)
+    long = episode_inputs([np.ones(3)] * 2, [np.ones((2, 2))] * 2, [long_route] * 2, keys[1:], carrot_m=4.0)
+    joined = concat_inputs([short, long])
+    assert joined.reference.shape == (3, 5, 2) and joined.goals.shape == (3, 2, 2)
+    np.testing.assert_array_equal(joined.reference[0], np.zeros((5, 2)))  # padded by its last point
+    np.testing.assert_array_equal(joined.guide[1:], long.guide)
+    np.testing.assert_array_equal(joined.num_goals, [1, 2, 2])
+    np.testing.assert_array_equal(joined.carrot_m, [2.0, 4.0, 4.0])
+    np.testing.assert_array_equal(jax.random.key_data(joined.key), jax.random.key_data(keys))

@@ -266,3 +266,26 @@ def test_closed_loop_observations(setup, rollout):
     err = np.linalg.norm(obs.odom_pose[:, :, :2] - obs.true_pose[:, :, :2], axis=-1)
     assert 0 < np.max(err) < 0.3
     assert np.all(rollout["obs0"].true_pose[:, :2] == START[:2])
+
+
+def test_wheel_speed_errors_make_trials_differ_and_cost_nothing_when_off(setup):
+    """Wheel-speed tracking errors: drawn from the state's key (same key, same drive; another key,
+    another drive), unbiased (the mean drive stays the commanded one), and off at 0."""
+    sim, worlds, _ = setup
+    world = worlds[0]
+
+    def final_pose(s, key):
+        state = env.reset_state(s, world, jnp.asarray(START), key)
+        state = jax.lax.scan(lambda st, _: (env.advance(s, world, st, jnp.array([1.0, 0.5])), None), state, None,
+                             length=PERIODS)[0]
+        return env.true_pose(state.data)
+
+    keys = jax.random.split(jax.random.key(3), 8)
+    exact = jax.jit(jax.vmap(lambda k: final_pose(sim, k)))(keys)
+    run_noisy = jax.jit(jax.vmap(lambda k: final_pose(sim.replace(wheel_speed_std=0.03), k)))
+    noisy, again = run_noisy(keys), run_noisy(keys)
+    np.testing.assert_array_equal(np.asarray(exact), np.asarray(exact[:1]).repeat(8, 0))  # no noise: no spread
+    np.testing.assert_array_equal(np.asarray(noisy), np.asarray(again))
+    spread = np.linalg.norm(np.asarray(noisy)[:, :2] - np.asarray(noisy)[:, :2].mean(0), axis=1)
+    assert spread.min() > 1e-4 and spread.max() < 0.5  # every trial its own drive, all near the commanded one
+    assert np.linalg.norm(np.asarray(noisy)[:, :2].mean(0) - np.asarray(exact)[0, :2]) < 0.1

@@ -146,6 +146,16 @@ def episode_inputs(starts, goal_lists, references, keys, guides=None, carrot_m: 
     )
 
 
+def concat_inputs(parts: list[EpisodeInputs]) -> EpisodeInputs:
+    """Batched EpisodeInputs joined along the batch axis; polylines padded by repeating their last point."""
+    def join(*xs):
+        if xs[0].ndim < 3:  # not a polyline batch (B, N, 2)
+            return jnp.concatenate(xs)
+        n = max(x.shape[1] for x in xs)
+        return jnp.concatenate([jnp.concatenate([x, jnp.repeat(x[:, -1:], n - x.shape[1], axis=1)], 1) for x in xs])
+    return jax.tree.map(join, *parts)
+
+
 def footprint_points(pose: jax.Array, margin_m: float = 0.0) -> jax.Array:
     """(8, 2) world points on the robot's rectangular footprint: corners and edge midpoints."""
     hx = 0.5 * constants.CHASSIS_LENGTH_M + margin_m

@@ -46,15 +46,23 @@ from sim.eval.baselines import (
     segmentation_cost_fn,
     train_classifier,
 )
-from sim.eval.episode import EpisodeSpec, closed_loop_config, episode_inputs, episode_spec, episode_summary, run_episode
-from sim.eval.metrics import avoided_classes, driven_metrics, driven_off_path_seconds
+from sim.eval.episode import (
+    EpisodeInputs,
+    EpisodeSpec,
+    closed_loop_config,
+    episode_inputs,
+    episode_spec,
+    episode_summary,
+    run_episode,
+)
+from sim.eval.metrics import avoided_classes, driven_metrics, driven_off_path_seconds, within_fraction
 from sim.eval.route import occupancy_graph, route_through, shortest_route
 from sim.world import env
 from sim.world.worlds import WORLD_NAMES, World, make_world, terrain_at, world_class_names
 from vrlpap_jax.calibration import calibration_from_config
 from vrlpap_jax.config import save_config
 from vrlpap_jax.errors import VrlpapError
-from vrlpap_jax.geometry import polyline_length
+from vrlpap_jax.geometry import points_every, polyline_length
 from vrlpap_jax.io.atomic import atomic_write_text
 from vrlpap_jax.planner import make_planner
 from vrlpap_jax.projection import TileSpec, tile_frame
@@ -220,31 +228,31 @@ class Bench:
     timings: dict
 
 
+def task_inputs(bench: Bench, world: World, contender: Contender, tasks: list[Task], trials: int,
+                key: jax.Array) -> tuple[EpisodeInputs, list]:
+    """(Batched inputs of every task x trial, task-major; each task's guide) for `contender`; trial k of
+    every task and contender draws the same key (paired trials)."""
+    guides = None if contender.carrot_m is None else task_guides(world, contender.route, tasks, bench.config)
+    pick = [(i, t) for i, t in enumerate(tasks) for _ in range(trials)]
+    inputs = episode_inputs([t.start for _, t in pick], [t.goals for _, t in pick], [t.reference for _, t in pick],
+                            jax.random.split(key, len(pick)),
+                            [t.reference if guides is None else guides[i] for i, t in pick], contender.carrot_m or 0.0)
+    return inputs, [None] * len(tasks) if guides is None else guides
+
+
+def run_batch(bench: Bench, world: World, planner, params, inputs: EpisodeInputs, seconds: float) -> list[dict]:
+    """Every episode of batched inputs in one jitted vmap; their summaries (`episode_summary`) in order."""
+    runner = episode_runner(bench.sim, planner, episode_spec(bench.config, seconds))
+    logs = jax.device_get(runner(world, params, inputs))
+    return [episode_summary(jax.tree.map(lambda x, b=b: x[b], logs)) for b in range(len(inputs.start))]
+
+
 def run_tasks(bench: Bench, world: World, contender: Contender, tasks: list[Task], trials: int, seconds: float,
               key: jax.Array) -> list[list[dict]]:
     """Every task x trial in one jitted vmap; returns summaries [task][trial]."""
-    spec = episode_spec(bench.config, seconds)
-    guides = None if contender.carrot_m is None else task_guides(world, contender.route, tasks, bench.config)
-    starts, goals, refs, guide_list = [], [], [], []
-    for i, t in enumerate(tasks):
-        for _ in range(trials):
-            starts.append(t.start)
-            goals.append(t.goals)
-            refs.append(t.reference)
-            guide_list.append(t.reference if guides is None else guides[i])
-    inputs = episode_inputs(starts, goals, refs, jax.random.split(key, len(starts)), guide_list,
-                            contender.carrot_m or 0.0)
-    logs = jax.device_get(episode_runner(bench.sim, contender.planner, spec)(world, contender.params, inputs))
-    out = []
-    for i in range(len(tasks)):
-        row = []
-        for k in range(trials):
-            b = i * trials + k
-            s = episode_summary(jax.tree.map(lambda x, b=b: x[b], logs))
-            s["guide"] = None if guides is None else guides[i]
-            row.append(s)
-        out.append(row)
-    return out
+    inputs, guides = task_inputs(bench, world, contender, tasks, trials, key)
+    summaries = run_batch(bench, world, contender.planner, contender.params, inputs, seconds)
+    return [[summaries[i * trials + k] | {"guide": guides[i]} for k in range(trials)] for i in range(len(tasks))]
 
 
 _RUNNERS: dict = {}
@@ -447,21 +455,41 @@ def eval_world(config, kind: str, seed: int, **changes) -> World:
     return make_world(kind, seed, **(eval_world_options(config, kind) | changes))
 
 
+DRIVING_EXPERIMENTS = ("campus", "park", "extended")
+
+
+def driving_experiment(config, name: str, world_seed: int) -> tuple[World, list[Task], int, float]:
+    """(world, tasks, trials, seconds) of one of the main job's driving experiments, in worlds of
+    `world_seed` (the main job's: eval.world_seed; bench.validation_check: a validation seed):
+    "campus" (Table 1), "park" (the CDF) or "extended" (one lap of a large park)."""
+    ev = config.eval
+    if name == "campus":
+        world = eval_world(config, "campus", world_seed)
+        return world, evaluation_tasks(world, config, ev.trajectories, world_seed, ev.trajectory_s), ev.trials, \
+            ev.trajectory_s
+    if name == "park":
+        world = eval_world(config, "park", world_seed)
+        return world, evaluation_tasks(world, config, ev.park_trajectories, world_seed + 1, ev.trajectory_s), \
+            ev.trials, ev.trajectory_s
+    if name == "extended":
+        world = eval_world(config, "park", world_seed + 3, size_m=ev.extended_world_size_m)
+        return world, [extended_task(world, config, ev.extended_goals, ev.extended_min_reference_m)], 1, ev.extended_s
+    raise VrlpapError(f"unknown driving experiment {name!r}; expected one of {', '.join(DRIVING_EXPERIMENTS)}")
+
+
 def campus_table(bench: Bench, trained: Trained) -> dict:
     """Step 3, Table 1: every planner on the campus trajectories, `eval.trials` trials each."""
     config, ev = bench.config, bench.config.eval
-    campus = eval_world(config, "campus", ev.world_seed)
-    tasks = evaluation_tasks(campus, config, ev.trajectories, ev.world_seed, ev.trajectory_s)
+    campus, tasks, trials, seconds = driving_experiment(config, "campus", ev.world_seed)
     table, runs = [], {}
     for name in PLANNERS:
-        log(f"campus: {name}, {len(tasks)} trajectories x {ev.trials} trials")
+        log(f"campus: {name}, {len(tasks)} trajectories x {trials} trials")
         t = time.time()
-        results = run_tasks(bench, campus, trained.planners[name], tasks, ev.trials, ev.trajectory_s,
-                            bench.keys["campus"])
+        results = run_tasks(bench, campus, trained.planners[name], tasks, trials, seconds, bench.keys["campus"])
         bench.timings[f"campus_{name}_s"] = time.time() - t
         runs[name] = results
-        for i, (task, trials) in enumerate(zip(tasks, results, strict=True)):
-            rows = [trial_metrics(s, task, campus, ev.within_m) for s in trials]
+        for i, (task, summaries) in enumerate(zip(tasks, results, strict=True)):
+            rows = [trial_metrics(s, task, campus, ev.within_m) for s in summaries]
             table.append({"planner": name, "trajectory": i + 1, **mean_std(rows, (*TABLE_METRICS, "reached")),
                           "trials": len(rows)})
     return {"world": campus, "tasks": tasks, "runs": runs, "table": table}
@@ -470,12 +498,11 @@ def campus_table(bench: Bench, trained: Trained) -> dict:
 def park_cdf(bench: Bench, trained: Trained) -> dict:
     """Step 4: distance-to-reference CDF of every planner in a park, over driven motion only."""
     config, ev = bench.config, bench.config.eval
-    park = eval_world(config, "park", ev.world_seed)
-    tasks = evaluation_tasks(park, config, ev.park_trajectories, ev.world_seed + 1, ev.trajectory_s)
+    park, tasks, trials, seconds = driving_experiment(config, "park", ev.world_seed)
     results = {}
     for name in PLANNERS:
-        log(f"park: {name}, {len(tasks)} trajectories x {ev.trials} trials")
-        res = run_tasks(bench, park, trained.planners[name], tasks, ev.trials, ev.trajectory_s, bench.keys["park"])
+        log(f"park: {name}, {len(tasks)} trajectories x {trials} trials")
+        res = run_tasks(bench, park, trained.planners[name], tasks, trials, seconds, bench.keys["park"])
         rows = [trial_metrics(s, t, park, ev.within_m) for r, t in zip(res, tasks, strict=True) for s in r]
         results[name] = cdf_summary(rows) | {"trajectories": [r[0]["trajectory"] for r in res]}
     return {"world": park, "tasks": tasks, "results": results}
@@ -530,21 +557,23 @@ def adaptability(bench: Bench, trained: Trained) -> dict:
 def extended_run(bench: Bench, trained: Trained) -> dict:
     """Step 6: every planner once around a large park through sequential goals (the paper's 440 m run)."""
     config, ev = bench.config, bench.config.eval
-    world = eval_world(config, "park", ev.world_seed + 3, size_m=ev.extended_world_size_m)
-    task = extended_task(world, config, ev.extended_goals, ev.extended_min_reference_m)
+    world, (task,), trials, seconds = driving_experiment(config, "extended", ev.world_seed)
     reference_m = polyline_length(task.reference)
     log(f"extended: {ev.extended_goals} goals, reference {reference_m:.0f} m")
     runs, metrics = {}, {}
     for name in PLANNERS:
         log(f"extended: {name}")
-        run = run_tasks(bench, world, trained.planners[name], [task], 1, ev.extended_s, bench.keys["extended"])[0][0]
+        run = run_tasks(bench, world, trained.planners[name], [task], trials, seconds, bench.keys["extended"])[0][0]
         m = trial_metrics(run, task, world, ev.within_m)
         runs[name] = run
         metrics[name] = {"length_m": run["driven_m"], "reference_length_m": reference_m, "goals": ev.extended_goals,
                          "reached_all": run["reached"], "interventions": run["interventions"],
                          "within_1m_fraction": m["within_1m_fraction"], "duration_s": run["duration_s"],
                          "hausdorff_m": m["hausdorff_m"], "hausdorff_max_m": m["hausdorff_max_m"],
-                         "off_path_s": m["off_path_s"], "cdf": m["cdf"]}
+                         "off_path_s": m["off_path_s"], "cdf": m["cdf"],
+                         # what a robot that drove its global route exactly would score
+                         "route_within_1m_fraction": within_fraction(points_every(run["guide"], 0.1), task.reference,
+                                                                     ev.within_m)}
     return {"world": world, "task": task, "runs": runs, "metrics": metrics}
 
 

@@ -77,7 +77,7 @@ def choices(config) -> list[str]:
         "tiles (frames of the training demos), never of evaluation worlds.",
         f"- planner.weight_preference = {config.planner.weight_preference:g} is the robot config's. The default "
         "config's 16 was chosen on the held-out validation campus world (seed 4242, texture seed 3; "
-        "`python -m bench.table1_check --world-seed 4242 --set eval.texture_seed=3 --weights 2,4,8,16`): "
+        "`python -m bench.validation_check --experiments campus --weights 2,4,8,16`): "
         "fewest interventions and smallest Hausdorff distance over its four trajectories; the full config's "
         "8 comes from an earlier sweep of tiny runs (commit 7ae368a) and is not shown to be chosen on "
         "training worlds only.",

@@ -263,13 +263,16 @@ def _extended_lines(results: dict, figs: dict) -> list[str]:
     first = next(iter(e.values()))
     lines = ["## Extended deployment (park)\n",
              f"One lap around the park through {first['goals']} sequential goals, reference "
-             f"{first['reference_length_m']:.0f} m, one run per planner, over driven motion only.\n",
-             "| planner | driven m | s | all goals | interventions | within 1 m | Hausdorff (sum) m | off-path s |",
-             "|---|---|---|---|---|---|---|---|"]
+             f"{first['reference_length_m']:.0f} m, one run per planner, over driven motion only. Route within "
+             "1 m: the share of the planner's global route within 1 m of the reference, what a robot that drove "
+             "its route exactly would score.\n",
+             "| planner | driven m | s | all goals | interventions | within 1 m | route within 1 m | "
+             "Hausdorff (sum) m | off-path s |",
+             "|---|---|---|---|---|---|---|---|---|"]
     for name, r in e.items():
         lines.append(f"| {name} | {r['length_m']:.0f} | {r['duration_s']:.0f} | {r['reached_all']} | "
-                     f"{r['interventions']} | {r['within_1m_fraction']:.0%} | {r['hausdorff_m']:.2f} | "
-                     f"{r['off_path_s']:.1f} |")
+                     f"{r['interventions']} | {r['within_1m_fraction']:.0%} | {r['route_within_1m_fraction']:.0%} | "
+                     f"{r['hausdorff_m']:.2f} | {r['off_path_s']:.1f} |")
     return [*lines, "", f"![extended CDF]({figs['extended_cdf']}) ![extended]({figs['extended']})", ""]
 
 

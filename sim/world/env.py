@@ -21,7 +21,9 @@ camera sees (sim.world.render, the calibration's lens distortion applied).
 Physics (MJX, `impl="jax"`, 100 Hz by default): the robot is `sim/world/jackal/jackal.xml`, a 17 kg
 skid-steer on four sphere wheels driven by velocity motors (left pair, right pair). A command
 (v, omega) becomes wheel speeds through `wheel_speeds` (skid-steer kinematics with a slip factor,
-speed capped at 2 m/s, the curvature kept when a wheel saturates); the motor controller ramps
+speed capped at 2 m/s, the curvature kept when a wheel saturates); each wheel's set point misses
+by `Sim.wheel_speed_std` (relative, drawn per wheel and control period), as a real motor
+controller's tracking does, so two trials of one planner differ; the motor controller ramps
 the wheels at <= 4 m/s^2. Each control period the obstacles nearest the robot fill the model's
 geom slots and the terrain under it sets the wheel friction and the rolling resistance
 (`world_model`, `terrain_physics`): mud slips, grass drags. `batched_model` gives N worlds'
@@ -51,6 +53,8 @@ GRAVITY_MPS2 = 9.81
 RESISTANCE_FADE_MPS = 0.05
 # The frame's key folded with this draws the lidar noise (the renderer keeps the key as it was).
 LIDAR_NOISE_STREAM = 11
+# The state's key folded with this draws the wheels' speed-tracking errors of one control period.
+WHEEL_NOISE_STREAM = 12
 
 
 # --------------------------------------------------------------------------- commands
@@ -278,6 +282,7 @@ class Sim:
     lidar: LidarSpec = struct.field(pytree_node=False)
     odometry: OdometryNoise = struct.field(pytree_node=False)
     lidar_noise: LidarNoise = struct.field(pytree_node=False, default=LidarNoise(0.0, 0.0))
+    wheel_speed_std: float = struct.field(pytree_node=False, default=0.0)  # relative, per wheel and period
 
     @property
     def control_dt_s(self) -> float:
@@ -291,7 +296,8 @@ def make_sim(sim_config, calibration: Calibration) -> Sim:
                          sim_config.camera_hz)
     rays = jax.jit(camera_rays)(calibration.camera(), jnp.asarray(base_from_camera_of(calibration)))
     return Sim(robot=robot, rays=rays, render=sim_config.render, lidar=sim_config.lidar,
-               odometry=sim_config.odometry, lidar_noise=sim_config.lidar_noise)
+               odometry=sim_config.odometry, lidar_noise=sim_config.lidar_noise,
+               wheel_speed_std=sim_config.wheel_speed_std)
 
 
 @struct.dataclass
@@ -352,7 +358,11 @@ def advance(sim: Sim, world: World, state: State, command: jax.Array, model: mjx
     odom_key, next_key = jax.random.split(state.key)
     before = true_pose(state.data)
     model = sim.robot.model if model is None else model
-    data = control_step(sim.robot, model, state.data, wheel_speeds(command), world)
+    speeds = wheel_speeds(command)
+    if sim.wheel_speed_std > 0:  # motor controllers hold their set points only so well
+        error = jax.random.normal(jax.random.fold_in(state.key, WHEEL_NOISE_STREAM), speeds.shape)
+        speeds = speeds * (1.0 + sim.wheel_speed_std * error)
+    data = control_step(sim.robot, model, state.data, speeds, world)
     delta = se2_between(before, true_pose(data))
     slip = slip_factor(terrain_physics(world, before[:2])[0], sim.odometry)  # grass and mud slip more
     odom = odometry_step(odom_key, state.odom_pose, delta, sim.odometry, slip)

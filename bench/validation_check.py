@@ -1,0 +1,148 @@
+"""Planner settings checked on validation worlds: the main job's driving experiments for one trained run.
+
+    python -m bench.validation_check --run RUN --out DIR [--config default] [--world-seed 4242]
+        [--texture-seed 3] [--experiments campus,park,extended] [--planners vrlpap,pure_geometric,...]
+        [--weights 8,16] [--carrots 2,4,8] [--max-seconds S] [--set FIELD=VALUE ...]
+
+Drives the main job's campus trajectories (Table 1), park trajectories and extended lap
+(`sim.eval.evaluation.driving_experiment`: same tasks, trials, operator, keys and metrics) with a
+trained run and the geometric baselines, in worlds of `--world-seed` with the texture samples of
+`--texture-seed`. The defaults are the validation worlds (seed 4242, texture seed 3): neither a
+training nor an evaluation world, nor their textures, so settings chosen here are chosen without the
+evaluation trajectories. `--weights` runs VRL-PAP once per planner.weight_preference, `--carrots`
+every planner once per eval.carrot_m (the carrot is an episode input, so carrots share a compile).
+
+One difference from the main job: the cost calibration (median and spread over typical ground,
+`calibrated_cost_fn`) is taken over tiles of the validation campus world instead of the training
+demos' tiles, which a run folder does not keep. Writes DIR/validation.json and prints one summary
+row per planner, weight and carrot.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import time
+from pathlib import Path
+
+import numpy as np
+
+
+def parse_arguments(argv=None) -> argparse.Namespace:
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("--run", type=Path, required=True)
+    p.add_argument("--out", type=Path, required=True)
+    p.add_argument("--config", default="default")
+    p.add_argument("--world-seed", type=int, default=4242, help="seed of the worlds (the main job's: eval.world_seed)")
+    p.add_argument("--texture-seed", type=int, default=3, help="eval.texture_seed of the worlds")
+    p.add_argument("--experiments", default="campus,park,extended")
+    p.add_argument("--planners", default="vrlpap,annotated_geometric,pure_geometric")
+    p.add_argument("--weights", default=None, help="VRL-PAP's planner.weight_preference values, comma-separated")
+    p.add_argument("--carrots", default=None, help="eval.carrot_m values, comma-separated")
+    p.add_argument("--max-seconds", type=float, default=None,
+                   help="cap on every episode's time (a smoke test; the tasks stay the main job's)")
+    p.add_argument("--set", action="append", default=[], metavar="FIELD=VALUE", help="config override (repeatable)")
+    return p.parse_args(argv)
+
+
+def floats(text: str | None, default: float) -> list[float]:
+    return [default] if text is None else [float(x) for x in text.split(",")]
+
+
+def summary_row(experiment: str, rows: list[dict]) -> dict:
+    """One planner setting's figures over an experiment's trials (rows: trial_metrics of every trial)."""
+    mean = {k: float(np.mean([r[k] for r in rows])) for k in ("hausdorff_m", "off_path_s", "within_1m_fraction")}
+    return {"experiment": experiment, "trials": len(rows), **mean,
+            "interventions_per_trial": float(np.mean([r["interventions"] for r in rows])),
+            "reached": float(np.mean([r["reached"] for r in rows]))}
+
+
+def main(argv=None) -> int:
+    args = parse_arguments(argv)
+
+    import jax
+    import jax.numpy as jnp
+
+    from sim.config import load_experiment_config
+    from sim.eval.episode import closed_loop_config, concat_inputs
+    from sim.eval.evaluation import (
+        Contender,
+        calibrated_cost_fn,
+        cost_statistics,
+        driving_experiment,
+        eval_world,
+        make_bench,
+        run_batch,
+        task_inputs,
+        trial_metrics,
+    )
+    from sim.eval.report import survey_poses
+    from sim.world.render import base_from_camera_of, camera_rays, render_rays
+    from vrlpap_jax.calibration import calibration_from_config
+    from vrlpap_jax.inference import load_run
+    from vrlpap_jax.planner import make_planner
+    from vrlpap_jax.projection import tile_frame
+
+    overrides = [f"eval.texture_seed={args.texture_seed}", *args.set]
+    config = closed_loop_config(load_experiment_config(args.config, overrides))
+    bench = make_bench(config, args.out)
+    calibration = calibration_from_config(config.camera)
+
+    held_out = eval_world(config, "campus", args.world_seed)
+    rays = camera_rays(bench.camera, jnp.asarray(base_from_camera_of(calibration)))
+    tile = jax.jit(lambda pose: tile_frame(bench.camera, render_rays(rays, held_out, pose), config.tiles))
+    tiles = []
+    for pose in survey_poses(held_out, 3.0)[::7]:
+        t = tile(jnp.asarray(pose))
+        tiles.append(np.asarray(t.patches)[np.asarray(t.validity) >= config.tiles.patch.min_validity])
+    run = load_run(args.run)
+    stats = cost_statistics(run.cost, run.params, np.concatenate(tiles))
+
+    # Settings that share a planner (and its params) share one batch: every carrot, and both geometric baselines.
+    geometric = make_planner(config.planner, None, None, config.tiles)
+    carrots = floats(args.carrots, config.eval.carrot_m)
+    groups = []  # (planner, params, [(name, weight, carrot, route)])
+    for name in args.planners.split(","):
+        if name == "vrlpap":
+            for w in floats(args.weights, config.planner.weight_preference):
+                settings = dataclasses.replace(config.planner, weight_preference=w)
+                planner = make_planner(settings, bench.camera, calibrated_cost_fn(run.cost, settings.uncertainty_cost),
+                                       config.tiles)
+                groups.append((planner, {"model": run.params, **stats}, [(name, w, c, "occupancy") for c in carrots]))
+        else:
+            route = "annotated" if name == "annotated_geometric" else "occupancy"
+            if not groups or groups[-1][0] is not geometric:
+                groups.append((geometric, None, []))
+            groups[-1][2].extend((name, None, c, route) for c in carrots)
+
+    summary, t0 = [], time.time()
+    for experiment in args.experiments.split(","):
+        world, tasks, trials, seconds = driving_experiment(config, experiment, args.world_seed)
+        seconds = seconds if args.max_seconds is None else min(seconds, args.max_seconds)
+        for planner, params, settings in groups:
+            inputs = [task_inputs(bench, world, Contender(name, planner, params, carrot_m=carrot, route=route), tasks,
+                                  trials, bench.keys[experiment])[0] for name, _, carrot, route in settings]
+            runs = run_batch(bench, world, planner, params, concat_inputs(inputs), seconds)
+            per_setting = len(tasks) * trials
+            for j, (name, weight, carrot, _) in enumerate(settings):
+                rows = [trial_metrics(runs[j * per_setting + i * trials + k], task, world, config.eval.within_m)
+                        for i, task in enumerate(tasks) for k in range(trials)]
+                summary.append({"planner": name, "weight_preference": weight, "carrot_m": carrot,
+                                **summary_row(experiment, rows)})
+                r = summary[-1]
+                print(f"{experiment:9s} {name:20s} w {weight!s:5s} carrot {carrot:g}  Hausdorff "
+                      f"{r['hausdorff_m']:6.2f}  off-path {r['off_path_s']:5.1f} s  within 1 m "
+                      f"{r['within_1m_fraction']:.2f}  interventions/trial {r['interventions_per_trial']:.2f}  "
+                      f"reached {r['reached']:.2f}  ({time.time() - t0:.0f} s)", flush=True)
+            (args.out / "validation.json").write_text(json.dumps(record(args, stats, summary), indent=2))
+    return 0
+
+
+def record(args, stats: dict, summary: list[dict]) -> dict:
+    return {"run": str(args.run), "world_seed": args.world_seed, "texture_seed": args.texture_seed,
+            "overrides": args.set, "calibration": stats, "summary": summary}
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
