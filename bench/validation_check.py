@@ -50,12 +50,14 @@ def floats(text: str | None, default: float) -> list[float]:
     return [default] if text is None else [float(x) for x in text.split(",")]
 
 
-def summary_row(experiment: str, rows: list[dict]) -> dict:
-    """One planner setting's figures over an experiment's trials (rows: trial_metrics of every trial)."""
+def summary_row(experiment: str, runs: list[dict], rows: list[dict]) -> dict:
+    """One planner setting's figures over an experiment's trials (runs: episode summaries, rows: their
+    trial_metrics)."""
     mean = {k: float(np.mean([r[k] for r in rows])) for k in ("hausdorff_m", "off_path_s", "within_1m_fraction")}
+    reasons = {k: sum(run["intervention_reasons"][k] for run in runs) for k in runs[0]["intervention_reasons"]}
     return {"experiment": experiment, "trials": len(rows), **mean,
             "interventions_per_trial": float(np.mean([r["interventions"] for r in rows])),
-            "reached": float(np.mean([r["reached"] for r in rows]))}
+            "intervention_reasons": reasons, "reached": float(np.mean([r["reached"] for r in rows]))}
 
 
 def main(argv=None) -> int:
@@ -126,15 +128,17 @@ def main(argv=None) -> int:
             runs = run_batch(bench, world, planner, params, concat_inputs(inputs), seconds)
             per_setting = len(tasks) * trials
             for j, (name, weight, carrot, _) in enumerate(settings):
-                rows = [trial_metrics(runs[j * per_setting + i * trials + k], task, world, config.eval.within_m)
+                mine = runs[j * per_setting:(j + 1) * per_setting]
+                rows = [trial_metrics(mine[i * trials + k], task, world, config.eval.within_m)
                         for i, task in enumerate(tasks) for k in range(trials)]
                 summary.append({"planner": name, "weight_preference": weight, "carrot_m": carrot,
-                                **summary_row(experiment, rows)})
+                                **summary_row(experiment, mine, rows)})
                 r = summary[-1]
                 print(f"{experiment:9s} {name:20s} w {weight!s:5s} carrot {carrot:g}  Hausdorff "
                       f"{r['hausdorff_m']:6.2f}  off-path {r['off_path_s']:5.1f} s  within 1 m "
                       f"{r['within_1m_fraction']:.2f}  interventions/trial {r['interventions_per_trial']:.2f}  "
-                      f"reached {r['reached']:.2f}  ({time.time() - t0:.0f} s)", flush=True)
+                      f"{r['intervention_reasons']}  reached {r['reached']:.2f}  ({time.time() - t0:.0f} s)",
+                      flush=True)
             (args.out / "validation.json").write_text(json.dumps(record(args, stats, summary), indent=2))
     return 0
 

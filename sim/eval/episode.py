@@ -36,6 +36,7 @@ import numpy as np
 from sim.eval.metrics import split_at_carries
 from sim.eval.operator import (
     NO_INTERVENTION,
+    REASONS,
     OperatorConfig,
     operator_init,
     operator_step,
@@ -316,6 +317,8 @@ def episode_summary(log: EpisodeLog) -> dict:
         "terrain": np.asarray(log.terrain)[:end],
         "times_s": np.asarray(log.time_s)[:end],
         "interventions": int(np.sum(np.asarray(log.intervention)[:end] != NO_INTERVENTION)),
+        "intervention_reasons": {REASONS[r]: int(np.sum(np.asarray(log.intervention)[:end] == r))
+                                 for r in range(1, len(REASONS))},
         "reached": bool(done.any()),
         "duration_s": float(np.asarray(log.time_s)[end - 1]),
     }

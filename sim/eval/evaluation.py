@@ -568,6 +568,7 @@ def extended_run(bench: Bench, trained: Trained) -> dict:
         runs[name] = run
         metrics[name] = {"length_m": run["driven_m"], "reference_length_m": reference_m, "goals": ev.extended_goals,
                          "reached_all": run["reached"], "interventions": run["interventions"],
+                         "intervention_reasons": run["intervention_reasons"],
                          "within_1m_fraction": m["within_1m_fraction"], "duration_s": run["duration_s"],
                          "hausdorff_m": m["hausdorff_m"], "hausdorff_max_m": m["hausdorff_max_m"],
                          "off_path_s": m["off_path_s"], "cdf": m["cdf"],

@@ -17,7 +17,9 @@ def sensor_line(config) -> str:
     return (f"Sensors: lidar range noise σ = {lidar.range_std_m:g} m and {lidar.dropout_rate:.0%} dropouts per "
             f"return; odometry drift (scale bias {odom.scale_bias:g}, heading bias {odom.heading_bias_per_m:g} "
             f"rad/m, random walk) times the terrain slip 1 + {odom.slip_gain:g} (1/friction − 1) ({slips}). "
-            f"Each trial draws its own noise, camera exposure and odometry; trial k of every planner uses the "
+            f"Wheels: each wheel's speed misses its command by σ = {config.sim.wheel_speed_std:.0%} per control "
+            f"period. Each trial draws its own noise, camera exposure, odometry and wheel errors; trial k of "
+            f"every planner uses the "
             f"same seed (paired trials).")
 
 
@@ -69,9 +71,10 @@ def protocol_changes(config) -> list[str]:
 def choices(config) -> list[str]:
     """How weights and thresholds were chosen (never on evaluation trajectories)."""
     return [
-        "- Sensor noise (lidar σ, dropout rate), the segmentation cost table, the route's cell and clearance "
-        "and the carrot distance were set before any evaluation run, from the robot's size (footprint about "
-        "0.5 m × 0.43 m) and the worlds' friction table; none was tuned. The slip gain was lowered from 3 to "
+        "- Sensor noise (lidar σ, dropout rate), the wheels' speed error, the segmentation cost table, the "
+        "route's cell and clearance and the carrot distance were set before any evaluation run, from the "
+        "robot's size (footprint about 0.5 m × 0.43 m) and the worlds' friction table; none was tuned. "
+        "The slip gain was lowered from 3 to "
         "1 on a physics test (a 4 s drive on mud must stay within 0.3 m of the truth), not on an evaluation.",
         "- The learned and segmentation costs are put on the planner's scale with statistics of training "
         "tiles (frames of the training demos), never of evaluation worlds.",
