@@ -121,9 +121,9 @@ class EvalConfig:
     train_demos: int = 8  # demos per training world kind (each at most sim.episode_s long)
     world_seed: int = 777  # seed of the evaluation worlds (training worlds use other seeds)
     trajectories: int = 4  # evaluation trajectories in campus (Table 1)
-    trials: int = 2  # trials per trajectory and planner (sensor noise, exposure and odometry differ)
+    trials: int = 2  # trials per trajectory and planner (sensor noise, exposure, odometry and wheels differ)
     trajectory_s: float = 60.0  # time limit of one evaluation trajectory
-    carrot_m: float = 2.0  # every planner: look-ahead of the carrot along its global route (sim/eval/route.py)
+    carrot_m: float = 6.0  # every planner: look-ahead of the carrot on its global route (chosen on validation worlds)
     route: RouteConfig = RouteConfig()  # the unannotated occupancy route of VRL-PAP, pure geometric, segmentation
     operator: OperatorConfig = OperatorConfig()  # interventions: collision, unsafe terrain, no progress
     segmentation: SegmentationConfig = SegmentationConfig()  # the supervised baseline's training

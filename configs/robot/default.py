@@ -15,8 +15,9 @@ configs/robot/full.py, for a GPU. What is smaller here and why:
 - the cost phase also ranks route pairs (200 per demo: a demo's stretch against its straight shortcut,
   route_weight 4), runs 2000 steps, and J_c ends in a softplus: chosen on the validation world
   (Kendall tau 0.43 -> 0.79, docs/preferences.md);
-- planner.weight_preference 16, chosen on the held-out validation campus world (seed 4242) among 2, 4,
-  8, 16 with a run of this config (docs/evaluation.md), never on the evaluation trajectories.
+- planner.weight_preference 8 (with the evaluation's 6 m carrot), chosen on the validation worlds (campus
+  and park seed 4242, texture seed 3, and their lap) among 8 and 16 x carrots 2, 4, 6 with a run of this
+  config: the fewest interventions (docs/evaluation.md), never on the evaluation trajectories.
 """
 
 import dataclasses
@@ -38,7 +39,7 @@ def get_config() -> RobotConfig:
         tiles=TileSpec(x_range_m=(0.6, 4.2), y_range_m=(-2.0, 2.0), patch=PatchSpec(size_px=16, resolution_m=0.025)),
         model=ModelConfig(conv_features=(8, 16), dense_features=(64, 64), cost_features=(16, 16, 8),
                           cost_output="softplus"),
-        planner=PlannerConfig(samples_per_arc=40, weight_preference=16.0),
+        planner=PlannerConfig(samples_per_arc=40, weight_preference=8.0),
         triplets=TripletConfig(route_pairs_per_demo=200),
         train=TrainConfig(batch_size=128, vis_steps=500, cost_steps=2000, progress=False, route_weight=4.0,
                           balance=BalanceConfig(clusters=8, power=0.5)),

@@ -71,17 +71,18 @@ def protocol_changes(config) -> list[str]:
 def choices(config) -> list[str]:
     """How weights and thresholds were chosen (never on evaluation trajectories)."""
     return [
-        "- Sensor noise (lidar σ, dropout rate), the wheels' speed error, the segmentation cost table, the "
-        "route's cell and clearance and the carrot distance were set before any evaluation run, from the "
-        "robot's size (footprint about 0.5 m × 0.43 m) and the worlds' friction table; none was tuned. "
-        "The slip gain was lowered from 3 to "
-        "1 on a physics test (a 4 s drive on mud must stay within 0.3 m of the truth), not on an evaluation.",
+        "- Sensor noise (lidar σ, dropout rate), the wheels' speed error, the segmentation cost table and the "
+        "route's cell and clearance were set before any evaluation run, from the robot's size (footprint "
+        "about 0.5 m × 0.43 m) and the worlds' friction table; none was tuned. The slip gain was lowered from "
+        "3 to 1 on a physics test (a 4 s drive on mud must stay within 0.3 m of the truth), not on an "
+        "evaluation.",
         "- The learned and segmentation costs are put on the planner's scale with statistics of training "
         "tiles (frames of the training demos), never of evaluation worlds.",
-        f"- planner.weight_preference = {config.planner.weight_preference:g} is the robot config's. The default "
-        "config's 16 was chosen on the held-out validation campus world (seed 4242, texture seed 3; "
-        "`python -m bench.validation_check --experiments campus --weights 2,4,8,16`): "
-        "fewest interventions and smallest Hausdorff distance over its four trajectories; the full config's "
-        "8 comes from an earlier sweep of tiny runs (commit 7ae368a) and is not shown to be chosen on "
-        "training worlds only.",
+        f"- planner.weight_preference = {config.planner.weight_preference:g} and eval.carrot_m = "
+        f"{config.eval.carrot_m:g} m: the default config's pair (8, 6 m) was chosen on the validation worlds "
+        "(campus and park seed 4242 with texture seed 3, and the lap of park seed 4245: neither training nor "
+        "evaluation worlds), among weights 8, 16 × carrots 2, 4, 6 m with a trained run of this config "
+        "(`python -m bench.validation_check --weights 8,16 --carrots 2,4,6 --planners vrlpap`), by the fewest "
+        "interventions over the campus trajectories, the park trajectories and the lap (1 against 2.5-54 for "
+        "the others). The full config's weight 8 comes from an earlier sweep of tiny runs (commit 7ae368a).",
     ]
