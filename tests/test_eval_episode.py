@@ -8,14 +8,7 @@ import numpy as np
 import pytest
 
 from sim.config import load_experiment_config
-from sim.eval.episode import (
-    EpisodeSpec,
-    batch_driver,
-    concat_inputs,
-    episode_inputs,
-    episode_summary,
-    run_episode,
-)
+from sim.eval.episode import EpisodeSpec, concat_inputs, episode_inputs, episode_summary, run_episode
 from sim.eval.operator import UNSAFE_TERRAIN, OperatorConfig
 from sim.world import env
 from sim.world.worlds import make_world, obstacle_distance, terrain_at, world_bounds
@@ -32,7 +25,7 @@ def setup():
     planner = make_planner(cfg.planner, None, None, cfg.tiles)
     spec = EpisodeSpec(max_steps=120, operator=OperatorConfig(stuck_s=6.0))
     run = jax.jit(jax.vmap(lambda i: run_episode(sim, world, planner, None, spec, i)))
-    return world, run, batch_driver(sim, planner, spec, chunk_steps=20)
+    return world, run
 
 
 def open_stretch(world, length_m=4.0):
@@ -57,7 +50,7 @@ def flower_crossing(world):
 
 
 def test_reaches_a_goal_on_open_ground_and_intervenes_on_unsafe_terrain(setup):
-    world, run, _ = setup
+    world, run = setup
     start_ok = open_stretch(world)
     goal_ok = start_ok[:2] + [3.0, 0.0]
     start_bad, goal_bad = flower_crossing(world)
@@ -94,7 +87,7 @@ def facing_an_obstacle(world):
 def test_trials_differ_by_their_sensor_noise(setup):
     """The same start and goal with two trial keys: the lidar's noise and dropouts differ, so even the
     geometric planner (which reads only the scan) drives two different trajectories."""
-    world, run, _ = setup
+    world, run = setup
     start, goal = facing_an_obstacle(world)
     ref = np.stack([start[:2], goal])
     inputs = episode_inputs([start, start], [goal[None], goal[None]], [ref, ref],
@@ -117,21 +110,3 @@ def test_concat_inputs_pads_polylines_with_their_last_point():
     np.testing.assert_array_equal(joined.num_goals, [1, 2, 2])
     np.testing.assert_array_equal(joined.carrot_m, [2.0, 4.0, 4.0])
     np.testing.assert_array_equal(jax.random.key_data(joined.key), jax.random.key_data(keys))
-
-
-def test_batch_driver_stops_when_every_episode_is_done_and_summarises_the_same(setup):
-    """Chunks that stop after every episode's goal give the summaries of the full-length scan (to float
-    rounding: the chunk and the whole scan compile apart)."""
-    world, run, drive_batch = setup
-    start = open_stretch(world)
-    goals = [start[:2] + [2.0, 0.0], start[:2] + [3.0, 0.0]]
-    inputs = episode_inputs([start, start], [g[None] for g in goals], [np.stack([start[:2], g]) for g in goals],
-                            jax.random.split(jax.random.key(4), 2))
-    full, chunked = jax.device_get(run(inputs)), drive_batch(world, None, inputs)
-    assert chunked.pose.shape[1] < full.pose.shape[1]  # stopped early
-    for b in range(2):
-        a = episode_summary(jax.tree.map(lambda x, b=b: x[b], full))
-        c = episode_summary(jax.tree.map(lambda x, b=b: x[b], chunked))
-        assert a["reached"] and c["reached"] and a["duration_s"] == c["duration_s"]
-        np.testing.assert_allclose(a["trajectory"], c["trajectory"], atol=1e-4)  # compiled apart: float rounding
-        np.testing.assert_array_equal(a["terrain"], c["terrain"])

@@ -1,10 +1,9 @@
 """The one closed loop: the planner driving the MJX Jackal in a world, tick by tick.
 
 One tick is planner -> physics -> sensors -> safety operator (optional) -> log. An episode is a
-`lax.scan` of ticks (`run_episode`, pure: jit and vmap it), or the same ticks in jitted chunks
-that stop once the goal is reached: `drive` (one episode, with progress; `vrlpap plan` and the
-benchmarks) and `batch_driver` (a vmapped batch, stopping when every episode is done; the
-evaluation, every trajectory x trial of a planner in one batch):
+`lax.scan` of ticks (`run_episode`, pure: jit and vmap it, as the evaluation does for every
+trajectory x trial of a planner in one call), or the same ticks in jitted chunks with progress
+and an early stop at the goal (`drive`, what `vrlpap plan` and the benchmarks use):
 
     config = closed_loop_config(config)                  # planner and simulator agree on rates and beams
     spec = episode_spec(config, seconds=60.0)
@@ -290,31 +289,6 @@ def drive(sim: env.Sim, world: World, planner, params, spec: EpisodeSpec, inputs
         if bool(carry.done):
             break
     return jax.tree.map(lambda *parts: np.concatenate(parts)[:spec.max_steps], *logs)
-
-
-def batch_driver(sim: env.Sim, planner, spec: EpisodeSpec, chunk_steps: int = 100) -> Callable:
-    """Host: `drive(world, params, inputs)` for batched inputs, as jitted vmapped chunks of `chunk_steps`
-    ticks that stop after the chunk in which every episode is done. Returns the log of the ticks run
-    as host arrays (B, T, ...), T <= spec.max_steps: the ticks of `run_episode` (to float rounding, as
-    the chunk and the whole scan compile apart), whose later ticks only hold the finished robot still,
-    so every `episode_summary` is the same. Build once per
-    (sim, planner, spec) and call it for any world and params: its two functions compile once per
-    world shape."""
-    chunk_steps = max(1, min(chunk_steps, spec.max_steps))
-    start = jax.jit(jax.vmap(lambda w, i: episode_start(sim, w, planner, i), in_axes=(None, 0)))
-    chunk = jax.jit(jax.vmap(lambda w, p, i, c: run_ticks(sim, w, planner, p, spec, i, c, chunk_steps),
-                             in_axes=(None, None, 0, 0)))
-
-    def drive_batch(world: World, params, inputs: EpisodeInputs) -> EpisodeLog:
-        carry, logs = start(world, inputs), []
-        for _ in range(0, spec.max_steps, chunk_steps):
-            carry, log = chunk(world, params, inputs, carry)
-            logs.append(jax.device_get(log))
-            if bool(np.all(jax.device_get(carry.done))):
-                break
-        return jax.tree.map(lambda *parts: np.concatenate(parts, axis=1)[:, :spec.max_steps], *logs)
-
-    return drive_batch
 
 
 def _progress_line(log: EpisodeLog, inputs: EpisodeInputs, done_ticks: int, max_steps: int, wall_s: float) -> str:

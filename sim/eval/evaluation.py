@@ -49,11 +49,11 @@ from sim.eval.baselines import (
 from sim.eval.episode import (
     EpisodeInputs,
     EpisodeSpec,
-    batch_driver,
     closed_loop_config,
     episode_inputs,
     episode_spec,
     episode_summary,
+    run_episode,
 )
 from sim.eval.metrics import avoided_classes, driven_metrics, driven_off_path_seconds, within_fraction
 from sim.eval.route import occupancy_graph, route_through, shortest_route
@@ -242,7 +242,8 @@ def task_inputs(bench: Bench, world: World, contender: Contender, tasks: list[Ta
 
 def run_batch(bench: Bench, world: World, planner, params, inputs: EpisodeInputs, seconds: float) -> list[dict]:
     """Every episode of batched inputs in one jitted vmap; their summaries (`episode_summary`) in order."""
-    logs = episode_runner(bench.sim, planner, episode_spec(bench.config, seconds))(world, params, inputs)
+    runner = episode_runner(bench.sim, planner, episode_spec(bench.config, seconds))
+    logs = jax.device_get(runner(world, params, inputs))
     return [episode_summary(jax.tree.map(lambda x, b=b: x[b], logs)) for b in range(len(inputs.start))]
 
 
@@ -258,11 +259,12 @@ _RUNNERS: dict = {}
 
 
 def episode_runner(sim: env.Sim, planner, spec: EpisodeSpec):
-    """One batch driver (`sim.eval.episode.batch_driver`) per (sim, planner, spec): contenders that share
-    a planner (all the geometric ones; VRL-PAP before and after fine-tuning) share its compiles."""
+    """One jitted batch runner per (sim, planner, spec): contenders that share a planner (all the
+    geometric ones; VRL-PAP before and after fine-tuning) share its compiles."""
     key = (id(sim), id(planner), spec)
     if key not in _RUNNERS:
-        _RUNNERS[key] = batch_driver(sim, planner, spec)
+        _RUNNERS[key] = jax.jit(jax.vmap(lambda w, p, i: run_episode(sim, w, planner, p, spec, i),
+                                         in_axes=(None, None, 0)))
     return _RUNNERS[key]
 
 
