@@ -310,6 +310,7 @@ def run_node(config, run_dir, calibration_file=None, ros_args: list[str] | None 
 
     try:
         import rclpy
+        from rclpy.duration import Duration
         from rclpy.signals import SignalHandlerOptions
     except ImportError as e:
         raise VrlpapError(f"`vrlpap ros2` needs rclpy ({e}); install it with pip install -e '.[ros]' "
@@ -332,6 +333,9 @@ def run_node(config, run_dir, calibration_file=None, ros_args: list[str] | None 
         if node is not None:
             try:
                 node.stop("shutdown", always=True)
+                # Destroying the publisher right after publishing can lose the message: wait (at most
+                # 1 s) until every subscriber has acknowledged the zero command.
+                node.cmd_pub.wait_for_all_acked(Duration(seconds=1.0))
             except Exception as e:  # a broken context must not hide why the node ended
                 print(f"vrlpap ros2: could not send the zero command on shutdown: {e}", file=sys.stderr)
             node.destroy_node()
