@@ -76,7 +76,7 @@ def stop_all(procs) -> dict:
 
 
 # The closed-loop scenario in order: wait for both processes, drive to the goal, stop the camera, check.
-def drive(args, deadline, procs) -> dict:  # noqa: PLR0915, C901 (one scenario, step by step)
+def drive(args, deadline, procs) -> dict:  # noqa: PLR0915 (one scenario, step by step)
     import rclpy
     from diagnostic_msgs.msg import DiagnosticArray
     from geometry_msgs.msg import PoseStamped, Twist
@@ -132,10 +132,7 @@ def drive(args, deadline, procs) -> dict:  # noqa: PLR0915, C901 (one scenario, 
     # 1. a goal on open ground: drive there and stop.
     goal = send_goal(GOAL_AHEAD_M)
     t0 = time.monotonic()
-    for _ in range(15):  # the node drops a base-frame goal that arrives before its first odometry: send again
-        if spin_until(lambda: any(v > 0.2 for _, v, _ in seen["twist"]), "a forward command", 2.0):
-            break
-        goal = send_goal(GOAL_AHEAD_M)
+    spin_until(lambda: any(v > 0.2 for _, v, _ in seen["twist"]), "a forward command", 30.0)
     spin_until(lambda: seen["twist"] and seen["twist"][-1][1] == 0.0 and time.monotonic() - t0 > 1.0
                and np.linalg.norm(truth()[:2] - goal) < 1.0, "the stop at the goal", 60.0)
     spin_until(lambda: False, "settling", 1.5)

@@ -101,10 +101,16 @@ def test_gate_says_which_inputs_are_stale():
 def test_gate_targets_goal_or_route_carrot_in_the_odometry_frame():
     gate = InputGate(NodeSettings(carrot_lookahead_m=1.0), load_config("tiny").planner.lidar)
     base_goal = msg("geometry_msgs/msg/PoseStamped", header=header("base_link", 0.0), pose=pose(2.0, 0.0))
-    assert not gate.on_goal(base_goal) and gate.counts["no_odometry"] == 1  # needs a pose first
+    assert gate.on_goal(base_goal) and gate.target() is None  # kept until a pose puts it in the odometry frame
     gate.on_odometry(odometry(0.0, 1.0, 1.0, np.pi / 2), now_s=0.0)
-    assert gate.on_goal(base_goal)
     np.testing.assert_allclose(gate.target(), [1.0, 3.0], atol=1e-9)  # 2 m ahead of a robot facing +y
+    gate.on_odometry(odometry(0.1, 1.0, 1.0, 0.0), now_s=0.1)  # turned: the goal stays where it was put
+    np.testing.assert_allclose(gate.target(), [1.0, 3.0], atol=1e-9)
+    waiting = InputGate(NodeSettings(), load_config("tiny").planner.lidar)
+    odom_goal = msg("geometry_msgs/msg/PoseStamped", header=header("odom", 0.0), pose=pose(7.0, 0.0))
+    assert waiting.on_goal(base_goal) and waiting.on_goal(odom_goal)  # a later goal replaces the waiting one
+    waiting.on_odometry(odometry(0.0, 1.0, 1.0, 0.0), now_s=0.0)
+    np.testing.assert_allclose(waiting.target(), [7.0, 0.0], atol=1e-9)
     route = msg("nav_msgs/msg/Path", header=header("odom", 0.0),
                 poses=[msg("geometry_msgs/msg/PoseStamped", header=header("odom", 0.0), pose=pose(1.0, y))
                        for y in (0.0, 1.0, 2.0, 3.0, 4.0)])

@@ -15,6 +15,7 @@ from __future__ import annotations
 import dataclasses
 import json
 import sys
+import threading
 import time
 from collections import Counter
 
@@ -24,6 +25,8 @@ import numpy as np
 from vrlpap_jax.camera import Calibration
 from vrlpap_jax.errors import VrlpapError
 from vrlpap_jax.ros2 import convert
+
+SPIN_POLL_S = 0.1  # how soon the node notices Ctrl-C or SIGTERM when no callback is due
 
 
 @dataclasses.dataclass(frozen=True)
@@ -97,6 +100,7 @@ class InputGate:
         self.image_received_s = -np.inf
         self.goal: np.ndarray | None = None
         self.route: np.ndarray | None = None
+        self.pending = None  # (handler, msg): a base-frame goal or route that came before any odometry
         self.last_reason = ""
 
     def reject(self, reason: str, detail: str) -> None:
@@ -116,6 +120,9 @@ class InputGate:
             return False
         self.odom_stamp_s = convert.stamp_seconds(msg.header.stamp)
         self.odom_received_s = now_s
+        if self.pending is not None:  # the first pose: the base-frame goal that waited for it
+            (handler, goal_msg), self.pending = self.pending, None
+            handler(goal_msg)
         return True
 
     def on_scan(self, msg, now_s: float) -> bool:
@@ -131,8 +138,10 @@ class InputGate:
         return True
 
     def on_goal(self, msg) -> bool:
+        if self._defer_until_odometry(self.on_goal, msg):
+            return True
         try:
-            self.goal = convert.goal_xy(msg, self.settings.odom_frame, self.settings.base_frame, self._pose_for(msg))
+            self.goal = convert.goal_xy(msg, self.settings.odom_frame, self.settings.base_frame, self._pose())
         except convert.RejectedMessageError as e:
             self.reject(e.reason, str(e))
             return False
@@ -141,19 +150,26 @@ class InputGate:
 
     def on_path(self, msg) -> bool:
         if len(msg.poses) == 0:  # an empty route cancels it (and the goal): stop
-            self.route, self.goal = None, None
+            self.route, self.goal, self.pending = None, None, None
+            return True
+        if self._defer_until_odometry(self.on_path, msg):
             return True
         try:
-            self.route = convert.path_xy(msg, self.settings.odom_frame, self.settings.base_frame, self._pose_for(msg))
+            self.route = convert.path_xy(msg, self.settings.odom_frame, self.settings.base_frame, self._pose())
         except convert.RejectedMessageError as e:
             self.reject(e.reason, str(e))
             return False
         self.goal = None
         return True
 
-    def _pose_for(self, msg) -> np.ndarray:
-        if msg.header.frame_id == self.settings.base_frame and self.odom_pose is None:
-            raise convert.RejectedMessageError("no_odometry", "a base-frame goal needs odometry first")
+    def _defer_until_odometry(self, handler, msg) -> bool:
+        """A base-frame goal or route before any odometry is kept (the newest one) and put into
+        the odometry frame with the first pose; any other goal or route replaces it."""
+        waits = msg.header.frame_id == self.settings.base_frame and self.odom_pose is None
+        self.pending = (handler, msg) if waits else None
+        return waits
+
+    def _pose(self) -> np.ndarray:
         return np.zeros(3) if self.odom_pose is None else self.odom_pose
 
     def check_frame(self, msg) -> bool:
@@ -316,20 +332,28 @@ def run_node(config, run_dir, calibration_file=None, ros_args: list[str] | None 
         raise VrlpapError(f"`vrlpap ros2` needs rclpy ({e}); install it with pip install -e '.[ros]' "
                           "(docs/ros2.md)") from e
 
-    def interrupt(signum, frame):
-        raise KeyboardInterrupt
-
-    # Our own handlers, not rclpy's: rclpy's would shut the context down before the zero command goes out.
-    rclpy.init(args=["vrlpap_ros2", "--ros-args", *(ros_args or [])], signal_handler_options=SignalHandlerOptions.NO)
-    previous = signal.signal(signal.SIGTERM, interrupt)
+    stop_requested = threading.Event()
     node = None
+
+    # Our own handlers, not rclpy's: rclpy's would shut the context down before the zero command
+    # goes out. Once the node spins they only set a flag: an exception raised inside rclpy's
+    # message conversion comes out as a RuntimeError, not as the interrupt.
+    def interrupt(signum, frame):
+        if node is None:
+            raise KeyboardInterrupt  # still waiting for camera_info or compiling: nothing to stop
+        stop_requested.set()
+
+    rclpy.init(args=["vrlpap_ros2", "--ros-args", *(ros_args or [])], signal_handler_options=SignalHandlerOptions.NO)
+    previous = {sig: signal.signal(sig, interrupt) for sig in (signal.SIGINT, signal.SIGTERM)}
     try:
         node = make_node(config, run_dir, calibration_file)
-        rclpy.spin(node)
+        while not stop_requested.is_set():
+            rclpy.spin_once(node, timeout_sec=SPIN_POLL_S)
     except KeyboardInterrupt:
         pass
     finally:
-        signal.signal(signal.SIGTERM, previous)
+        for sig, handler in previous.items():
+            signal.signal(sig, handler)
         if node is not None:
             try:
                 node.stop("shutdown", always=True)
@@ -443,18 +467,29 @@ def make_node(config, run_dir, calibration_file=None):  # noqa: C901
         # ---- inputs
 
         def on_odometry(self, msg):
-            self._warn_unless(self.gate.on_odometry(msg, self.now_s()))
+            waited = self.gate.pending is not None
+            if self._warn_unless(self.gate.on_odometry(msg, self.now_s())) and waited:
+                self._log_target()
 
         def on_scan(self, msg):
             self._warn_unless(self.gate.on_scan(msg, self.now_s()))
 
         def on_goal(self, msg):
             if self._warn_unless(self.gate.on_goal(msg)):
-                self.get_logger().info(f"goal {self.gate.goal.round(2).tolist()} ({self.settings.odom_frame})")
+                self._log_target()
 
         def on_path(self, msg):
-            if self._warn_unless(self.gate.on_path(msg)) and self.gate.route is not None:
-                self.get_logger().info(f"route of {len(self.gate.route)} poses")
+            if self._warn_unless(self.gate.on_path(msg)):
+                self._log_target()
+
+        def _log_target(self):
+            g = self.gate
+            if g.pending is not None:
+                self.get_logger().info(f"{self.settings.base_frame} goal waits for the first odometry")
+            elif g.goal is not None:
+                self.get_logger().info(f"goal {g.goal.round(2).tolist()} ({self.settings.odom_frame})")
+            elif g.route is not None:
+                self.get_logger().info(f"route of {len(g.route)} poses")
 
         def on_camera_info(self, msg):
             """Later camera_info messages are only compared: the planner was compiled for one camera."""
