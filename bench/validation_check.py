@@ -76,6 +76,7 @@ def main(argv=None) -> int:
         eval_world,
         make_bench,
         run_batch,
+        task_guides,
         task_inputs,
         trial_metrics,
     )
@@ -122,9 +123,12 @@ def main(argv=None) -> int:
     for experiment in args.experiments.split(","):
         world, tasks, trials, seconds = driving_experiment(config, experiment, args.world_seed)
         seconds = seconds if args.max_seconds is None else min(seconds, args.max_seconds)
+        routes = {route for _, _, settings in groups for *_, route in settings}
+        guides = {route: task_guides(world, route, tasks, config) for route in routes}  # one plan per route kind
         for planner, params, settings in groups:
             inputs = [task_inputs(bench, world, Contender(name, planner, params, carrot_m=carrot, route=route), tasks,
-                                  trials, bench.keys[experiment])[0] for name, _, carrot, route in settings]
+                                  trials, bench.keys[experiment], guides[route])[0]
+                      for name, _, carrot, route in settings]
             runs = run_batch(bench, world, planner, params, concat_inputs(inputs), seconds)
             per_setting = len(tasks) * trials
             for j, (name, weight, carrot, _) in enumerate(settings):

@@ -124,10 +124,12 @@ class EpisodeLog(NamedTuple):
 
 
 def pad_polyline(points: np.ndarray, length: int) -> np.ndarray:
+    """(..., N, 2) polylines padded to (..., length, 2) by repeating their last point."""
     points = np.asarray(points, np.float32)
-    if len(points) > length:
-        raise ValueError(f"polyline of {len(points)} points does not fit {length}")
-    return np.concatenate([points, np.repeat(points[-1:], length - len(points), axis=0)])
+    n = points.shape[-2]
+    if n > length:
+        raise ValueError(f"polyline of {n} points does not fit {length}")
+    return np.concatenate([points, np.repeat(points[..., -1:, :], length - n, axis=-2)], axis=-2)
 
 
 def episode_inputs(starts, goal_lists, references, keys, guides=None, carrot_m: float = 0.0) -> EpisodeInputs:
@@ -153,7 +155,7 @@ def concat_inputs(parts: list[EpisodeInputs]) -> EpisodeInputs:
         if xs[0].ndim < 3:  # not a polyline batch (B, N, 2)
             return jnp.concatenate(xs)
         n = max(x.shape[1] for x in xs)
-        return jnp.concatenate([jnp.concatenate([x, jnp.repeat(x[:, -1:], n - x.shape[1], axis=1)], 1) for x in xs])
+        return jnp.asarray(np.concatenate([pad_polyline(x, n) for x in xs]))
     return jax.tree.map(join, *parts)
 
 

@@ -229,10 +229,14 @@ class Bench:
 
 
 def task_inputs(bench: Bench, world: World, contender: Contender, tasks: list[Task], trials: int,
-                key: jax.Array) -> tuple[EpisodeInputs, list]:
+                key: jax.Array, guides: list[np.ndarray] | None = None) -> tuple[EpisodeInputs, list]:
     """(Batched inputs of every task x trial, task-major; each task's guide) for `contender`; trial k of
-    every task and contender draws the same key (paired trials)."""
-    guides = None if contender.carrot_m is None else task_guides(world, contender.route, tasks, bench.config)
+    every task and contender draws the same key (paired trials). `guides`: the contender's routes
+    (`task_guides`) when the caller has them already; planned here otherwise."""
+    if contender.carrot_m is None:
+        guides = None
+    elif guides is None:
+        guides = task_guides(world, contender.route, tasks, bench.config)
     pick = [(i, t) for i, t in enumerate(tasks) for _ in range(trials)]
     inputs = episode_inputs([t.start for _, t in pick], [t.goals for _, t in pick], [t.reference for _, t in pick],
                             jax.random.split(key, len(pick)),

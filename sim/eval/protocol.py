@@ -79,10 +79,20 @@ def choices(config) -> list[str]:
         "- The learned and segmentation costs are put on the planner's scale with statistics of training "
         "tiles (frames of the training demos), never of evaluation worlds.",
         f"- planner.weight_preference = {config.planner.weight_preference:g} and eval.carrot_m = "
-        f"{config.eval.carrot_m:g} m: the default config's pair (8, 6 m) was chosen on the validation worlds "
-        "(campus and park seed 4242 with texture seed 3, and the lap of park seed 4245: neither training nor "
-        "evaluation worlds), among weights 8, 16 × carrots 2, 4, 6 m with a trained run of this config "
-        "(`python -m bench.validation_check --weights 8,16 --carrots 2,4,6 --planners vrlpap`), by the fewest "
-        "interventions over the campus trajectories, the park trajectories and the lap (1 against 2.5-54 for "
-        "the others). The full config's weight 8 comes from an earlier sweep of tiny runs (commit 7ae368a).",
+        f"{config.eval.carrot_m:g} m{validated_note(config)}. The default config's pair "
+        f"({VALIDATED_WEIGHT:g}, {VALIDATED_CARROT_M:g} m) was chosen on the validation worlds (campus and park "
+        "seed 4242 with texture seed 3, and the lap of park seed 4245: neither training nor evaluation worlds) "
+        "among weights 8, 16 × carrots 2, 4, 6 m with a trained run of that config, by the fewest interventions "
+        "over the campus trajectories, the park trajectories and the lap "
+        "(`python -m bench.validation_check --weights 8,16 --carrots 2,4,6 --planners vrlpap`; the sweep's "
+        "table is in docs/evaluation.md, 'How settings were chosen'). The full config's weight 8 comes from an "
+        "earlier sweep of tiny runs (commit 7ae368a).",
     ]
+
+
+VALIDATED_WEIGHT, VALIDATED_CARROT_M = 8.0, 6.0  # the default config's pair, from the validation sweep
+
+
+def validated_note(config) -> str:
+    same = (config.planner.weight_preference, config.eval.carrot_m) == (VALIDATED_WEIGHT, VALIDATED_CARROT_M)
+    return "" if same else " (set for this run, not the validated pair)"

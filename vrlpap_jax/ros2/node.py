@@ -55,7 +55,7 @@ class NodeSettings:
     camera_info_wait_s: float = 2.0  # at start, wait this long for a camera_info (its intrinsics); 0 = don't
     watchdog_hz: float = 20.0  # how often staleness is checked between frames
     diagnostics_hz: float = 1.0  # diagnostics messages per second
-    carrot_lookahead_m: float = 2.0  # route following: goal this far along the route past the closest point
+    carrot_lookahead_m: float = 6.0  # route following: goal this far along the route past the closest point
     costmap_max_cost: float = 0.0  # learned cost shown as 100 in the OccupancyGrid; 0 = each map's largest
     costmap_every: int = 1  # publish the cost map every N ticks (it is the largest message)
     aspect_tolerance: float = convert.ASPECT_TOLERANCE  # images of another aspect ratio are refused
