@@ -24,8 +24,9 @@ def setup():
     # geometric: drives straight for the goal across any terrain
     planner = make_planner(cfg.planner, None, None, cfg.tiles)
     spec = EpisodeSpec(max_steps=120, operator=OperatorConfig(stuck_s=6.0))
-    run = jax.jit(jax.vmap(lambda i: run_episode(sim, world, planner, None, spec, i)))
-    return world, run
+    run = jax.jit(jax.vmap(lambda i: run_episode(sim, world, planner, None, spec, i, check_steps=16)))
+    one_scan = jax.jit(jax.vmap(lambda i: run_episode(sim, world, planner, None, spec, i, check_steps=spec.max_steps)))
+    return world, run, one_scan
 
 
 def open_stretch(world, length_m=4.0):
@@ -50,7 +51,7 @@ def flower_crossing(world):
 
 
 def test_reaches_a_goal_on_open_ground_and_intervenes_on_unsafe_terrain(setup):
-    world, run = setup
+    world, run, _ = setup
     start_ok = open_stretch(world)
     goal_ok = start_ok[:2] + [3.0, 0.0]
     start_bad, goal_bad = flower_crossing(world)
@@ -87,7 +88,7 @@ def facing_an_obstacle(world):
 def test_trials_differ_by_their_sensor_noise(setup):
     """The same start and goal with two trial keys: the lidar's noise and dropouts differ, so even the
     geometric planner (which reads only the scan) drives two different trajectories."""
-    world, run = setup
+    world, run, _ = setup
     start, goal = facing_an_obstacle(world)
     ref = np.stack([start[:2], goal])
     inputs = episode_inputs([start, start], [goal[None], goal[None]], [ref, ref],
@@ -110,3 +111,24 @@ def test_concat_inputs_pads_polylines_with_their_last_point():
     np.testing.assert_array_equal(joined.num_goals, [1, 2, 2])
     np.testing.assert_array_equal(joined.carrot_m, [2.0, 4.0, 4.0])
     np.testing.assert_array_equal(jax.random.key_data(joined.key), jax.random.key_data(keys))
+
+
+def test_an_episode_stops_once_done_and_logs_what_one_long_scan_logs(setup):
+    world, run, one_scan = setup
+    start = open_stretch(world)
+    goal = start[:2] + [3.0, 0.0]
+    inputs = episode_inputs([start, start], [goal[None]] * 2, [np.stack([start[:2], goal])] * 2,
+                            jax.random.split(jax.random.key(1), 2))
+    early, full = jax.device_get(run(inputs)), jax.device_get(one_scan(inputs))  # scans of 16 ticks / of all 120
+    done = np.asarray(full.done)
+    assert done.any(axis=1).all()
+    for b in range(2):
+        stopped = (int(np.argmax(done[b])) // 16 + 1) * 16  # after the scan of 16 ticks in which it was done
+        assert stopped < 120
+        for name in ("pose", "odom", "terrain", "command", "intervention", "done", "time_s"):
+            x, y = np.asarray(getattr(early, name))[b], np.asarray(getattr(full, name))[b]
+            np.testing.assert_allclose(x[:stopped], y[:stopped], atol=1e-5, err_msg=name)
+            np.testing.assert_array_equal(x[stopped:], np.repeat(x[stopped - 1:stopped], 120 - stopped, 0))
+        one, ref = (episode_summary(jax.tree.map(lambda v, b=b: v[b], log)) for log in (early, full))
+        np.testing.assert_allclose(one["trajectory"], ref["trajectory"], atol=1e-5)
+        assert one["interventions"] == ref["interventions"] and one["reached"]

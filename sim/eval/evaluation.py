@@ -24,6 +24,7 @@ interventions, the distance CDF, the share within 1 m.
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import itertools
 import json
@@ -364,9 +365,12 @@ def run_evaluation(config, out_dir: str | os.PathLike) -> dict:
     bench = make_bench(closed_loop_config(config), Path(out_dir))
     trained = train_contenders(bench)
     campus = campus_table(bench, trained)
-    park = park_cdf(bench, trained)
-    adapt = adaptability(bench, trained)
-    extended = extended_run(bench, trained)
+    with timed(bench, "park_s"):
+        park = park_cdf(bench, trained)
+    with timed(bench, "adaptability_s"):  # fine_tune_s is part of it
+        adapt = adaptability(bench, trained)
+    with timed(bench, "extended_s"):
+        extended = extended_run(bench, trained)
     bench.timings["total_s"] = time.time() - bench.timings.pop("start")
 
     park_summary = {name: {k: v for k, v in r.items() if k != "trajectories"} for name, r in park["results"].items()}
@@ -386,6 +390,13 @@ def run_evaluation(config, out_dir: str | os.PathLike) -> dict:
         "tiles": bench.config.tiles, "segmentation": trained.segmentation})
     log(f"done in {bench.timings['total_s'] / 60:.1f} min: {bench.out / 'report.md'}")
     return results
+
+
+@contextlib.contextmanager
+def timed(bench: Bench, name: str):
+    t = time.time()
+    yield
+    bench.timings[name] = time.time() - t
 
 
 def make_bench(config, out: Path) -> Bench:
