@@ -252,6 +252,11 @@ def tick(sim: env.Sim, world: World, planner, params, spec: EpisodeSpec, inputs:
         state, obs = env.sense(sim, world, _select(intervene, reset, moved))
         pstate = _select(intervene, planner.init(), pstate)
 
+    if planner.geometric and spec.pictures is None:
+        # Nothing will look at the frame: a constant lets XLA drop the render (the frame is carried
+        # to the next tick, and a loop-carried value stays live even when no one reads it).
+        obs = obs.replace(frame=jnp.zeros_like(obs.frame))
+
     last = inputs.num_goals - 1
     reached = jnp.linalg.norm(obs.true_pose[:2] - inputs.goals[goal_i]) < spec.goal_tolerance_m
     done = done | (reached & (goal_i == last))
