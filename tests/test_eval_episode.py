@@ -8,7 +8,14 @@ import numpy as np
 import pytest
 
 from sim.config import load_experiment_config
-from sim.eval.episode import EpisodeSpec, concat_inputs, episode_inputs, episode_summary, run_episode
+from sim.eval.episode import (
+    EpisodeSpec,
+    concat_inputs,
+    episode_inputs,
+    episode_summary,
+    run_episode,
+    run_episodes,
+)
 from sim.eval.operator import UNSAFE_TERRAIN, OperatorConfig
 from sim.world import env
 from sim.world.worlds import make_world, obstacle_distance, terrain_at, world_bounds
@@ -24,9 +31,9 @@ def setup():
     # geometric: drives straight for the goal across any terrain
     planner = make_planner(cfg.planner, None, None, cfg.tiles)
     spec = EpisodeSpec(max_steps=120, operator=OperatorConfig(stuck_s=6.0))
-    run = jax.jit(jax.vmap(lambda i: run_episode(sim, world, planner, None, spec, i, check_steps=16)))
-    one_scan = jax.jit(jax.vmap(lambda i: run_episode(sim, world, planner, None, spec, i, check_steps=spec.max_steps)))
-    return world, run, one_scan
+    run = jax.jit(jax.vmap(lambda i: run_episode(sim, world, planner, None, spec, i)))
+    batch = jax.jit(lambda i: run_episodes(sim, world, planner, None, spec, i))
+    return world, run, batch
 
 
 def open_stretch(world, length_m=4.0):
@@ -113,22 +120,22 @@ def test_concat_inputs_pads_polylines_with_their_last_point():
     np.testing.assert_array_equal(jax.random.key_data(joined.key), jax.random.key_data(keys))
 
 
-def test_an_episode_stops_once_done_and_logs_what_one_long_scan_logs(setup):
-    world, run, one_scan = setup
+def test_a_batch_stops_once_all_are_done_and_logs_what_single_episodes_log(setup):
+    world, run, batch = setup
     start = open_stretch(world)
     goal = start[:2] + [3.0, 0.0]
     inputs = episode_inputs([start, start], [goal[None]] * 2, [np.stack([start[:2], goal])] * 2,
                             jax.random.split(jax.random.key(1), 2))
-    early, full = jax.device_get(run(inputs)), jax.device_get(one_scan(inputs))  # scans of 16 ticks / of all 120
-    done = np.asarray(full.done)
+    batched, single = jax.device_get(batch(inputs)), jax.device_get(run(inputs))
+    done = np.asarray(single.done)
     assert done.any(axis=1).all()
+    stopped = int(np.argmax(done, axis=1).max()) + 1  # ticks run: until the later of the two is done
+    assert stopped < 120
+    for name in ("pose", "odom", "terrain", "command", "intervention", "done", "time_s"):
+        x, y = np.asarray(getattr(batched, name)), np.asarray(getattr(single, name))
+        np.testing.assert_allclose(x[:, :stopped], y[:, :stopped], atol=1e-5, err_msg=name)
+        np.testing.assert_array_equal(x[:, stopped:], np.repeat(x[:, stopped - 1:stopped], 120 - stopped, 1))
     for b in range(2):
-        stopped = (int(np.argmax(done[b])) // 16 + 1) * 16  # after the scan of 16 ticks in which it was done
-        assert stopped < 120
-        for name in ("pose", "odom", "terrain", "command", "intervention", "done", "time_s"):
-            x, y = np.asarray(getattr(early, name))[b], np.asarray(getattr(full, name))[b]
-            np.testing.assert_allclose(x[:stopped], y[:stopped], atol=1e-5, err_msg=name)
-            np.testing.assert_array_equal(x[stopped:], np.repeat(x[stopped - 1:stopped], 120 - stopped, 0))
-        one, ref = (episode_summary(jax.tree.map(lambda v, b=b: v[b], log)) for log in (early, full))
+        one, ref = (episode_summary(jax.tree.map(lambda v, b=b: v[b], log)) for log in (batched, single))
         np.testing.assert_allclose(one["trajectory"], ref["trajectory"], atol=1e-5)
         assert one["interventions"] == ref["interventions"] and one["reached"]

@@ -1,15 +1,15 @@
 """The one closed loop: the planner driving the MJX Jackal in a world, tick by tick.
 
-One tick is planner -> physics -> sensors -> safety operator (optional) -> log. An episode is
-`lax.scan`s of ticks in a `lax.while_loop` that stops once the last goal is reached (`run_episode`,
-pure: jit and vmap it, as the evaluation does for every trajectory x trial of a planner in one
-call), or the same ticks in jitted chunks from the host, with progress (`drive`, what `vrlpap
-plan` and the benchmarks use):
+One tick is planner -> physics -> sensors -> safety operator (optional) -> log. An episode is a
+`lax.scan` of ticks (`run_episode`, pure: jit and vmap it); `run_episodes` runs a batch of them and
+stops simulating once all are done (the evaluation: every trajectory x trial of a planner in one
+call); `drive` runs the same ticks in jitted chunks from the host, with progress and an early
+stop at the goal (what `vrlpap plan` and the benchmarks use):
 
     config = closed_loop_config(config)                  # planner and simulator agree on rates and beams
     spec = episode_spec(config, seconds=60.0)
-    run = jax.jit(jax.vmap(lambda inputs: run_episode(sim, world, planner, params, spec, inputs)))
-    log = run(episode_inputs(starts, goal_lists, references, keys, guides))
+    run = jax.jit(lambda inputs: run_episodes(sim, world, planner, params, spec, inputs))
+    log = run(episode_inputs(starts, goal_lists, references, keys, guides))  # batched, like vmap(run_episode)
 
 Per tick the planner sees exactly what a robot would: the camera frame, the lidar scan, the
 drifting odometry pose and the current goal expressed in its odometry frame (a localised goal).
@@ -273,35 +273,31 @@ def run_ticks(sim: env.Sim, world: World, planner, params, spec: EpisodeSpec, in
                         length=steps)
 
 
-STOP_CHECK_STEPS = 50  # run_episode checks for the end of the episode every this many ticks
-
-
 def run_episode(sim: env.Sim, world: World, planner, params, spec: EpisodeSpec, inputs: EpisodeInputs,
-                camera: Camera | None = None, check_steps: int = STOP_CHECK_STEPS) -> EpisodeLog:
-    """Drives one episode for at most spec.max_steps ticks (pure; jit and vmap it).
-
-    The ticks run as scans of `check_steps` inside a `lax.while_loop` that ends after the scan in
-    which the last goal is reached (under vmap: when every episode of the batch is done), so a
-    finished batch stops simulating. The log still has spec.max_steps entries: those after the
-    end repeat the last tick run (done, standing where it stopped)."""
-    check_steps = max(1, min(check_steps, spec.max_steps))
-    num_scans = -(-spec.max_steps // check_steps)
-
-    def scan_once(carry):
-        return run_ticks(sim, world, planner, params, spec, inputs, carry, check_steps, camera)
-
+                camera: Camera | None = None) -> EpisodeLog:
+    """Drives one episode for spec.max_steps ticks (pure; jit and vmap it)."""
     carry = episode_start(sim, world, planner, inputs)
-    empty = jax.tree.map(lambda x: jnp.zeros((num_scans, *x.shape), x.dtype), jax.eval_shape(scan_once, carry)[1])
+    return run_ticks(sim, world, planner, params, spec, inputs, carry, spec.max_steps, camera)[1]
 
-    def body(loop):
-        i, carry, logs = loop
-        carry, log = scan_once(carry)
-        return i + 1, carry, jax.tree.map(lambda all_, one: all_.at[i].set(one), logs, log)
 
-    scans, _, logs = jax.lax.while_loop(lambda loop: (loop[0] < num_scans) & ~loop[1].done, body,
-                                        (jnp.zeros((), jnp.int32), carry, empty))
-    ran = jnp.minimum(jnp.arange(spec.max_steps), scans * check_steps - 1)
-    return jax.tree.map(lambda x: x.reshape(-1, *x.shape[2:])[ran], logs)
+def run_episodes(sim: env.Sim, world: World, planner, params, spec: EpisodeSpec, inputs: EpisodeInputs
+                 ) -> EpisodeLog:
+    """A batch of episodes (batched inputs) for at most spec.max_steps ticks (pure; jit it): what
+    `vmap(run_episode)` logs, but once every episode of the batch is done the remaining ticks only
+    repeat the last log entry (a `lax.cond` on the whole batch, so nothing is simulated any more).
+
+    A `lax.while_loop` under vmap would stop as well, but doubles XLA's compile time on the CPU."""
+    start = jax.vmap(lambda i: episode_start(sim, world, planner, i))(inputs)
+    ticks = jax.vmap(lambda i, c: tick(sim, world, planner, params, spec, i, c))
+    blank = jax.tree.map(lambda x: jnp.zeros(x.shape, x.dtype), jax.eval_shape(ticks, inputs, start)[1])
+
+    def body(loop, _):
+        carry, last = loop
+        carry, log = jax.lax.cond(jnp.all(carry.done), lambda c: (c, last), lambda c: ticks(inputs, c), carry)
+        return (carry, log), log
+
+    logs = jax.lax.scan(body, (start, blank), None, length=spec.max_steps)[1]
+    return jax.tree.map(lambda x: jnp.swapaxes(x, 0, 1), logs)
 
 
 def drive(sim: env.Sim, world: World, planner, params, spec: EpisodeSpec, inputs: EpisodeInputs,

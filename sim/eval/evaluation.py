@@ -54,7 +54,7 @@ from sim.eval.episode import (
     episode_inputs,
     episode_spec,
     episode_summary,
-    run_episode,
+    run_episodes,
 )
 from sim.eval.metrics import avoided_classes, driven_metrics, driven_off_path_seconds, within_fraction
 from sim.eval.route import occupancy_graph, route_through, shortest_route
@@ -268,9 +268,16 @@ def episode_runner(sim: env.Sim, planner, spec: EpisodeSpec):
     geometric ones; VRL-PAP before and after fine-tuning) share its compiles."""
     key = (id(sim), id(planner), spec)
     if key not in _RUNNERS:
-        _RUNNERS[key] = jax.jit(jax.vmap(lambda w, p, i: run_episode(sim, w, planner, p, spec, i),
-                                         in_axes=(None, None, 0)))
+        _RUNNERS[key] = jax.jit(lambda w, p, i: run_episodes(sim, w, planner, p, spec, i))
     return _RUNNERS[key]
+
+
+def release_compiled() -> None:
+    """Drops the episode runners and jax's compiled executables. Each executable holds thousands of
+    memory mappings on the CPU, and a main job that kept all of them could reach the kernel's limit
+    (vm.max_map_count, 65,530 by default), where LLVM aborts the process mid-compile."""
+    _RUNNERS.clear()
+    jax.clear_caches()
 
 
 def trial_metrics(summary: dict, task: Task, world: World, within_m: float) -> dict:
@@ -364,11 +371,13 @@ def run_evaluation(config, out_dir: str | os.PathLike) -> dict:
 
     bench = make_bench(closed_loop_config(config), Path(out_dir))
     trained = train_contenders(bench)
+    release_compiled()  # training's executables are not needed again
     campus = campus_table(bench, trained)
     with timed(bench, "park_s"):
         park = park_cdf(bench, trained)
     with timed(bench, "adaptability_s"):  # fine_tune_s is part of it
         adapt = adaptability(bench, trained)
+    release_compiled()  # the extended run's episodes are longer: its runners are new
     with timed(bench, "extended_s"):
         extended = extended_run(bench, trained)
     bench.timings["total_s"] = time.time() - bench.timings.pop("start")
