@@ -111,3 +111,24 @@ def test_balancing_a_subset_keeps_the_dataset_size(lopsided_dataset):
     balanced, report = balance_dataset(lopsided_dataset, SPEC, BalanceConfig(clusters=4, max_triplets=1000))
     assert balanced.triplets.size == lopsided_dataset.triplets.size
     assert report["distinct_after"] <= 1000 and np.sum(report["pairs_before"]) == 1000
+
+
+def test_never_driven_clusters_give_the_avoided_squares_patches(lopsided_dataset):
+    """Classes 1 and 3 (the squares) are only ever avoided: their avoided patches, and only theirs,
+    become the never-driven views (label-free: from appearance clusters)."""
+    config = BalanceConfig(clusters=4, power=0.5, min_cell=20, undriven_max_share=0.02)
+    balanced, report = balance_dataset(lopsided_dataset, SPEC, config)
+    views = balanced.undriven
+    assert views.size > 0 and len(report["undriven_clusters"]) >= 1
+    x0, x1, y0, y1 = 1.6, 6.4, -1.2, 1.2  # square_world's square (demos start at the world origin)
+    m = 0.25  # half a patch: a patch centred this far inside is all square
+    xy = views.pose[:, :2]
+    inside = (xy[:, 0] > x0 + m) & (xy[:, 0] < x1 - m) & (xy[:, 1] > y0 + m) & (xy[:, 1] < y1 - m)
+    outside = (xy[:, 0] < x0 - m) | (xy[:, 0] > x1 + m) | (xy[:, 1] < y0 - m) | (xy[:, 1] > y1 + m)
+    assert inside.mean() > 0.9 and not outside.any()
+    t = lopsided_dataset.triplets
+    d = t.dissimilar_pose[:, :2]
+    in_square = (d[:, 0] > x0 + m) & (d[:, 0] < x1 - m) & (d[:, 1] > y0 + m) & (d[:, 1] < y1 - m)
+    assert inside.sum() > 0.8 * in_square.sum()  # most of the square's avoided patches are found
+    off = balance_dataset(lopsided_dataset, SPEC, BalanceConfig(clusters=4, power=0.5, min_cell=20))[0]
+    assert off.undriven.size == 0

@@ -146,3 +146,4 @@ def test_the_route_loss_alone_learns_the_demonstrated_order(tmp_path):
             per_class.setdefault(int(k), []).append(c[lp["pure"] & (lp["labels"] == k)])
     means = [float(np.mean(np.concatenate(per_class[k]))) for k in range(3)]
     assert means[0] < means[1] < means[2]
+

@@ -30,6 +30,7 @@ from vrlpap_jax.training import (
     l2_distance,
     train,
     triplet_loss,
+    undriven_loss,
 )
 
 REPO = Path(__file__).resolve().parents[1]
@@ -40,6 +41,7 @@ BF16_LOSS_TOL = 0.1  # relative
 OVERRIDES = ["train.vis_steps=100", "train.cost_steps=100", "train.steps_per_call=50",
              "train.checkpoint_every_steps=50", "train.learning_rate=0.003", "triplets.max_triples_per_demo=5000"]
 COSTS = [0.0, 1.0, 2.0]  # hidden demonstrator costs of the three procedural classes
+CAL = scaled_calibration(jackal_calibration(), 0.125)  # 160x90
 
 
 # --------------------------------------------------------------------------- losses
@@ -57,6 +59,16 @@ def test_cost_loss_hand_worked_sums_both_pairs():
     c_a, c_s, c_d = jnp.array([1.0, 0.0, 3.0]), jnp.array([2.0, 0.0, 0.0]), jnp.array([2.5, 5.0, 1.0])
     # max(1 - 2.5 + 1, 0) + max(2 - 2.5 + 1, 0) = 0 + 0.5; 0 + 0; max(3 - 1 + 1) + max(0 - 1 + 1) = 3 + 0.
     np.testing.assert_allclose(cost_loss(c_a, c_s, c_d, 1.0), [0.5, 0.0, 3.0], atol=LOSS_TOL)
+
+
+def test_undriven_loss_matches_a_loop_over_valid_pairs():
+    rng = np.random.default_rng(0)
+    c_d, c_u = rng.normal(size=7), rng.normal(size=5)
+    ok_d, ok_u = (rng.random(7) > 0.3).astype(np.float32), (rng.random(5) > 0.3).astype(np.float32)
+    pairs = [max(c_d[i] - c_u[j] + 0.5, 0.0) for i in range(7) for j in range(5) if ok_d[i] and ok_u[j]]
+    got = undriven_loss(jnp.asarray(c_d), jnp.asarray(ok_d), jnp.asarray(c_u), jnp.asarray(ok_u), 0.5)
+    np.testing.assert_allclose(got, np.mean(pairs), atol=LOSS_TOL)
+    assert float(undriven_loss(jnp.zeros(3), jnp.ones(3), jnp.full(2, 2.0), jnp.ones(2), 1.0)) == 0.0
 
 
 def test_l2_gradient_is_finite_at_zero_distance():
@@ -254,3 +266,25 @@ def test_sharded_training_on_4_devices_matches_1_device():
     np.testing.assert_allclose(out["4"]["loss"], out["1"]["loss"], rtol=SHARD_TOL)
     for a, b in zip(out["4"]["params"], out["1"]["params"], strict=True):
         np.testing.assert_allclose(a, b, rtol=1e-4, atol=1e-5)
+
+
+def test_the_undriven_loss_alone_puts_never_driven_ground_above_driven_ground(tmp_path):
+    """Class 2 is only ever the avoided square: ranked by L_u alone (no L_c, no route pairs), it
+    costs more than both classes that demos drive on."""
+    demos, worlds = preference_demos(CAL, procedural_class_tiles(3), [0.0, 1.0, 2.0], step_m=0.2)
+    config = load_config("tiny", ["train.balance.clusters=4", "train.balance.min_cell=20",
+                                  "train.balance.undriven_max_share=0.02", "train.undriven_weight=1.0",
+                                  "train.local_cost_weight=0", "train.vis_steps=100", "train.cost_steps=200",
+                                  "train.learning_rate=0.003", "train.progress=false"])
+    result = train(config, demos, tmp_path / "run")
+    cost_phase = [m for m in result.metrics if m["phase"] == "cost"]
+    assert cost_phase[-1]["loss_undriven"] < 0.5 * cost_phase[0]["loss_undriven"]
+    run = load_run(tmp_path / "run")
+    costs = {}
+    for world in worlds:
+        lp = labelled_patches(world, CAL, config.tiles.patch, num_views=12, seed=1)
+        c = np.asarray(jax.jit(run.cost)(run.params, lp["patches"]))
+        for k in np.unique(lp["labels"][lp["pure"]]):
+            costs.setdefault(int(k), []).append(c[lp["pure"] & (lp["labels"] == k)])
+    mean = {k: float(np.mean(np.concatenate(v))) for k, v in costs.items()}
+    assert mean[2] > max(mean[0], mean[1]), mean

@@ -15,6 +15,12 @@ balancing), power 0 gives every non-empty pair cell the same weight, whatever it
 subset is then resampled with replacement by these weights to the dataset's size, so the
 training step is unchanged. Cells with fewer than `min_cell` triplets keep their natural weight (w = 1
 per triplet), so a handful of stray triplets is not blown up.
+
+The same clusters say which ground no demo drives on (`undriven_max_share` >= 0): a cluster whose
+patches are (almost) only ever avoided is ground the people steered around wherever they met it,
+flower beds for instance. Its avoided patches become `TripletDataset.undriven`, and training ranks
+them above every driven patch (`train.undriven_weight`), not only above the patch they were an
+alternative to. Still label-free: it counts appearance clusters, not classes.
 """
 
 from __future__ import annotations
@@ -28,7 +34,7 @@ import numpy as np
 
 from vrlpap_jax.errors import ConfigError
 from vrlpap_jax.projection import PatchSpec, project_patches_from_frames
-from vrlpap_jax.triplets import TripletDataset, TripletSet
+from vrlpap_jax.triplets import TripletDataset, TripletSet, UndrivenViews
 
 log = logging.getLogger(__name__)
 
@@ -45,6 +51,10 @@ class BalanceConfig:
     max_triplets: int = 65_536  # uniform subset of the mined triplets that is clustered and resampled
     chunk: int = 4096  # patches cut per jitted call
     seed: int = 0
+    # Never-driven ground: the avoided patches of clusters whose patches are at most this share
+    # driven ones (and that hold >= min_cell avoided patches) become `TripletDataset.undriven`,
+    # which train.undriven_weight ranks above driven ground. < 0: off.
+    undriven_max_share: float = -1.0
 
 
 def patch_features(patches: jax.Array) -> jax.Array:
@@ -160,4 +170,19 @@ def balance_dataset(dataset: TripletDataset, spec: PatchSpec, config: BalanceCon
     log.info("balanced %d triplets over %d appearance clusters (effective sample size %.0f)", t.size, k,
              report["effective_samples"])
     balanced = TripletSet(*(np.asarray(a)[chosen] for a in t))
-    return dataclasses.replace(dataset, triplets=balanced), report
+    rows = undriven_rows(c_driven, c_avoided, k, config)
+    undriven = UndrivenViews(np.asarray(t.frame_a)[rows], np.asarray(t.dissimilar_pose, np.float32)[rows])
+    report["undriven_clusters"] = sorted({int(c) for c in c_avoided[rows]})
+    log.info("never-driven clusters %s: %d avoided patches", report["undriven_clusters"], undriven.size)
+    return dataclasses.replace(dataset, triplets=balanced, undriven=undriven), report
+
+
+def undriven_rows(c_driven: np.ndarray, c_avoided: np.ndarray, k: int, config: BalanceConfig) -> np.ndarray:
+    """(N,) whether each triplet's avoided patch lies in a cluster that demos (almost) never drive on."""
+    if config.undriven_max_share < 0:
+        return np.zeros(len(c_avoided), bool)
+    driven = np.bincount(c_driven, minlength=k)
+    avoided = np.bincount(c_avoided, minlength=k)
+    never = (driven <= config.undriven_max_share * (driven + avoided)) & (avoided >= config.min_cell)
+    return never[c_avoided]
+

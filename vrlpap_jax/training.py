@@ -52,7 +52,7 @@ from vrlpap_jax.models import (
     param_shapes,
 )
 from vrlpap_jax.projection import PatchSpec, project_patches_from_frames
-from vrlpap_jax.triplets import RoutePairs, TripletDataset
+from vrlpap_jax.triplets import RoutePairs, TripletDataset, UndrivenViews
 from vrlpap_jax.validate import Relation, above, at_least, checked, one_of
 
 PHASES = ("vis", "cost", "joint")
@@ -65,8 +65,9 @@ DISTANCE_EPS = 1e-12  # squared distances are floored here so the gradient of sq
          Relation("vis_steps", lambda t: t.vis_steps + t.cost_steps + t.joint_steps >= 1,
                   "at least one training step over vis_steps, cost_steps and joint_steps"),
          above(0, "learning_rate", "grad_clip_norm", "margin_vis", "margin_cost", "frame_scale"),
-         at_least(0.0, "weight_decay", "cost_weight", "local_cost_weight", "route_weight", "route_margin"),
-         at_least(1, "route_batch"),
+         at_least(0.0, "weight_decay", "cost_weight", "local_cost_weight", "route_weight", "route_margin",
+                  "undriven_weight"),
+         at_least(1, "route_batch", "undriven_batch"),
          one_of(("cosine", "constant"), "schedule"),
          one_of(("float32", "bfloat16"), "compute_dtype"))
 @dataclasses.dataclass(frozen=True)
@@ -90,6 +91,8 @@ class TrainConfig:
     route_weight: float = 0.0  # weight of the route ranking loss L_r within the cost loss (needs route pairs)
     route_margin: float = 1.0  # delta_r of L_r (cost per metre), scaled by each pair's far share
     route_batch: int = 32  # route pairs per gradient step
+    undriven_weight: float = 0.0  # weight of L_u: never-driven ground above driven (train.balance.undriven_max_share)
+    undriven_batch: int = 64  # never-driven patches per gradient step
     compute_dtype: str = "float32"  # "float32" or "bfloat16" (mixed precision: float32 master params)
     checkpoint_every_steps: int = 500  # save at least this often (and at every phase end)
     keep_checkpoints: int = 3  # orbax max_to_keep
@@ -112,6 +115,7 @@ class TrainData(NamedTuple):
     ground_pose: jax.Array  # (N, 3) float32
     dissimilar_pose: jax.Array  # (N, 3) float32
     routes: RoutePairs  # route pairs (R >= 1: a dataset without any carries one pair with no views)
+    undriven: UndrivenViews  # never-driven ground (U >= 0; U = 0: L_u is off)
 
 
 class TrainState(NamedTuple):
@@ -155,6 +159,15 @@ def route_costs(costs: jax.Array, seen: jax.Array, length: jax.Array) -> tuple[j
     return mean * length, jnp.all(count >= 0.5 * costs.shape[-1], axis=-1)
 
 
+def undriven_loss(c_driven: jax.Array, driven_ok: jax.Array, c_undriven: jax.Array, undriven_ok: jax.Array,
+                  margin: float) -> jax.Array:
+    """() L_u = mean over (driven i, never-driven j) of max(c_i - c_j + margin, 0): ground no demo
+    drives on costs more than every ground a demo drives on. *_ok: (N,) / (U,) masks."""
+    pair = driven_ok[:, None] * undriven_ok[None, :]
+    hinge = jax.nn.relu(c_driven[:, None] - c_undriven[None, :] + margin)
+    return jnp.sum(pair * hinge) / jnp.maximum(jnp.sum(pair), 1.0)
+
+
 def route_loss(route_cost: jax.Array, length: jax.Array, far_share: jax.Array, margin: float) -> jax.Array:
     """(R,) L_r = max((C_stretch - C_shortcut) / len_shortcut + margin * far_share, 0): the driven
     stretch must cost less than its shortcut, by a margin that grows with how far the shortcut leaves it."""
@@ -192,7 +205,7 @@ def device_data(dataset: TripletDataset, mesh: Mesh) -> TrainData:
                             np.zeros((1,), np.float32))
     host = TrainData(dataset.frames, dataset.frame_poses.astype(np.float32), dataset.frame_camera.astype(np.int32),
                      jax.tree.map(np.asarray, stack_cameras([c.camera() for c in dataset.calibrations])),
-                     t.frame_a, t.frame_s, t.ground_pose, t.dissimilar_pose, routes)
+                     t.frame_a, t.frame_s, t.ground_pose, t.dissimilar_pose, routes, dataset.undriven)
     return replicate(host, mesh)
 
 
@@ -234,6 +247,12 @@ def cut_route_batch(data: TrainData, key: jax.Array, batch: int, spec: PatchSpec
     patches, validity = cut_views(data, jnp.maximum(frame, 0).reshape(-1), r.pose[index].reshape(-1, 3), spec)
     seen = (frame >= 0) & (validity.reshape(frame.shape) >= spec.min_validity)
     return patches.reshape(*frame.shape, *patches.shape[1:]), seen, r.length[index], r.far_share[index]
+
+
+def cut_undriven_batch(data: TrainData, key: jax.Array, batch: int, spec: PatchSpec) -> tuple[jax.Array, jax.Array]:
+    """A random batch of never-driven patches (B, S, S, 3) and their validity (B,)."""
+    index = jax.random.randint(key, (batch,), 0, data.undriven.frame.shape[0])
+    return cut_views(data, data.undriven.frame[index], data.undriven.pose[index], spec)
 
 
 def cut_batch(data: TrainData, indices: jax.Array, spec: PatchSpec) -> tuple[jax.Array, jax.Array]:
@@ -293,9 +312,11 @@ def route_losses(fns: ModelFunctions, compute: Params, route_batch: tuple, phase
 
 
 def batch_losses(fns: ModelFunctions, params: Params, patches: jax.Array, validity: jax.Array, phase: str,
-                 config: TrainConfig, min_validity: float, route_batch: tuple | None = None) -> tuple[jax.Array, dict]:
+                 config: TrainConfig, min_validity: float, route_batch: tuple | None = None,
+                 undriven_batch: tuple | None = None) -> tuple[jax.Array, dict]:
     """Scalar loss of a batch of triplet patches (B, 3, S, S, 3) and its metrics; with a route batch
-    the cost loss is local_cost_weight * L_c + route_weight * L_r.
+    the cost loss is local_cost_weight * L_c + route_weight * L_r, with a batch of never-driven
+    patches (U, S, S, 3) and their validity (U,) it adds undriven_weight * L_u.
 
     Triplets with any patch below min_validity (rare: mining checked them) are masked out.
     """
@@ -314,6 +335,14 @@ def batch_losses(fns: ModelFunctions, params: Params, patches: jax.Array, validi
     if route_batch is not None:
         mean_r, route_metrics = route_losses(fns, compute, route_batch, phase, config)
         cost_term = cost_term + config.route_weight * mean_r
+    if undriven_batch is not None:
+        u_patches, u_validity = undriven_batch
+        phi_u = fns.embed(compute, u_patches)
+        c_u = fns.cost_of_embedding(compute, jax.lax.stop_gradient(phi_u) if phase == "cost" else phi_u)
+        mean_u = undriven_loss(costs[:, 0], mask, c_u, (u_validity >= min_validity).astype(jnp.float32),
+                               config.margin_cost)
+        cost_term = cost_term + config.undriven_weight * mean_u
+        route_metrics = {**route_metrics, "loss_undriven": mean_u}
     loss = {"vis": mean_vis, "cost": cost_term, "joint": mean_vis + config.cost_weight * cost_term}[phase]
     metrics = {**route_metrics,
         "loss": loss, "loss_vis": mean_vis, "loss_cost": mean_c, "valid_fraction": jnp.mean(mask),
@@ -340,10 +369,12 @@ def make_train_call(fns: ModelFunctions, spec: PatchSpec, config: TrainConfig, p
         patches, validity = cut_batch(data, indices, spec)
         routes = cut_route_batch(data, jax.random.fold_in(key, 1), config.route_batch, spec) \
             if phase != "vis" and config.route_weight > 0 else None
+        undriven = cut_undriven_batch(data, jax.random.fold_in(key, 2), config.undriven_batch, spec) \
+            if phase != "vis" and config.undriven_weight > 0 and data.undriven.frame.shape[0] else None
 
         def loss_fn(trainable):
             return batch_losses(fns, {**state.params, **trainable}, patches, validity, phase, config,
-                                spec.min_validity, routes)
+                                spec.min_validity, routes, undriven)
 
         grads, metrics = jax.grad(loss_fn, has_aux=True)(trainable_part(state.params, phase))
         updates, opt_state = optimizer.update(grads, state.opt_state, trainable_part(state.params, phase))

@@ -146,6 +146,22 @@ def no_route_pairs(points: int = 2, views: int = 1) -> RoutePairs:
                       np.zeros((0, 2), np.float32), np.zeros((0,), np.float32))
 
 
+class UndrivenViews(NamedTuple):
+    """Avoided patches whose appearance cluster no demo drives on (`vrlpap_jax.balance`), as views:
+    frame (U,) int32 into the dataset's frames, pose (U, 3) float32 of the ground in that frame's demo."""
+
+    frame: np.ndarray
+    pose: np.ndarray
+
+    @property
+    def size(self) -> int:
+        return len(self.frame)
+
+
+def no_undriven_views() -> UndrivenViews:
+    return UndrivenViews(np.zeros((0,), np.int32), np.zeros((0, 3), np.float32))
+
+
 @dataclasses.dataclass(frozen=True)
 class TripletDataset:
     """Everything a training step needs, host side (NumPy); `vrlpap_jax.training` puts it on device.
@@ -162,6 +178,7 @@ class TripletDataset:
     reports: tuple[MiningReport, ...]
     frame_demo: np.ndarray  # (F,) int32: which kept demo each frame came from (for held-out splits)
     routes: RoutePairs = no_route_pairs()  # route pairs (TripletConfig.route_pairs_per_demo), frames global
+    undriven: UndrivenViews = no_undriven_views()  # never-driven ground (train.balance.undriven)
 
 
 # --------------------------------------------------------------------------- geometry

@@ -128,6 +128,18 @@ def triplet_classes(dataset, demos: Sequence, worlds: dict, class_names: Sequenc
     return TripletClasses(tuple(class_names), driven, avoided, driven_xy, avoided_xy, demo_of, worst)
 
 
+def undriven_view_classes(dataset, demos: Sequence, worlds: dict, class_names: Sequence[str]) -> dict[str, int]:
+    """How many of the never-driven views (`TripletDataset.undriven`, label-free) lie on each class."""
+    from vrlpap_jax.triplets import TripletSet
+
+    u = dataset.undriven
+    if not u.size:
+        return {}
+    views = dataclasses.replace(dataset, triplets=TripletSet(u.frame, u.frame, u.pose, u.pose))
+    classes, counts = np.unique(triplet_classes(views, demos, worlds, class_names).avoided, return_counts=True)
+    return {class_names[c]: int(n) for c, n in zip(classes, counts, strict=True)}
+
+
 def distinct_locations(xy: np.ndarray, classes: np.ndarray, num_classes: int, cell_m: float = 0.4) -> np.ndarray:
     """(C,) number of distinct patch-sized ground cells (cell_m) per class among the points (N, 2)."""
     cells = np.floor(np.asarray(xy) / cell_m).astype(np.int64)
@@ -356,6 +368,7 @@ def diagnose_variant(config, demos, worlds, out: Path, settings: DiagnosisSettin
     teaching["demos_kept"] = int(sum(r.kept for r in dataset.reports))
     teaching["demos"] = len(dataset.reports)
     teaching["discarded"] = {r.name: r.reason for r in dataset.reports if not r.kept}
+    teaching["undriven_views"] = undriven_view_classes(dataset, demos, worlds, class_names)
     progress(f"{out.name}: {tc.driven.size:,} triplets from {teaching['demos_kept']}/{len(demos)} demos; training")
     t1 = time.time()
     run_dir = out / "run"
@@ -432,8 +445,11 @@ def summary_markdown(results: dict) -> str:
                          f"{lr['never_driven_dearer']} | {r['timings_s']['training']:.0f} |")
     for name, r in results.items():
         t, lr = r["teaching"], r["learning"]
-        lines += ["", f"## {name}", "", f"Overrides: `{' '.join(r['overrides']) or '(none)'}`", "",
-                  "| class | driven patches | avoided patches | driven triplets | avoided triplets | demo driving s |",
+        lines += ["", f"## {name}", "", f"Overrides: `{' '.join(r['overrides']) or '(none)'}`", ""]
+        if t.get("undriven_views"):
+            lines += ["Never-driven views (label-free clusters) by class: "
+                      + ", ".join(f"{k} {v}" for k, v in t["undriven_views"].items()), ""]
+        lines += ["| class | driven patches | avoided patches | driven triplets | avoided triplets | demo driving s |",
                   "|---|---|---|---|---|---|"]
         for i, n in enumerate(t["class_names"]):
             lines.append(f"| {n} | {t['driven_patches'][i]} | {t['avoided_patches'][i]} | "
