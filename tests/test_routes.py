@@ -3,7 +3,6 @@ patch projection, the route loss against a loop, and the dataset's frame bookkee
 
 import dataclasses
 
-import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
@@ -126,7 +125,7 @@ def test_route_loss_matches_a_loop():
 
 def test_the_route_loss_alone_learns_the_demonstrated_order(tmp_path):
     from vrlpap_jax.inference import load_run
-    from vrlpap_jax.testing import labelled_patches
+    from vrlpap_jax.testing import class_mean_costs
     from vrlpap_jax.training import train
 
     costs = [0.0, 1.0, 2.0]
@@ -137,13 +136,6 @@ def test_the_route_loss_alone_learns_the_demonstrated_order(tmp_path):
     result = train(config, demos, tmp_path / "run")
     last = result.metrics[-1]
     assert last["phase"] == "cost" and last["route_order"] > 0.9 and last["route_valid_fraction"] == 1.0
-    run = load_run(tmp_path / "run")
-    per_class = {}
-    for world in worlds:
-        lp = labelled_patches(world, CAL, config.tiles.patch, num_views=12, seed=1)
-        c = np.asarray(jax.jit(run.cost)(run.params, lp["patches"]))
-        for k in np.unique(lp["labels"][lp["pure"]]):
-            per_class.setdefault(int(k), []).append(c[lp["pure"] & (lp["labels"] == k)])
-    means = [float(np.mean(np.concatenate(per_class[k]))) for k in range(3)]
+    means = class_mean_costs(load_run(tmp_path / "run"), worlds, CAL, config.tiles.patch)
     assert means[0] < means[1] < means[2]
 

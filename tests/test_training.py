@@ -22,7 +22,7 @@ from vrlpap_jax.inference import load_run
 from vrlpap_jax.io.demo import write_demo
 from vrlpap_jax.io.images import write_image
 from vrlpap_jax.models import init_params, model_functions
-from vrlpap_jax.testing import labelled_patches, preference_demos, procedural_class_tiles
+from vrlpap_jax.testing import class_mean_costs, preference_demos, procedural_class_tiles
 from vrlpap_jax.training import (
     Progress,
     batch_losses,
@@ -113,14 +113,7 @@ def test_training_learns_the_demonstrated_preferences(run, setup):
     first, last = run.metrics[0], run.metrics[-1]
     assert last["loss_vis"] < first["loss_vis"]
     assert last["cost_order"] > 0.8
-    loaded = load_run(run.run_dir)
-    per_class = {}
-    for world in worlds:
-        lp = labelled_patches(world, cal, config.tiles.patch, num_views=12, seed=1)
-        costs = np.asarray(jax.jit(loaded.cost)(loaded.params, lp["patches"]))
-        for c in np.unique(lp["labels"][lp["pure"]]):
-            per_class.setdefault(int(c), []).append(costs[lp["pure"] & (lp["labels"] == c)])
-    means = [np.mean(np.concatenate(per_class[c])) for c in range(3)]
+    means = class_mean_costs(load_run(run.run_dir), worlds, cal, config.tiles.patch)
     assert means[0] < means[2] and means[1] < means[2]
 
 
@@ -279,12 +272,5 @@ def test_the_undriven_loss_alone_puts_never_driven_ground_above_driven_ground(tm
     result = train(config, demos, tmp_path / "run")
     cost_phase = [m for m in result.metrics if m["phase"] == "cost"]
     assert cost_phase[-1]["loss_undriven"] < 0.5 * cost_phase[0]["loss_undriven"]
-    run = load_run(tmp_path / "run")
-    costs = {}
-    for world in worlds:
-        lp = labelled_patches(world, CAL, config.tiles.patch, num_views=12, seed=1)
-        c = np.asarray(jax.jit(run.cost)(run.params, lp["patches"]))
-        for k in np.unique(lp["labels"][lp["pure"]]):
-            costs.setdefault(int(k), []).append(c[lp["pure"] & (lp["labels"] == k)])
-    mean = {k: float(np.mean(np.concatenate(v))) for k, v in costs.items()}
+    mean = class_mean_costs(load_run(tmp_path / "run"), worlds, CAL, config.tiles.patch)
     assert mean[2] > max(mean[0], mean[1]), mean

@@ -151,6 +151,19 @@ def preference_demos(calibration: Calibration, class_tiles, costs: Sequence[floa
     return demos, worlds
 
 
+def class_mean_costs(run, worlds: Sequence[World], calibration: Calibration, spec: PatchSpec, num_views: int = 12,
+                     seed: int = 1) -> dict[int, float]:
+    """{class id: mean learned cost} of a loaded run over the pure patches of rendered views of `worlds`."""
+    cost = jax.jit(run.cost)
+    per_class: dict[int, list] = {}
+    for world in worlds:
+        lp = labelled_patches(world, calibration, spec, num_views=num_views, seed=seed)
+        c = np.asarray(cost(run.params, lp["patches"]))
+        for k in np.unique(lp["labels"][lp["pure"]]):
+            per_class.setdefault(int(k), []).append(c[lp["pure"] & (lp["labels"] == k)])
+    return {k: float(np.mean(np.concatenate(v))) for k, v in sorted(per_class.items())}
+
+
 def labelled_patches(world: World, calibration: Calibration, spec: PatchSpec, num_views: int, seed: int = 0,
                      per_view: int = 32) -> dict[str, np.ndarray]:
     """Patches cut from rendered views of `world` at random robot poses, with ground-truth labels.
