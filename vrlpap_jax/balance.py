@@ -173,7 +173,8 @@ def balance_dataset(dataset: TripletDataset, spec: PatchSpec, config: BalanceCon
     rows = undriven_rows(c_driven, c_avoided, k, config)
     undriven = UndrivenViews(np.asarray(t.frame_a)[rows], np.asarray(t.dissimilar_pose, np.float32)[rows])
     report["undriven_clusters"] = sorted({int(c) for c in c_avoided[rows]})
-    log.info("never-driven clusters %s: %d avoided patches", report["undriven_clusters"], undriven.size)
+    if config.undriven_max_share >= 0:
+        log.info("never-driven clusters %s: %d avoided patches", report["undriven_clusters"], undriven.size)
     return dataclasses.replace(dataset, triplets=balanced, undriven=undriven), report
 
 
@@ -185,4 +186,3 @@ def undriven_rows(c_driven: np.ndarray, c_avoided: np.ndarray, k: int, config: B
     avoided = np.bincount(c_avoided, minlength=k)
     never = (driven <= config.undriven_max_share * (driven + avoided)) & (avoided >= config.min_cell)
     return never[c_avoided]
-

@@ -331,9 +331,9 @@ def batch_losses(fns: ModelFunctions, params: Params, patches: jax.Array, validi
     l_c = cost_loss(costs[:, 0], costs[:, 1], costs[:, 2], config.margin_cost)
     mean_vis = jnp.sum(mask * l_vis) / count
     mean_c = jnp.sum(mask * l_c) / count
-    cost_term, route_metrics = config.local_cost_weight * mean_c, {}
+    cost_term, extra_metrics = config.local_cost_weight * mean_c, {}
     if route_batch is not None:
-        mean_r, route_metrics = route_losses(fns, compute, route_batch, phase, config)
+        mean_r, extra_metrics = route_losses(fns, compute, route_batch, phase, config)
         cost_term = cost_term + config.route_weight * mean_r
     if undriven_batch is not None:
         u_patches, u_validity = undriven_batch
@@ -342,9 +342,9 @@ def batch_losses(fns: ModelFunctions, params: Params, patches: jax.Array, validi
         mean_u = undriven_loss(costs[:, 0], mask, c_u, (u_validity >= min_validity).astype(jnp.float32),
                                config.margin_cost)
         cost_term = cost_term + config.undriven_weight * mean_u
-        route_metrics = {**route_metrics, "loss_undriven": mean_u}
+        extra_metrics = {**extra_metrics, "loss_undriven": mean_u}
     loss = {"vis": mean_vis, "cost": cost_term, "joint": mean_vis + config.cost_weight * cost_term}[phase]
-    metrics = {**route_metrics,
+    metrics = {**extra_metrics,
         "loss": loss, "loss_vis": mean_vis, "loss_cost": mean_c, "valid_fraction": jnp.mean(mask),
         # Share of triplets already ordered: d(a, s) < d(a, d), and c_a, c_s < c_d.
         "vis_order": jnp.sum(mask * (l2_distance(phi[:, 0], phi[:, 1]) < l2_distance(phi[:, 0], phi[:, 2]))) / count,

@@ -178,7 +178,7 @@ class TripletDataset:
     reports: tuple[MiningReport, ...]
     frame_demo: np.ndarray  # (F,) int32: which kept demo each frame came from (for held-out splits)
     routes: RoutePairs = no_route_pairs()  # route pairs (TripletConfig.route_pairs_per_demo), frames global
-    undriven: UndrivenViews = no_undriven_views()  # never-driven ground (train.balance.undriven)
+    undriven: UndrivenViews = no_undriven_views()  # never-driven ground (train.balance.undriven_max_share)
 
 
 # --------------------------------------------------------------------------- geometry

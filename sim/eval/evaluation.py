@@ -246,7 +246,7 @@ def task_inputs(bench: Bench, world: World, contender: Contender, tasks: list[Ta
 
 
 def run_batch(bench: Bench, world: World, planner, params, inputs: EpisodeInputs, seconds: float) -> list[dict]:
-    """Every episode of batched inputs in one jitted vmap; their summaries (`episode_summary`) in order."""
+    """Every episode of batched inputs in one jitted call (`run_episodes`); their summaries in order."""
     runner = episode_runner(bench.sim, planner, episode_spec(bench.config, seconds))
     logs = jax.device_get(runner(world, params, inputs))
     return [episode_summary(jax.tree.map(lambda x, b=b: x[b], logs)) for b in range(len(inputs.start))]
