@@ -2,7 +2,7 @@
 
     python -m bench.validation_check --run RUN --out DIR [--config default] [--world-seed 4242]
         [--texture-seed 3] [--experiments campus,park,extended] [--planners vrlpap,pure_geometric,...]
-        [--weights 8,16] [--carrots 2,4,8] [--max-seconds S] [--set FIELD=VALUE ...]
+        [--weights 8,16] [--carrots 2,4,8] [--route-weights 0,1,4] [--max-seconds S] [--set FIELD=VALUE ...]
 
 Drives the main job's campus trajectories (Table 1), park trajectories and extended lap
 (`sim.eval.evaluation.driving_experiment`: same tasks, trials, operator, keys and metrics) with a
@@ -10,7 +10,9 @@ trained run and the geometric baselines, in worlds of `--world-seed` with the te
 `--texture-seed`. The defaults are the validation worlds (seed 4242, texture seed 3): neither a
 training nor an evaluation world, nor their textures, so settings chosen here are chosen without the
 evaluation trajectories. `--weights` runs VRL-PAP once per planner.weight_preference, `--carrots`
-every planner once per eval.carrot_m (the carrot is an episode input, so carrots share a compile).
+every planner once per eval.carrot_m, `--route-weights` VRL-PAP once per eval.route.terrain_weight
+(its route over its own cost of the site map; carrots and routes are episode inputs, so they share
+a compile).
 
 One difference from the main job: the cost calibration (median and spread over typical ground,
 `calibrated_cost_fn`) is taken over tiles of the validation campus world instead of the training
@@ -40,6 +42,7 @@ def parse_arguments(argv=None) -> argparse.Namespace:
     p.add_argument("--planners", default="vrlpap,annotated_geometric,pure_geometric")
     p.add_argument("--weights", default=None, help="VRL-PAP's planner.weight_preference values, comma-separated")
     p.add_argument("--carrots", default=None, help="eval.carrot_m values, comma-separated")
+    p.add_argument("--route-weights", default=None, help="VRL-PAP's eval.route.terrain_weight values, comma-separated")
     p.add_argument("--max-seconds", type=float, default=None,
                    help="cap on every episode's time (a smoke test; the tasks stay the main job's)")
     p.add_argument("--set", action="append", default=[], metavar="FIELD=VALUE", help="config override (repeatable)")
@@ -70,7 +73,6 @@ def main(argv=None) -> int:
     from sim.eval.episode import closed_loop_config, concat_inputs
     from sim.eval.evaluation import (
         Contender,
-        calibrated_cost_fn,
         cost_statistics,
         driving_experiment,
         eval_world,
@@ -84,7 +86,6 @@ def main(argv=None) -> int:
     from sim.world.render import base_from_camera_of, camera_rays, render_rays
     from vrlpap_jax.calibration import calibration_from_config
     from vrlpap_jax.inference import load_run
-    from vrlpap_jax.planner import make_planner
     from vrlpap_jax.projection import tile_frame
 
     overrides = [f"eval.texture_seed={args.texture_seed}", *args.set]
@@ -102,49 +103,84 @@ def main(argv=None) -> int:
     run = load_run(args.run)
     stats = cost_statistics(run.cost, run.params, np.concatenate(tiles))
 
-    # Settings that share a planner (and its params) share one batch: every carrot, and both geometric baselines.
-    geometric = make_planner(config.planner, None, None, config.tiles)
-    carrots = floats(args.carrots, config.eval.carrot_m)
-    groups = []  # (planner, params, [(name, weight, carrot, route)])
-    for name in args.planners.split(","):
-        if name == "vrlpap":
-            for w in floats(args.weights, config.planner.weight_preference):
-                settings = dataclasses.replace(config.planner, weight_preference=w)
-                planner = make_planner(settings, bench.camera, calibrated_cost_fn(run.cost, settings.uncertainty_cost),
-                                       config.tiles)
-                groups.append((planner, {"model": run.params, **stats}, [(name, w, c, "occupancy") for c in carrots]))
-        else:
-            route = "annotated" if name == "annotated_geometric" else "occupancy"
-            if not groups or groups[-1][0] is not geometric:
-                groups.append((geometric, None, []))
-            groups[-1][2].extend((name, None, c, route) for c in carrots)
-
+    groups = planner_groups(args, config, bench.camera, run, stats)
     summary, t0 = [], time.time()
     for experiment in args.experiments.split(","):
         world, tasks, trials, seconds = driving_experiment(config, experiment, args.world_seed)
         seconds = seconds if args.max_seconds is None else min(seconds, args.max_seconds)
-        routes = {route for _, _, settings in groups for *_, route in settings}
-        guides = {route: task_guides(world, route, tasks, config) for route in routes}  # one plan per route kind
+        guides = {}  # one plan per route kind and route weight (the site cost is the same for every VRL-PAP weight)
         for planner, params, settings in groups:
-            inputs = [task_inputs(bench, world, Contender(name, planner, params, carrot_m=carrot, route=route), tasks,
-                                  trials, bench.keys[experiment], guides[route])[0]
-                      for name, _, carrot, route in settings]
+            inputs = []
+            for s in settings:
+                contender = Contender(s.name, planner, params, carrot_m=s.carrot, route=s.route)
+                key = (s.route, planner.geometric, s.route_weight)
+                if key not in guides:
+                    routed = config if s.route_weight is None else with_route_weight(config, s.route_weight)
+                    guides[key] = task_guides(world, contender, tasks, routed)
+                inputs.append(task_inputs(bench, world, contender, tasks, trials, bench.keys[experiment],
+                                          guides[key])[0])
             runs = run_batch(bench, world, planner, params, concat_inputs(inputs), seconds)
             per_setting = len(tasks) * trials
-            for j, (name, weight, carrot, _) in enumerate(settings):
+            for j, s in enumerate(settings):
                 mine = runs[j * per_setting:(j + 1) * per_setting]
                 rows = [trial_metrics(mine[i * trials + k], task, world, config.eval.within_m)
                         for i, task in enumerate(tasks) for k in range(trials)]
-                summary.append({"planner": name, "weight_preference": weight, "carrot_m": carrot,
-                                **summary_row(experiment, mine, rows)})
-                r = summary[-1]
-                print(f"{experiment:9s} {name:20s} w {weight!s:5s} carrot {carrot:g}  Hausdorff "
-                      f"{r['hausdorff_m']:6.2f}  off-path {r['off_path_s']:5.1f} s  within 1 m "
-                      f"{r['within_1m_fraction']:.2f}  interventions/trial {r['interventions_per_trial']:.2f}  "
-                      f"{r['intervention_reasons']}  reached {r['reached']:.2f}  ({time.time() - t0:.0f} s)",
-                      flush=True)
+                summary.append({"planner": s.name, "weight_preference": s.weight, "carrot_m": s.carrot,
+                                "route_weight": s.route_weight, **summary_row(experiment, mine, rows)})
+                print_row(summary[-1], time.time() - t0)
             (args.out / "validation.json").write_text(json.dumps(record(args, stats, summary), indent=2))
     return 0
+
+
+@dataclasses.dataclass(frozen=True)
+class Setting:
+    """One planner setting of a batch: name, weight_preference (None: geometric), carrot, route kind,
+    eval.route.terrain_weight (None: geometric, no site cost)."""
+
+    name: str
+    weight: float | None
+    carrot: float
+    route: str
+    route_weight: float | None
+
+
+def planner_groups(args, config, camera, run, stats) -> list[tuple]:
+    """[(planner, params, [Setting])]: settings that share a planner (and its params) share one batch,
+    every carrot and route weight of it, and both geometric baselines."""
+    from sim.eval.evaluation import calibrated_cost_fn
+    from vrlpap_jax.planner import make_planner
+
+    geometric = make_planner(config.planner, None, None, config.tiles)
+    carrots = floats(args.carrots, config.eval.carrot_m)
+    route_weights = floats(args.route_weights, config.eval.route.terrain_weight)
+    groups = []
+    for name in args.planners.split(","):
+        if name == "vrlpap":
+            for w in floats(args.weights, config.planner.weight_preference):
+                settings = dataclasses.replace(config.planner, weight_preference=w)
+                planner = make_planner(settings, camera, calibrated_cost_fn(run.cost, settings.uncertainty_cost),
+                                       config.tiles)
+                groups.append((planner, {"model": run.params, **stats},
+                               [Setting(name, w, c, "occupancy", r) for c in carrots for r in route_weights]))
+        else:
+            route = "annotated" if name == "annotated_geometric" else "occupancy"
+            if not groups or groups[-1][0] is not geometric:
+                groups.append((geometric, None, []))
+            groups[-1][2].extend(Setting(name, None, c, route, None) for c in carrots)
+    return groups
+
+
+def print_row(r: dict, elapsed_s: float) -> None:
+    print(f"{r['experiment']:9s} {r['planner']:20s} w {r['weight_preference']!s:5s} carrot {r['carrot_m']:g} "
+          f"route w {r['route_weight']!s:5s} Hausdorff {r['hausdorff_m']:6.2f}  off-path {r['off_path_s']:5.1f} s  "
+          f"within 1 m {r['within_1m_fraction']:.2f}  interventions/trial {r['interventions_per_trial']:.2f}  "
+          f"{r['intervention_reasons']}  reached {r['reached']:.2f}  ({elapsed_s:.0f} s)", flush=True)
+
+
+def with_route_weight(config, weight: float):
+    """config with eval.route.terrain_weight = weight."""
+    route = dataclasses.replace(config.eval.route, terrain_weight=weight)
+    return dataclasses.replace(config, eval=dataclasses.replace(config.eval, route=route))
 
 
 def record(args, stats: dict, summary: list[dict]) -> dict:

@@ -157,13 +157,22 @@ def path_cost(grid: CostGrid, points: np.ndarray, step_m: float = 0.02) -> float
     return float(np.sum(grid.cost_at(mid) * seg))
 
 
-def _shortcut(points: np.ndarray, grid: CostGrid, max_skip: int = 80, step_m: float | None = None) -> np.ndarray:
+def string_pull(points: np.ndarray, grid: CostGrid, max_skip: int = 80, step_m: float | None = None,
+                fine_path: bool = False) -> np.ndarray:
     """String pulling: replaces stretches of the grid path by straight segments wherever the segment
     crosses no forbidden cell and costs no more than the stretch it replaces (so the route keeps
-    to the same terrain but loses the 8-connected grid's 45-degree staircase)."""
+    to the same terrain but loses the 8-connected grid's 45-degree staircase). Shortcuts are sampled
+    every step_m; the path's own segments at their midpoints, or every step_m too with fine_path
+    (for coarse cells, where a segment's midpoint lies on the border of two cells)."""
     step_m = 0.5 * grid.cell_m if step_m is None else step_m
     seg = np.linalg.norm(np.diff(points, axis=0), axis=1)
-    cell_cost = grid.cost_at(0.5 * (points[1:] + points[:-1])) * seg
+    if fine_path:
+        cell_cost = np.array([np.mean(grid.cost_at(p + ((np.arange(k) + 0.5) / k)[:, None] * (q - p))) * length
+                              for p, q, length, k in zip(points[:-1], points[1:], seg,
+                                                         np.maximum(1, np.ceil(seg / step_m)).astype(int),
+                                                         strict=True)])
+    else:
+        cell_cost = grid.cost_at(0.5 * (points[1:] + points[:-1])) * seg
     along = np.concatenate([[0.0], np.cumsum(cell_cost)])  # path cost from the start to each point
     out = [points[0]]
     i, n = 0, len(points) - 1
@@ -188,7 +197,7 @@ def plan_route(grid: CostGrid, start_xy, goal_xy, spacing_m: float = 0.1,
                graph: scipy.sparse.csr_matrix | None = None) -> PlannedRoute | None:
     """Cheapest route from start to goal under the hidden costs, or None if the goal is unreachable
     (or either end is forbidden). Dijkstra on the 8-connected grid, then string-pulled
-    (`_shortcut`: never costlier, never through forbidden cells) and resampled every spacing_m."""
+    (`string_pull`: never costlier, never through forbidden cells) and resampled every spacing_m."""
     start_xy, goal_xy = np.asarray(start_xy, float), np.asarray(goal_xy, float)
     if grid.forbidden_at(start_xy) or grid.forbidden_at(goal_xy):
         return None
@@ -206,7 +215,7 @@ def plan_route(grid: CostGrid, start_xy, goal_xy, spacing_m: float = 0.1,
     cells = grid.origin_m + (np.stack([c, r], -1) + 0.5) * grid.cell_m
     raw = np.concatenate([start_xy[None], cells[1:-1], goal_xy[None]]) if len(cells) > 2 else np.stack(
         [start_xy, goal_xy])
-    points = resample_polyline(_shortcut(raw, grid), spacing_m)
+    points = resample_polyline(string_pull(raw, grid), spacing_m)
     return PlannedRoute(points=points, cost=path_cost(grid, points), length_m=polyline_length(points))
 
 

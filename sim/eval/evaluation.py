@@ -57,7 +57,8 @@ from sim.eval.episode import (
     run_episodes,
 )
 from sim.eval.metrics import avoided_classes, driven_metrics, driven_off_path_seconds, within_fraction
-from sim.eval.route import occupancy_graph, route_through, shortest_route
+from sim.eval.route import occupancy_router, route_through, shortest_route
+from sim.eval.site_map import render_orthophoto
 from sim.world import env
 from sim.world.worlds import WORLD_NAMES, World, make_world, terrain_at, world_class_names
 from vrlpap_jax.calibration import calibration_from_config
@@ -67,6 +68,7 @@ from vrlpap_jax.geometry import points_every, polyline_length
 from vrlpap_jax.io.atomic import atomic_write_text
 from vrlpap_jax.planner import make_planner
 from vrlpap_jax.projection import TileSpec, tile_frame
+from vrlpap_jax.site_map import cost_map
 
 PLANNERS = ("vrlpap", "segmentation", "annotated_geometric", "pure_geometric")
 TABLE_METRICS = ("hausdorff_m", "hausdorff_max_m", "off_path_s", "interventions")
@@ -204,16 +206,33 @@ def contenders(config, camera, vrlpap_run, segmentation, tiles: np.ndarray) -> d
     return out
 
 
-def task_guides(world: World, route: str, tasks: list[Task], config) -> list[np.ndarray]:
+def task_guides(world: World, contender: Contender, tasks: list[Task], config) -> list[np.ndarray]:
     """Each task's global route from its start through its goals: over the occupancy grid (no terrain
-    annotation, sim.eval.route) or the annotated navigation graph (the annotated baseline)."""
-    if route == "annotated":
-        nodes, adjacency = navigation_graph(world)
-    else:
-        nodes, adjacency = occupancy_graph(world, config.eval.route)
+    annotation, sim.eval.route; weighed by the contender's own cost of the site map where it has a
+    cost and eval.route.terrain_weight > 0) or the annotated navigation graph (the annotated baseline)."""
     spacing = config.eval.route.spacing_m
-    return [route_through(lambda a, b: shortest_route(nodes, adjacency, a, b, spacing), t.start[:2], t.goals)
-            for t in tasks]
+    if contender.route == "annotated":
+        nodes, adjacency = navigation_graph(world)
+
+        def route(a, b):
+            return shortest_route(nodes, adjacency, a, b, spacing)
+    else:
+        route = occupancy_router(world, config.eval.route, site_cost(world, contender, config))
+    return [route_through(route, t.start[:2], t.goals) for t in tasks]
+
+
+def site_cost(world: World, contender: Contender, config):
+    """The contender's own cost of each free cell of the route grid, from an orthophoto of the world
+    (`sim.eval.site_map`); None for a planner without a terrain cost."""
+    planner, patch = contender.planner, config.tiles.patch
+    if planner.geometric:
+        return None
+
+    def cost(mask: np.ndarray, centres: np.ndarray) -> np.ndarray:
+        photo = render_orthophoto(world, patch.resolution_m / patch.supersample, config.sim.render)
+        return cost_map(photo, centres, mask, patch, planner.cost_fn, contender.params)
+
+    return cost
 
 
 @dataclasses.dataclass
@@ -237,7 +256,7 @@ def task_inputs(bench: Bench, world: World, contender: Contender, tasks: list[Ta
     if contender.carrot_m is None:
         guides = None
     elif guides is None:
-        guides = task_guides(world, contender.route, tasks, bench.config)
+        guides = task_guides(world, contender, tasks, bench.config)
     pick = [(i, t) for i, t in enumerate(tasks) for _ in range(trials)]
     inputs = episode_inputs([t.start for _, t in pick], [t.goals for _, t in pick], [t.reference for _, t in pick],
                             jax.random.split(key, len(pick)),

@@ -4,7 +4,10 @@ Three planners (VRL-PAP, pure geometric, segmentation) get a route over a coarse
 of the world's obstacles, with no terrain annotation: cells of `RouteConfig.cell_m` whose centre
 is at least `clearance_m` from every obstacle footprint, joined to their 8 neighbours by edges as
 long as the step, and the shortest path between the free cells nearest the start and each goal
-(`scipy.sparse.csgraph.dijkstra`). The annotated geometric baseline keeps its annotated graph
+(`scipy.sparse.csgraph.dijkstra`). With `terrain_weight` > 0 a planner that scores ground
+patches weighs each edge by its own cost of the site map as well (`sim.eval.site_map`): a metre
+costs 1 + terrain_weight x the cell's cost, so its route keeps to the ground it learned is cheap.
+The annotated geometric baseline keeps its annotated graph
 (`sim.eval.baselines.navigation_graph`). All four follow their route with the same carrot
 (`sim.eval.episode`, `EpisodeInputs.guide` and `carrot_m`): the local planner's goal is the route
 point `carrot_m` ahead of the robot's progress along it, or the goal itself once it is closer.
@@ -25,6 +28,10 @@ from sim.world.worlds import World, obstacle_distance, world_bounds
 from vrlpap_jax.errors import VrlpapError
 from vrlpap_jax.geometry import points_every
 
+# String pulling samples a shortcut's cost this often (x cell side): coarse cells need fine samples
+# where a shortcut crosses from cheap to dear ground.
+PULL_STEP = 0.125
+
 # 8-neighbour offsets (row, col) that, with their mirror images, give every edge of a grid once.
 HALF_NEIGHBOURHOOD = ((0, 1), (1, 0), (1, 1), (1, -1))
 
@@ -36,11 +43,16 @@ class RouteConfig:
     cell_m: float = 0.5  # coarse grid cell side (the obstacles are trees and benches, >= 0.25 m across)
     clearance_m: float = 0.5  # free cells: centre this far from every footprint (robot half-length + margin)
     spacing_m: float = 0.5  # spacing of the route's points (what the carrot slides along)
+    # A planner with a terrain cost routes over its own cost of the site map (sim.eval.site_map): a
+    # metre costs 1 + terrain_weight x the cell's cost. 0: every planner gets the terrain-free route.
+    terrain_weight: float = 0.0
 
 
-def grid_graph_edges(mask: np.ndarray, cell_m: float) -> tuple[np.ndarray, csr_matrix]:
+def grid_graph_edges(mask: np.ndarray, cell_m: float,
+                     per_metre: np.ndarray | None = None) -> tuple[np.ndarray, csr_matrix]:
     """Graph of the True cells of mask (rows, cols): (cell (V, 2) row, col per node, symmetric
-    adjacency (V, V) with each 8-neighbour edge weighted by its length in metres)."""
+    adjacency (V, V) with each 8-neighbour edge weighted by its length in metres, times the mean of
+    its two cells' `per_metre` (rows, cols) where given)."""
     r, c = np.nonzero(mask)
     index = -np.ones(mask.shape, int)
     index[r, c] = np.arange(len(r))
@@ -53,7 +65,10 @@ def grid_graph_edges(mask: np.ndarray, cell_m: float) -> tuple[np.ndarray, csr_m
         keep = j >= 0
         src.append(np.arange(len(r))[keep])
         dst.append(j[keep])
-        w.append(np.full(keep.sum(), np.hypot(dr, dc) * cell_m))
+        length = np.full(keep.sum(), np.hypot(dr, dc) * cell_m)
+        if per_metre is not None:
+            length = length * 0.5 * (per_metre[r[keep], c[keep]] + per_metre[rr[keep], cc[keep]])
+        w.append(length)
     src, dst, w = np.concatenate(src), np.concatenate(dst), np.concatenate(w)
     adjacency = coo_matrix((np.concatenate([w, w]), (np.concatenate([src, dst]), np.concatenate([dst, src]))),
                            shape=(len(r), len(r))).tocsr()
@@ -70,11 +85,54 @@ def free_cells(world: World, config: RouteConfig) -> tuple[np.ndarray, np.ndarra
     return clear, centres
 
 
-def occupancy_graph(world: World, config: RouteConfig = RouteConfig()) -> tuple[np.ndarray, csr_matrix]:
-    """(nodes (V, 2) world xy of the free cells, adjacency (V, V)): the unannotated navigation graph."""
+def route_grid(world: World, config: RouteConfig = RouteConfig(),
+               terrain_cost: Callable[[np.ndarray, np.ndarray], np.ndarray] | None = None):
+    """The occupancy grid as a `sim.demos.demonstrator.CostGrid`: cost per metre 1 (+ terrain_weight x
+    the planner's own cost of the cell, `terrain_cost(mask, centres)` -> (rows, cols), where given and
+    `config.terrain_weight` > 0) on the free cells, forbidden elsewhere."""
+    from sim.demos.demonstrator import CostGrid  # here, not above: sim.config imports this module
+
     mask, centres = free_cells(world, config)
-    cells, adjacency = grid_graph_edges(mask, config.cell_m)
-    return centres[cells[:, 0], cells[:, 1]], adjacency
+    per_metre = np.ones(mask.shape)
+    if terrain_cost is not None and config.terrain_weight > 0:
+        per_metre = per_metre + config.terrain_weight * np.asarray(terrain_cost(mask, centres), np.float64)
+    zeros = np.zeros(mask.shape)
+    return CostGrid(per_metre, ~mask, centres[0, 0] - 0.5 * config.cell_m, config.cell_m, zeros.astype(bool), zeros)
+
+
+def occupancy_graph(world: World, config: RouteConfig = RouteConfig(),
+                    terrain_cost: Callable[[np.ndarray, np.ndarray], np.ndarray] | None = None,
+                    ) -> tuple[np.ndarray, csr_matrix]:
+    """(nodes (V, 2) world xy of the free cells, adjacency (V, V)): the unannotated navigation graph,
+    each edge its length x the mean cost per metre of its two cells (`route_grid`)."""
+    return graph_of(route_grid(world, config, terrain_cost))
+
+
+def graph_of(grid) -> tuple[np.ndarray, csr_matrix]:
+    """(nodes, adjacency) of a `route_grid`'s free cells."""
+    cells, adjacency = grid_graph_edges(~grid.forbidden, grid.cell_m, grid.cost)
+    return grid.centres()[cells[:, 0], cells[:, 1]], adjacency
+
+
+def occupancy_router(world: World, config: RouteConfig = RouteConfig(),
+                     terrain_cost: Callable[[np.ndarray, np.ndarray], np.ndarray] | None = None,
+                     ) -> Callable[[np.ndarray, np.ndarray], np.ndarray]:
+    """route(a, b) -> (W, 2): the cheapest path over the occupancy graph from a to b, string-pulled over
+    its grid (`sim.demos.demonstrator.string_pull`: straight wherever a segment crosses only free cells
+    and costs no more, as a global planner smooths its grid path), points `spacing_m` apart."""
+    from sim.demos.demonstrator import string_pull
+
+    grid = route_grid(world, config, terrain_cost)
+    nodes, adjacency = graph_of(grid)
+
+    def route(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+        a, b = np.asarray(a, float), np.asarray(b, float)
+        chain = shortest_chain(nodes, adjacency, a, b)
+        return points_every(string_pull(np.vstack([a, nodes[chain], b]), grid, step_m=PULL_STEP * grid.cell_m,
+                                        fine_path=True),
+                            config.spacing_m)
+
+    return route
 
 
 def shortest_chain(nodes: np.ndarray, adjacency: csr_matrix, start_xy: np.ndarray, goal_xy: np.ndarray) -> np.ndarray:
@@ -111,5 +169,4 @@ def route_through(route: Callable[[np.ndarray, np.ndarray], np.ndarray], start_x
 def occupancy_route(world: World, start_xy: np.ndarray, goals: Sequence[np.ndarray],
                     config: RouteConfig = RouteConfig()) -> np.ndarray:
     """(W, 2) the unannotated route from start through the goals (one graph built for all legs)."""
-    nodes, adjacency = occupancy_graph(world, config)
-    return route_through(lambda a, b: shortest_route(nodes, adjacency, a, b, config.spacing_m), start_xy, goals)
+    return route_through(occupancy_router(world, config), start_xy, goals)

@@ -11,10 +11,11 @@ Obstacles are Lambert-shaded from the world's sun. Rays above the horizon see a 
 far hits fade into haze. Per-frame exposure gain, shadow strength and sensor noise vary with an
 optional key, so `warp_to_bev` / `project_patch` of a rendered frame undo exactly this camera.
 
-Two entry points:
+Entry points:
     rays = camera_rays(camera, base_from_camera)        # per camera, once (pose-independent)
     image = render_rays(rays, world, pose, key, spec)    # per frame: jit, vmap over poses/worlds
     image = render_camera(camera, base_from_camera, world, pose, key, spec)   # both in one
+    ortho = render_ground(world, xy, resolution_m, spec)  # the ground from straight above (a site map)
 """
 
 from __future__ import annotations
@@ -162,6 +163,19 @@ def render_rays(rays: CameraRays, world: World, pose: jax.Array, key: jax.Array 
     linear = render_linear(rays, world, pose, spec, _frame_params(key, spec))
     if key is not None and spec.noise_std > 0:
         linear = linear + spec.noise_std * frame_noise(rays, jax.random.fold_in(key, 3))
+    return jnp.clip(jnp.round(linear), 0, 255).astype(jnp.uint8)
+
+
+def render_ground(world: World, xy: jax.Array, resolution_m: float, spec: RenderSpec = RenderSpec()) -> jax.Array:
+    """(..., 3) uint8 ground seen straight from above at world points xy (..., 2): an orthophoto
+    whose pixels are `resolution_m` across (texture mip level, shadows and albedo as the camera
+    sees them; no obstacles, exposure or noise). Samples the same texture pyramids as the camera."""
+    shape = xy.shape[:-1]
+    major = jnp.broadcast_to(jnp.asarray([resolution_m, 0.0], jnp.float32), (*shape, 2))
+    minor = jnp.full(shape, resolution_m, jnp.float32)
+    top_down = dataclasses.replace(spec, aniso_taps=1)
+    linear = _ground_colour(world, xy[..., 0], xy[..., 1], major[..., 0], major[..., 1], major, minor, top_down,
+                            _frame_params(None, top_down))
     return jnp.clip(jnp.round(linear), 0, 255).astype(jnp.uint8)
 
 

@@ -1,0 +1,89 @@
+"""A terrain cost map of a whole site from a top-down picture of it: what a global route planner
+needs from VRL-PAP.
+
+A robot's stack plans its global route over a map of the site. Given an orthophoto of the site (an
+aerial or drone image with a known ground resolution), the learned cost of the patch around each
+cell of a planning grid is that cell's terrain cost:
+
+    photo = Orthophoto(image, origin_m=(x0, y0), resolution_m=0.025)
+    costs = cost_map(photo, centres, mask, run.patch, run.cost, run.params)   # (rows, cols)
+
+Pixel [r, c] of `image` covers origin_m + (c, r) * resolution_m: rows run along +y, as the rows of
+a map grid do (a north-up picture is `image[::-1]`). Patches are world-axis aligned and laid out as
+`vrlpap_jax.projection.project_patch` lays out a patch of heading 0, so a model trained on camera
+patches scores them unchanged. Sampling is bilinear with no area filter: give the photo about the
+patch's resolution (`PatchSpec.resolution_m`).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from collections.abc import Callable
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from vrlpap_jax.errors import VrlpapError
+from vrlpap_jax.projection import PatchSpec, patch_offsets
+
+# Patches scored per jitted call: one compile per patch size, bounded memory for a large site.
+CHUNK = 4096
+
+
+@dataclasses.dataclass(frozen=True)
+class Orthophoto:
+    """A top-down picture of the ground: image (H, W, 3) uint8, pixel [r, c] covering origin_m +
+    (c, r) * resolution_m (metres, world frame)."""
+
+    image: np.ndarray
+    origin_m: tuple[float, float]
+    resolution_m: float
+
+    def __post_init__(self):
+        shape = np.shape(self.image)
+        if len(shape) != 3 or shape[2] != 3 or shape[0] < 2 or shape[1] < 2:
+            raise VrlpapError(f"orthophoto image: expected (H, W, 3) with H, W >= 2, got shape {shape}")
+        if not self.resolution_m > 0:
+            raise VrlpapError(f"orthophoto resolution_m: expected metres per pixel > 0, got {self.resolution_m}")
+
+
+def orthophoto_patches(image: jax.Array, origin_m: jax.Array, resolution_m: float, centres: jax.Array,
+                       patch: PatchSpec) -> jax.Array:
+    """(N, S, S, 3) uint8 patches of an orthophoto's image (H, W, 3) centred on world points centres (N, 2),
+    sampled bilinearly (edges clamped); supersampled patches are averaged over their k x k samples."""
+    xy = centres[:, None, None, :] + jnp.asarray(patch_offsets(patch))[None]  # (N, S*k, S*k, 2)
+    u = (xy[..., 0] - origin_m[0]) / resolution_m - 0.5
+    v = (xy[..., 1] - origin_m[1]) / resolution_m - 0.5
+    rows, cols = image.shape[:2]
+    u, v = jnp.clip(u, 0.0, cols - 1.0), jnp.clip(v, 0.0, rows - 1.0)
+    u0 = jnp.clip(jnp.floor(u).astype(jnp.int32), 0, cols - 2)
+    v0 = jnp.clip(jnp.floor(v).astype(jnp.int32), 0, rows - 2)
+    fu, fv = (u - u0)[..., None], (v - v0)[..., None]
+    px = image.astype(jnp.float32)
+    top = px[v0, u0] + fu * (px[v0, u0 + 1] - px[v0, u0])
+    bottom = px[v0 + 1, u0] + fu * (px[v0 + 1, u0 + 1] - px[v0 + 1, u0])
+    samples = top + fv * (bottom - top)
+    n, k = patch.size_px, patch.supersample
+    mean = samples.reshape(len(centres), n, k, n, k, 3).mean(axis=(2, 4))
+    return jnp.clip(jnp.round(mean), 0, 255).astype(jnp.uint8)
+
+
+def cost_map(photo: Orthophoto, centres: np.ndarray, mask: np.ndarray, patch: PatchSpec, cost_fn: Callable,
+             params) -> np.ndarray:
+    """(rows, cols) float32: cost_fn(params, patches (N, S, S, 3) uint8) -> (N,) of the patch centred on
+    each True cell of mask (rows, cols), centres (rows, cols, 2) world metres; 0 elsewhere."""
+    if np.shape(centres) != (*np.shape(mask), 2):
+        raise VrlpapError(f"cost_map centres: expected shape {(*np.shape(mask), 2)} (the mask's and 2), "
+                          f"got {np.shape(centres)}")
+    points = np.asarray(centres, np.float32)[np.asarray(mask, bool)]
+    image, origin = jnp.asarray(photo.image, jnp.uint8), jnp.asarray(photo.origin_m, jnp.float32)
+    score = jax.jit(lambda img, p, xy: cost_fn(p, orthophoto_patches(img, origin, photo.resolution_m, xy, patch)))
+    out = np.zeros(len(points), np.float32)
+    for start in range(0, len(points), CHUNK):
+        chunk = points[start:start + CHUNK]
+        padded = np.concatenate([chunk, np.repeat(chunk[-1:], CHUNK - len(chunk), axis=0)])
+        out[start:start + len(chunk)] = np.asarray(score(image, params, jnp.asarray(padded)))[:len(chunk)]
+    grid = np.zeros(np.shape(mask), np.float32)
+    grid[np.asarray(mask, bool)] = out
+    return grid
