@@ -45,6 +45,8 @@ def parse_arguments(argv=None) -> argparse.Namespace:
     p.add_argument("--route-weights", default=None, help="VRL-PAP's eval.route.terrain_weight values, comma-separated")
     p.add_argument("--max-seconds", type=float, default=None,
                    help="cap on every episode's time (a smoke test; the tasks stay the main job's)")
+    p.add_argument("--save-trajectories", action="store_true",
+                   help="also write DIR/trajectories.npz: every trial's driven trajectory, carries and route")
     p.add_argument("--set", action="append", default=[], metavar="FIELD=VALUE", help="config override (repeatable)")
     return p.parse_args(argv)
 
@@ -104,13 +106,14 @@ def main(argv=None) -> int:
     stats = cost_statistics(run.cost, run.params, np.concatenate(tiles))
 
     groups = planner_groups(args, config, bench.camera, run, stats)
-    summary, t0 = [], time.time()
+    summary, tracks, t0 = [], {}, time.time()
     for experiment in args.experiments.split(","):
         world, tasks, trials, seconds = driving_experiment(config, experiment, args.world_seed)
         seconds = seconds if args.max_seconds is None else min(seconds, args.max_seconds)
         guides = {}  # one plan per route kind and route weight (the site cost is the same for every VRL-PAP weight)
         for planner, params, settings in groups:
             inputs = []
+            inputs_guides = []
             for s in settings:
                 contender = Contender(s.name, planner, params, carrot_m=s.carrot, route=s.route)
                 key = (s.route, planner.geometric, s.route_weight)
@@ -119,6 +122,7 @@ def main(argv=None) -> int:
                     guides[key] = task_guides(world, contender, tasks, routed)
                 inputs.append(task_inputs(bench, world, contender, tasks, trials, bench.keys[experiment],
                                           guides[key])[0])
+                inputs_guides.append(guides[key])
             runs = run_batch(bench, world, planner, params, concat_inputs(inputs), seconds)
             per_setting = len(tasks) * trials
             for j, s in enumerate(settings):
@@ -128,8 +132,23 @@ def main(argv=None) -> int:
                 summary.append({"planner": s.name, "weight_preference": s.weight, "carrot_m": s.carrot,
                                 "route_weight": s.route_weight, **summary_row(experiment, mine, rows)})
                 print_row(summary[-1], time.time() - t0)
+                tracks.update(trial_tracks(f"{experiment}/{len(summary) - 1}", tasks, trials, mine, inputs_guides[j]))
             (args.out / "validation.json").write_text(json.dumps(record(args, stats, summary), indent=2))
+            if args.save_trajectories:
+                np.savez_compressed(args.out / "trajectories.npz", **tracks)
     return 0
+
+
+def trial_tracks(prefix: str, tasks, trials: int, runs: list[dict], guides: list[np.ndarray]) -> dict:
+    """{PREFIX/taskI/trialK/(trajectory, carried, route, reference): array} of one setting's trials."""
+    out = {}
+    for i, task in enumerate(tasks):
+        for k in range(trials):
+            run = runs[i * trials + k]
+            name = f"{prefix}/task{i}/trial{k}"
+            out |= {f"{name}/trajectory": run["trajectory"], f"{name}/carried": run["carried"],
+                    f"{name}/route": guides[i], f"{name}/reference": task.reference}
+    return out
 
 
 @dataclasses.dataclass(frozen=True)

@@ -112,8 +112,8 @@ def test_concat_inputs_pads_polylines_with_their_last_point():
     long_route = np.stack([np.arange(5.0), np.zeros(5)], -1)
     long = episode_inputs([np.ones(3)] * 2, [np.ones((2, 2))] * 2, [long_route] * 2, keys[1:], carrot_m=4.0)
     joined = concat_inputs([short, long])
-    assert joined.reference.shape == (3, 5, 2) and joined.goals.shape == (3, 2, 2)
-    np.testing.assert_array_equal(joined.reference[0], np.zeros((5, 2)))  # padded by its last point
+    assert joined.guide.shape == (3, 5, 2) and joined.goals.shape == (3, 2, 2)
+    np.testing.assert_array_equal(joined.guide[0], np.zeros((5, 2)))  # padded by its last point
     np.testing.assert_array_equal(joined.guide[1:], long.guide)
     np.testing.assert_array_equal(joined.num_goals, [1, 2, 2])
     np.testing.assert_array_equal(joined.carrot_m, [2.0, 4.0, 4.0])

@@ -9,17 +9,18 @@ stop at the goal (what `vrlpap plan` and the benchmarks use):
     config = closed_loop_config(config)                  # planner and simulator agree on rates and beams
     spec = episode_spec(config, seconds=60.0)
     run = jax.jit(lambda inputs: run_episodes(sim, world, planner, params, spec, inputs))
-    log = run(episode_inputs(starts, goal_lists, references, keys, guides))  # batched, like vmap(run_episode)
+    log = run(episode_inputs(starts, goal_lists, routes, keys, carrot_m))  # batched, like vmap(run_episode)
 
 Per tick the planner sees exactly what a robot would: the camera frame, the lidar scan, the
 drifting odometry pose and the current goal expressed in its odometry frame (a localised goal).
 The robot moves for one control period; then the operator (if any) checks for a collision
-(footprint against the obstacles), unsafe terrain or a lack of progress and, if it steps in,
-puts the robot back on the reference path and resets the planner's memory, as a carried
-robot's odometry would jump. Goals are visited in order; the episode is done when the last is
-reached. With `EpisodeInputs.carrot_m` > 0 the planner steers to a carrot on a guide path (its
-global route, sim.eval.route) instead of the goal itself: the guide point carrot_m past the
-robot's progress along it, found near the progress so far (`guide_progress`). With `EpisodeSpec.pictures` the log also
+(footprint against the obstacles), unsafe terrain or a lack of progress along the robot's route
+and, if it steps in, puts the robot back on that route and resets the planner's memory, as a
+carried robot's odometry would jump. Goals are visited in order; the episode is done when the
+last is reached. With `EpisodeInputs.carrot_m` > 0 the planner steers to a carrot on its route
+(`EpisodeInputs.guide`: its global route, sim.eval.route) instead of the goal itself: the route
+point carrot_m past the robot's progress along it, found near the progress so far
+(`guide_progress`). With `EpisodeSpec.pictures` the log also
 holds what people look at: a BEV of the frame the planner saw, its cost map and its arcs.
 """
 
@@ -92,9 +93,8 @@ class EpisodeInputs(NamedTuple):
     start: jax.Array  # (3,) world pose
     goals: jax.Array  # (G, 2) goals in visiting order
     num_goals: jax.Array  # () int32, how many rows of goals are real
-    reference: jax.Array  # (R, 2) the demonstrator's reference path through the goals (operator)
-    guide: jax.Array  # (P, 2) path the carrot follows (annotated baseline; else the reference)
-    carrot_m: jax.Array  # () > 0: steer to the guide point this far ahead (annotated baseline); else to the goal
+    guide: jax.Array  # (P, 2) the robot's route through the goals: the carrot's path, the operator's measure
+    carrot_m: jax.Array  # () > 0: steer to the guide point this far ahead; else to the goal
     key: jax.Array  # typed PRNG key
 
 
@@ -133,17 +133,16 @@ def pad_polyline(points: np.ndarray, length: int) -> np.ndarray:
     return np.concatenate([points, np.repeat(points[..., -1:, :], length - n, axis=-2)], axis=-2)
 
 
-def episode_inputs(starts, goal_lists, references, keys, guides=None, carrot_m: float = 0.0) -> EpisodeInputs:
-    """Stacks B episodes (host lists) into batched EpisodeInputs (carrot_m: the same for all)."""
-    guides = references if guides is None else guides
+def episode_inputs(starts, goal_lists, guides, keys, carrot_m: float = 0.0) -> EpisodeInputs:
+    """Stacks B episodes (host lists) into batched EpisodeInputs (carrot_m: the same for all).
+    guides: each episode's route through its goals (for a planner steered to the goal, carrot_m 0,
+    only the operator reads it)."""
     g = max(len(x) for x in goal_lists)
-    r = max(len(x) for x in references)
     p = max(len(x) for x in guides)
     return EpisodeInputs(
         start=jnp.asarray(np.asarray(starts, np.float32)),
         goals=jnp.asarray(np.stack([pad_polyline(x, g) for x in goal_lists])),
         num_goals=jnp.asarray([len(x) for x in goal_lists], jnp.int32),
-        reference=jnp.asarray(np.stack([pad_polyline(x, r) for x in references])),
         guide=jnp.asarray(np.stack([pad_polyline(x, p) for x in guides])),
         carrot_m=jnp.full(len(starts), carrot_m, jnp.float32),
         key=jnp.stack(list(keys)),
@@ -244,7 +243,7 @@ def tick(sim: env.Sim, world: World, planner, params, spec: EpisodeSpec, inputs:
         reason = jnp.asarray(NO_INTERVENTION, jnp.int32)
         state, obs = env.sense(sim, world, moved)
     else:
-        op, reason, resume_pose = operator_step(spec.operator, op, inputs.reference, pose, moved.time_s, collision,
+        op, reason, resume_pose = operator_step(spec.operator, op, inputs.guide, pose, moved.time_s, collision,
                                                 is_unsafe_at(world, pose[:2]))
         intervene = (reason != NO_INTERVENTION) & ~done
         reason = jnp.where(intervene, reason, NO_INTERVENTION)

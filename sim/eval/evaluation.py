@@ -258,9 +258,9 @@ def task_inputs(bench: Bench, world: World, contender: Contender, tasks: list[Ta
     elif guides is None:
         guides = task_guides(world, contender, tasks, bench.config)
     pick = [(i, t) for i, t in enumerate(tasks) for _ in range(trials)]
-    inputs = episode_inputs([t.start for _, t in pick], [t.goals for _, t in pick], [t.reference for _, t in pick],
-                            jax.random.split(key, len(pick)),
-                            [t.reference if guides is None else guides[i] for i, t in pick], contender.carrot_m or 0.0)
+    inputs = episode_inputs([t.start for _, t in pick], [t.goals for _, t in pick],
+                            [t.reference if guides is None else guides[i] for i, t in pick],
+                            jax.random.split(key, len(pick)), contender.carrot_m or 0.0)
     return inputs, [None] * len(tasks) if guides is None else guides
 
 

@@ -2,10 +2,13 @@
 experiments, and counts it.
 
 An intervention happens on a collision, on entering unsafe terrain (shrubs, flower beds), or
-after `stuck_s` seconds without `progress_m` of progress along the reference path. The operator
-then puts the robot back on the reference, `recovery_ahead_m` past the farthest point it had
-reached, facing along the path. Progress is the robot's projection onto the reference at most
-`window_ahead_m` past the farthest so far, so a lap that ends at its start is driven, not done.
+after `stuck_s` seconds without `progress_m` of progress along the route the robot follows (its
+global route; the reference for a planner steered straight to its goal). The operator then puts
+the robot back on that route, `recovery_ahead_m` past the farthest point it had reached, facing
+along it. Progress is the robot's projection onto the route at most `window_ahead_m` past the
+farthest so far, so a lap that ends at its start is driven, not done. Watching the robot's own
+route, not the demonstrator's, the operator steps in when the robot is stuck, not when it keeps
+to a route of its own.
 Pure JAX, so it runs inside a jitted closed loop.
 """
 
@@ -28,13 +31,13 @@ REASONS = ("none", "collision", "unsafe terrain", "no progress")
 @dataclasses.dataclass(frozen=True)
 class OperatorConfig:
     stuck_s: float = 10.0  # seconds without progress before the operator steps in
-    progress_m: float = 0.5  # progress along the reference that resets the stuck timer
+    progress_m: float = 0.5  # progress along the route that resets the stuck timer
     recovery_ahead_m: float = 1.0  # the robot is put back this far past its farthest progress
     window_ahead_m: float = 30.0  # progress is looked for at most this far past the farthest (laps)
 
 
 class OperatorState(NamedTuple):
-    best_progress_m: jax.Array  # () farthest arc length reached along the reference
+    best_progress_m: jax.Array  # () farthest arc length reached along the route
     anchor_m: jax.Array  # () progress when the stuck timer last restarted
     last_progress_t: jax.Array  # () time the stuck timer last restarted
     interventions: jax.Array  # () int32 count so far
@@ -87,15 +90,15 @@ def pose_on_reference(reference: jax.Array, s: jax.Array) -> jax.Array:
     return jnp.concatenate([xy, jnp.arctan2(seg[1], seg[0])[None]])
 
 
-def operator_step(config: OperatorConfig, state: OperatorState, reference: jax.Array, pose: jax.Array, t: jax.Array,
+def operator_step(config: OperatorConfig, state: OperatorState, route: jax.Array, pose: jax.Array, t: jax.Array,
                   collided: jax.Array, on_unsafe: jax.Array) -> tuple[OperatorState, jax.Array, jax.Array]:
-    """One check of the operator.
+    """One check of the operator; route (P, 2): the path the robot follows through its goals.
 
     Returns the new state, the reason (int32: NO_INTERVENTION, COLLISION, UNSAFE_TERRAIN or
     NO_PROGRESS) and the pose (3,) the robot continues from: `pose` itself when there is no
-    intervention, else the recovery pose on the reference.
+    intervention, else the recovery pose on the route.
     """
-    s, _ = project_near(reference, pose[:2], state.best_progress_m, jnp.inf, config.window_ahead_m)
+    s, _ = project_near(route, pose[:2], state.best_progress_m, jnp.inf, config.window_ahead_m)
     gained = s >= state.anchor_m + config.progress_m
     best = jnp.maximum(state.best_progress_m, s)
     anchor = jnp.where(gained, best, state.anchor_m)
@@ -105,7 +108,7 @@ def operator_step(config: OperatorConfig, state: OperatorState, reference: jax.A
                                                      jnp.where(stuck, NO_PROGRESS, NO_INTERVENTION)))
     reason = reason.astype(jnp.int32)
     intervene = reason != NO_INTERVENTION
-    recovery = pose_on_reference(reference, best + config.recovery_ahead_m)
+    recovery = pose_on_reference(route, best + config.recovery_ahead_m)
     new_best = jnp.where(intervene, best + config.recovery_ahead_m, best)
     new_state = OperatorState(new_best, jnp.where(intervene, new_best, anchor), jnp.where(intervene, t, last_t),
                               state.interventions + intervene)

@@ -27,12 +27,16 @@ def planner_setup(config, training: dict) -> list[str]:
     """One bullet per planner: what it knows and how it is steered."""
     ev = config.eval
     route = (f"the shortest path over a {ev.route.cell_m:g} m occupancy grid of the obstacles (cells "
-             f"{ev.route.clearance_m:g} m clear, no terrain annotation)")
+             f"{ev.route.clearance_m:g} m clear, no terrain annotation), string-pulled")
+    own = route
+    if ev.route.terrain_weight > 0:
+        own = (f"the cheapest path over the same grid, a metre costing 1 + {ev.route.terrain_weight:g} x its own "
+               f"cost of an orthophoto of the site (no terrain annotation), string-pulled")
     seg_costs = ", ".join(f"{k} {v:g}" for k, v in training.get("segmentation_costs", {}).items())
     return [
         f"- **vrlpap**: f_vis and J_c trained on {training['demos']} unlabelled demos "
         f"({training['driving_s']:.0f} s of driving) in {', '.join(training['worlds'])} worlds; costs "
-        f"calibrated on training tiles; route: {route}.",
+        f"calibrated on training tiles; route: {own}.",
         f"- **segmentation**: a per-patch classifier (f_vis's backbone) trained on its own labelled site "
         f"({', '.join(training.get('segmentation_worlds', []))}, texture seed "
         f"{ev.segmentation.labelled_texture_seed}); classes and a person's costs: {seg_costs}; it has no class "
@@ -56,13 +60,18 @@ def protocol_changes(config) -> list[str]:
         "on simulated labelled worlds with other seeds and texture samples (the same idea: labels from "
         "elsewhere, a class list that lacks some terrain of the site, costs a person assigned).",
         f"- The safety operator is a rule: it steps in on a collision, on unsafe terrain or after "
-        f"{op.stuck_s:g} s without {op.progress_m:g} m of progress, and puts the robot back on the reference "
-        f"{op.recovery_ahead_m:g} m past its farthest progress. Metrics are over driven motion only: the "
-        "carried jump is cut out of the trajectory, so a planner gains nothing from a carry.",
+        f"{op.stuck_s:g} s without {op.progress_m:g} m of progress along the robot's own route, and puts the "
+        f"robot back on that route {op.recovery_ahead_m:g} m past its farthest progress. Metrics are over "
+        "driven motion only: the carried jump is cut out of the trajectory, so a planner gains nothing from a "
+        "carry.",
         "- The distance CDF and the share within 1 m are shares of the distance driven (samples every "
         "0.1 m along the driven pieces), not of the time.",
         "- Routes for VRL-PAP, segmentation and pure geometric come from an occupancy grid, not a "
-        "hand-drawn navigation graph (a robot would have the map, not the desirable paths).",
+        "hand-drawn navigation graph (a robot would have the map, not the desirable paths)."
+        + (f" VRL-PAP and segmentation weigh it by their own cost of an orthophoto of the site "
+           f"(eval.route.terrain_weight = {ev.route.terrain_weight:g}): the paper's VRL-PAP is a local planner "
+           "only, so here the learned cost also picks the global route, as a robot with an aerial picture of "
+           "its site would use it." if ev.route.terrain_weight > 0 else ""),
         f"- Extended run: one lap around a {ev.extended_world_size_m:g} m park through {ev.extended_goals} "
         f"goals (reference >= {ev.extended_min_reference_m:g} m), run for all four planners.",
     ]
@@ -87,12 +96,23 @@ def choices(config) -> list[str]:
         "(`python -m bench.validation_check --weights 8,16 --carrots 2,4,6 --planners vrlpap`; the sweep's "
         "table is in docs/evaluation.md, 'How settings were chosen'). The full config's weight 8 comes from an "
         "earlier sweep of tiny runs (commit 7ae368a).",
+        f"- eval.route.terrain_weight = {config.eval.route.terrain_weight:g}{route_weight_note(config)}: the "
+        f"default {VALIDATED_ROUTE_WEIGHT:g} was chosen on the same validation worlds among 0, 2, 4, 8 by the same "
+        "rule (fewest interventions, then campus off-path time and Hausdorff; 4 and 8 tied on all three, and the "
+        "smaller weight, the route nearer the terrain-free one, was taken) with the main job's run at commit "
+        "e206672 (`python -m bench.validation_check --route-weights 0,2,4,8`).",
     ]
 
 
 VALIDATED_WEIGHT, VALIDATED_CARROT_M = 8.0, 6.0  # the default config's pair, from the validation sweep
+VALIDATED_ROUTE_WEIGHT = 4.0  # the default eval.route.terrain_weight, from the validation sweep
 
 
 def validated_note(config) -> str:
     same = (config.planner.weight_preference, config.eval.carrot_m) == (VALIDATED_WEIGHT, VALIDATED_CARROT_M)
     return "" if same else " (set for this run, not the validated pair)"
+
+
+def route_weight_note(config) -> str:
+    same = config.eval.route.terrain_weight == VALIDATED_ROUTE_WEIGHT
+    return "" if same else " (set for this run, not the validated one)"
