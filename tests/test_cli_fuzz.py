@@ -117,7 +117,7 @@ def assert_refused(argv: list[str], capsys, out: Path) -> str:
 def test_the_fuzz_covers_every_subcommand():
     assert subcommands() == {"bag-info", "bag-reindex", "bench", "bev", "cost", "demos", "eval", "export-costmap",
                              "import-bag", "plan", "train", "ros2", "sim-ros2", "diagnose",
-                             "curves"} | set(CONFIG_COMMANDS)
+                             "curves", "site-cost"} | set(CONFIG_COMMANDS)
 
 
 def test_every_config_field_refuses_bad_values_on_every_command(tmp_path, capsys):
@@ -170,8 +170,12 @@ def test_every_numeric_flag_refuses_bad_values(tmp_path, capsys):
     np.save(tmp_path / "cost.npy", np.zeros((4, 4), np.float32))
     cost_argv = ["cost", "--run", str(tmp_path / "no-run"), "--images", str(tmp_path), "--out", str(out / "c.json")]
     export_argv = ["export-costmap", str(tmp_path / "cost.npy"), "--out", str(out / "map"), "--resolution", "0.1"]
+    site_argv = ["site-cost", "--run", str(tmp_path / "no-run"), "--image", str(tmp_path / "no.png"), "--out",
+                 str(out / "s.npy"), "--resolution", "0.025"]
     others = [
         *([*cost_argv, "--batch-size", v] for v in ("0", "-5", "x")),
+        *([*site_argv, *extra] for extra in (["--resolution", "0"], ["--resolution", "nan"], ["--cell", "0"],
+                                              ["--cell", "-1"], ["--origin", "0", "nan"], [])),
         *([*export_argv, *extra] for extra in (["--resolution", "0"], ["--resolution", "nan"],
                                                 ["--origin", "0", "0", "nan"], ["--max-cost", "0"],
                                                 ["--lethal-cost", "nan"], ["--unknown-value", "inf"])),
@@ -185,7 +189,7 @@ def test_every_numeric_flag_refuses_bad_values(tmp_path, capsys):
         assert_refused(argv, capsys, out)
 
 
-FILE_OUTPUTS = ("bev", "cost", "export-costmap", "bench")  # a directory there is refused, even empty
+FILE_OUTPUTS = ("bev", "cost", "export-costmap", "bench", "site-cost")  # a directory there is refused, even empty
 
 
 def test_a_directory_where_a_file_is_written_is_refused(tmp_path, capsys):
@@ -197,6 +201,8 @@ def test_a_directory_where_a_file_is_written_is_refused(tmp_path, capsys):
     for argv in (["bev", "--out", str(empty), "--config", "tiny", "--overwrite"],
                  ["cost", "--run", str(inputs), "--images", str(inputs), "--out", str(empty)],
                  ["export-costmap", str(inputs / "cost.npy"), "--out", str(empty), "--resolution", "0.1"],
+                 ["site-cost", "--run", str(inputs), "--image", str(inputs / "cost.npy"), "--resolution", "0.1",
+                  "--out", str(empty)],
                  ["bench", "--out", str(empty), "--overwrite"]):
         assert main(argv) == 2
         err = capsys.readouterr().err.strip()
@@ -217,6 +223,8 @@ def test_an_existing_output_is_refused_by_every_command_unless_overwrite(tmp_pat
         "import-bag": ["import-bag", str(inputs / "no.bag"), "--out", "{out}", "--image-topic", "/i",
                        "--odom-topic", "/o", "--config", "tiny"],
         "export-costmap": ["export-costmap", str(inputs / "cost.npy"), "--out", "{out}", "--resolution", "0.1"],
+        "site-cost": ["site-cost", "--run", str(inputs / "no-run"), "--image", str(inputs / "no.png"),
+                      "--resolution", "0.1", "--out", "{out}"],
         "bag-reindex": ["bag-reindex", str(inputs / "no.bag"), "--out", "{out}"],
         "bench": ["bench", "--out", "{out}"],
         "diagnose": ["diagnose", "--out", "{out}", "--config", "tiny"],

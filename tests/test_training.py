@@ -214,6 +214,36 @@ def test_cli_train_and_cost(setup, run, tmp_path):
     costs = json.loads(costs_path.read_text())
     assert sorted(costs) == ["p0.png", "p1.png", "p2.png"] and all(v >= 0 for v in costs.values())
     assert main(["cost", "--run", str(tmp_path), "--images", str(images), "--out", str(costs_path)]) == 2
+    check_site_cost(load_run(out), out, tmp_path, rng)
+
+
+def check_site_cost(run, run_dir: Path, tmp_path: Path, rng: np.random.Generator) -> None:
+    """`vrlpap site-cost` on a north-up photo at the patch's resolution, cells one patch wide: each
+    cell's cost is the model's cost of that cell's pixels cut by hand (rows to +x, columns to +y, as
+    `project_patch` lays out a patch), NaN where the patch leaves the photo; export-costmap reads it."""
+    n = run.patch.size_px
+    north_up = rng.integers(0, 256, (3 * n + 5, 4 * n + 3, 3), dtype=np.uint8)
+    photo = tmp_path / "site.png"
+    write_image(photo, north_up)
+    out = tmp_path / "site.npy"
+    argv = ["site-cost", "--run", str(run_dir), "--image", str(photo), "--resolution", str(run.patch.resolution_m),
+            "--origin", "2", "-1", "--cell", str(run.patch.size_m), "--out", str(out)]
+    assert main(argv) == 0
+    cost = np.load(out)
+    assert cost.shape == (3, 4)
+    y_up = north_up[::-1]
+    cells = [(r, c) for r in range(3) for c in range(4)]
+    by_hand = np.stack([np.rot90(y_up[r * n:(r + 1) * n, c * n:(c + 1) * n], 2).transpose(1, 0, 2)
+                        for r, c in cells])
+    expected = np.asarray(jax.jit(run.cost)(run.params, jnp.asarray(by_hand)))
+    np.testing.assert_allclose([cost[r, c] for r, c in cells], expected, rtol=1e-4, atol=1e-5)
+    assert main(argv) == 2  # exists
+    assert main(["export-costmap", str(out), "--resolution", str(run.patch.size_m), "--out",
+                 str(tmp_path / "nav2")]) == 0
+    tiny = tmp_path / "tiny.png"
+    write_image(tiny, north_up[: n // 2])
+    assert main([*argv[:4], str(tiny), *argv[5:-1], str(tmp_path / "none.npy")]) == 2  # no patch fits
+    assert not (tmp_path / "none.npy").exists()
 
 
 # --------------------------------------------------------------------------- sharding

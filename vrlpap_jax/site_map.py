@@ -69,6 +69,20 @@ def orthophoto_patches(image: jax.Array, origin_m: jax.Array, resolution_m: floa
     return jnp.clip(jnp.round(mean), 0, 255).astype(jnp.uint8)
 
 
+def photo_cells(photo: Orthophoto, cell_m: float, patch: PatchSpec) -> tuple[np.ndarray, np.ndarray]:
+    """A planning grid over the photo: (centres (rows, cols, 2) world metres of cells of cell_m from the
+    photo's origin, inside (rows, cols) bool: the cell's patch lies wholly within the photo)."""
+    height, width = np.shape(photo.image)[:2]
+    size = np.array([width, height]) * photo.resolution_m
+    cols, rows = (int(n) for n in np.floor(size / cell_m + 1e-9))
+    c, r = np.meshgrid(np.arange(cols), np.arange(rows))
+    centres = np.asarray(photo.origin_m) + (np.stack([c, r], -1) + 0.5) * cell_m
+    offset = centres - np.asarray(photo.origin_m)
+    half = 0.5 * patch.size_m - 1e-9
+    inside = np.all((offset >= half) & (offset <= size - half), axis=-1)
+    return centres, inside
+
+
 def cost_map(photo: Orthophoto, centres: np.ndarray, mask: np.ndarray, patch: PatchSpec, cost_fn: Callable,
              params) -> np.ndarray:
     """(rows, cols) float32: cost_fn(params, patches (N, S, S, 3) uint8) -> (N,) of the patch centred on

@@ -1,4 +1,5 @@
-"""`vrlpap train` and `vrlpap cost`: learn f_vis and J_c from demos; score a folder of patch photos.
+"""`vrlpap train`, `vrlpap cost` and `vrlpap site-cost`: learn f_vis and J_c from demos; score a folder of
+patch photos, or the patches of a whole site's orthophoto (a global cost layer).
 
 register_* only declare arguments (no JAX import); run_* do the work.
 """
@@ -10,7 +11,7 @@ import shlex
 import sys
 from pathlib import Path
 
-from vrlpap_jax.arguments import add_overwrite_argument, check_output, positive_int
+from vrlpap_jax.arguments import add_overwrite_argument, check_output, finite_float, positive_float, positive_int
 from vrlpap_jax.commands import add_config_arguments, config_from_args
 
 IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg", ".bmp")
@@ -112,4 +113,56 @@ def run_cost(args: argparse.Namespace) -> int:
         scores.update({p.name: float(v) for p, v in zip(chunk, values, strict=True)})
     atomic_write_text(args.out, json.dumps(scores, indent=2))
     print(f"scored {len(scores)} images with {args.run_dir} (step {run.step}): {args.out}")
+    return 0
+
+
+def register_site_cost(sub) -> None:
+    p = sub.add_parser("site-cost", help="a cost map of a whole site from a top-down photo of it (a global cost "
+                                         "layer)",
+                       description="Scores the patch around every cell of a grid over an orthophoto (an aerial or "
+                                   "drone image, north up) with a trained model and writes the 2-D float .npy "
+                                   "(rows along +y, NaN where a cell's patch leaves the photo) that vrlpap "
+                                   "export-costmap turns into a Nav2 / map_server layer.")
+    p.add_argument("--run", dest="run_dir", metavar="RUN", type=Path, required=True,
+                   help="training run directory (from vrlpap train)")
+    p.add_argument("--image", type=Path, required=True, help="orthophoto (PNG/JPEG), north up")
+    p.add_argument("--resolution", type=positive_float, required=True, help="metres per photo pixel")
+    p.add_argument("--origin", type=finite_float, nargs=2, default=(0.0, 0.0), metavar=("X", "Y"),
+                   help="map-frame position of the photo's lower-left corner (metres; default 0 0)")
+    p.add_argument("--cell", type=positive_float, default=0.5, help="cost map cell side in metres (default 0.5)")
+    p.add_argument("--out", type=Path, required=True, help="output .npy cost map")
+    add_overwrite_argument(p)
+    p.set_defaults(run=run_site_cost)
+
+
+def run_site_cost(args: argparse.Namespace) -> int:
+    import io
+
+    import numpy as np
+
+    from vrlpap_jax.errors import VrlpapError
+    from vrlpap_jax.inference import load_run
+    from vrlpap_jax.io.atomic import atomic_write_bytes
+    from vrlpap_jax.io.images import read_image
+    from vrlpap_jax.site_map import Orthophoto, cost_map, photo_cells
+
+    check_output(args.out, args.overwrite, file=True)
+    run = load_run(args.run_dir)
+    photo = Orthophoto(np.ascontiguousarray(read_image(args.image)[::-1]), tuple(args.origin), args.resolution)
+    centres, inside = photo_cells(photo, args.cell, run.patch)
+    if not inside.any():
+        raise VrlpapError(f"{args.image}: no {args.cell:g} m cell whose {run.patch.size_m:g} m patch fits in the "
+                          f"photo ({photo.image.shape[1]}x{photo.image.shape[0]} px at {args.resolution:g} m)")
+    ratio = args.resolution / run.patch.resolution_m
+    if not 0.5 <= ratio <= 2.0:
+        print(f"vrlpap site-cost: note: the photo has {args.resolution:g} m a pixel, the model's patches "
+              f"{run.patch.resolution_m:g} m; patches are resampled bilinearly, so costs may be off", file=sys.stderr)
+    cost = np.where(inside, cost_map(photo, centres, inside, run.patch, run.cost, run.params), np.nan)
+    buf = io.BytesIO()
+    np.save(buf, cost.astype(np.float32))
+    atomic_write_bytes(args.out, buf.getvalue())
+    x, y = args.origin
+    print(f"wrote {args.out}: {cost.shape[1]}x{cost.shape[0]} cells of {args.cell:g} m, "
+          f"{int((~inside).sum())} unknown; for Nav2: vrlpap export-costmap {args.out} --resolution {args.cell:g} "
+          f"--origin {x:g} {y:g} 0 --out STEM")
     return 0
