@@ -51,6 +51,8 @@ def test_loading_every_robot_config_loads_no_simulator():
     (["cost", "--help"], "vrlpap_jax.commands.train"), (["import-bag", "--help"], "vrlpap_jax.commands.bags"),
     (["train", "--config", "tiny", "--demos", "no-such-dir", "--out", "no-such-run"], "vrlpap_jax.training"),
     (["bev", "--config", "tiny", "--set", "train.batch_size=0", "--out", "no-such-dir/x.png"], "vrlpap_jax.config"),
+    (["site-cost", "--run", "no-such-run", "--image", "x.png", "--resolution", "0.025", "--out", "no-such-dir/x.npy"],
+     "vrlpap_jax.site_map"),
 ])
 def test_robot_commands_import_no_mujoco(argv, reached):
     loaded = _imports_after("from vrlpap_jax.cli import main\ntry:\n"
