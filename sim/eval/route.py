@@ -4,9 +4,10 @@ Three planners (VRL-PAP, pure geometric, segmentation) get a route over a coarse
 of the world's obstacles, with no terrain annotation: cells of `RouteConfig.cell_m` whose centre
 is at least `clearance_m` from every obstacle footprint, joined to their 8 neighbours by edges as
 long as the step, and the shortest path between the free cells nearest the start and each goal
-(`scipy.sparse.csgraph.dijkstra`). With `terrain_weight` > 0 a planner that scores ground
-patches weighs each edge by its own cost of the site map as well (`sim.eval.site_map`): a metre
-costs 1 + terrain_weight x the cell's cost, so its route keeps to the ground it learned is cheap.
+(`scipy.sparse.csgraph.dijkstra`), string-pulled (`occupancy_router`). With `terrain_weight` > 0
+a planner that scores ground patches weighs each edge by its own cost of the site map as well
+(`sim.eval.site_map`): a metre costs 1 + terrain_weight x the cell's cost, so its route keeps to
+the ground it learned is cheap.
 The annotated geometric baseline keeps its annotated graph
 (`sim.eval.baselines.navigation_graph`). All four follow their route with the same carrot
 (`sim.eval.episode`, `EpisodeInputs.guide` and `carrot_m`): the local planner's goal is the route
