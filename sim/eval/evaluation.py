@@ -68,6 +68,7 @@ from vrlpap_jax.geometry import points_every, polyline_length
 from vrlpap_jax.io.atomic import atomic_write_text
 from vrlpap_jax.planner import make_planner
 from vrlpap_jax.projection import TileSpec, tile_frame
+from vrlpap_jax.provenance import git_commit
 from vrlpap_jax.site_map import cost_map
 
 PLANNERS = ("vrlpap", "segmentation", "annotated_geometric", "pure_geometric")
@@ -388,6 +389,7 @@ def run_evaluation(config, out_dir: str | os.PathLike) -> dict:
     """Runs everything (see the module docstring) and writes the report into out_dir."""
     from sim.eval import report as report_mod
 
+    commit = git_commit()  # now: the code that runs, whatever is committed while it does
     bench = make_bench(closed_loop_config(config), Path(out_dir))
     trained = train_contenders(bench)
     release_compiled()  # training's executables are not needed again
@@ -406,7 +408,7 @@ def run_evaluation(config, out_dir: str | os.PathLike) -> dict:
     results = {"table": campus["table"], "adaptability": adapt["metrics"], "extended": extended["metrics"],
                "park": park_summary, "training": trained.summary,
                "cost_calibration": calibration | {"augmented": adapt["calibration"]},
-               "timings_s": bench.timings, "devices": [str(d) for d in jax.devices()]}
+               "timings_s": bench.timings, "devices": [str(d) for d in jax.devices()], "commit": commit}
     atomic_write_text(bench.out / "results.json", json.dumps(results, indent=2, default=_json))
     log("writing the report and figures")
     report_mod.write_report(bench.out, bench.config, results, {

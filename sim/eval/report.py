@@ -19,7 +19,6 @@ from sim.world.worlds import World, cost_at, world_bounds, world_image
 from vrlpap_jax.geometry import base_to_world
 from vrlpap_jax.io.atomic import atomic_write_text
 from vrlpap_jax.projection import tile_frame
-from vrlpap_jax.provenance import git_commit
 
 COLOURS = {"vrlpap": "#e41a1c", "segmentation": "#377eb8", "annotated_geometric": "#4daf4a",
            "pure_geometric": "#984ea3", "initial": "#ff7f00", "augmented": "#e41a1c", "reference": "white"}
@@ -288,7 +287,7 @@ def write_report(out: Path, config, results: dict, ctx: dict) -> Path:
     figs = _figures(out, ctx)
     results["class_costs"] = _class_costs(out, config, ctx, figs)
     lines = ["# VRL-PAP in simulation: evaluation report\n",
-             f"Commit `{git_commit()}`, config `{config.eval}` (resolved config: `config.json`), devices "
+             f"Commit `{results['commit']}`, config `{config.eval}` (resolved config: `config.json`), devices "
              f"{results['devices']}. Total wall time {results['timings_s']['total_s'] / 60:.1f} min.\n",
              *_protocol_lines(config, results), *_table1_lines(results, figs, results["class_costs"]),
              *_park_lines(results, figs), *_adapt_lines(results, figs), *_extended_lines(results, figs),
