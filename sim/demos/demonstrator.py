@@ -22,6 +22,7 @@ lateral offset of the look-ahead point, and slowing down in bends and near the g
 from __future__ import annotations
 
 import dataclasses
+import itertools
 
 import jax
 import jax.numpy as jnp
@@ -157,6 +158,14 @@ def path_cost(grid: CostGrid, points: np.ndarray, step_m: float = 0.02) -> float
     return float(np.sum(grid.cost_at(mid) * seg))
 
 
+def segment_cost(grid: CostGrid, a: np.ndarray, b: np.ndarray, step_m: float) -> float:
+    """Cost of the straight segment a-b: its length times the mean cost at its midpoints of
+    ceil(length / step_m) equal pieces."""
+    length = float(np.linalg.norm(b - a))
+    k = max(1, int(np.ceil(length / step_m)))
+    return float(np.mean(grid.cost_at(a + ((np.arange(k) + 0.5) / k)[:, None] * (b - a)))) * length
+
+
 def string_pull(points: np.ndarray, grid: CostGrid, max_skip: int = 80, step_m: float | None = None,
                 fine_path: bool = False) -> np.ndarray:
     """String pulling: replaces stretches of the grid path by straight segments wherever the segment
@@ -167,10 +176,7 @@ def string_pull(points: np.ndarray, grid: CostGrid, max_skip: int = 80, step_m: 
     step_m = 0.5 * grid.cell_m if step_m is None else step_m
     seg = np.linalg.norm(np.diff(points, axis=0), axis=1)
     if fine_path:
-        cell_cost = np.array([np.mean(grid.cost_at(p + ((np.arange(k) + 0.5) / k)[:, None] * (q - p))) * length
-                              for p, q, length, k in zip(points[:-1], points[1:], seg,
-                                                         np.maximum(1, np.ceil(seg / step_m)).astype(int),
-                                                         strict=True)])
+        cell_cost = np.array([segment_cost(grid, p, q, step_m) for p, q in itertools.pairwise(points)])
     else:
         cell_cost = grid.cost_at(0.5 * (points[1:] + points[:-1])) * seg
     along = np.concatenate([[0.0], np.cumsum(cell_cost)])  # path cost from the start to each point
