@@ -12,9 +12,10 @@ from sim.eval.evaluation import eval_world, extended_task
 from sim.eval.route import (
     RouteConfig,
     free_cells,
+    graph_of,
     grid_graph_edges,
-    occupancy_graph,
     occupancy_route,
+    route_grid,
     shortest_chain,
     shortest_route,
 )
@@ -81,7 +82,7 @@ def test_occupancy_graph_has_no_terrain_in_it(park):
     """The same obstacles with the terrain classes shuffled give the same graph."""
     shuffled = park.replace(class_map=jnp.asarray(np.random.default_rng(0).permutation(
         np.asarray(park.class_map).ravel()).reshape(park.class_map.shape)))
-    a, b = occupancy_graph(park, CONFIG), occupancy_graph(shuffled, CONFIG)
+    a, b = graph_of(route_grid(park, CONFIG)), graph_of(route_grid(shuffled, CONFIG))
     np.testing.assert_array_equal(a[0], b[0])
     assert (a[1] != b[1]).nnz == 0
 

@@ -102,16 +102,9 @@ def route_grid(world: World, config: RouteConfig = RouteConfig(),
     return CostGrid(per_metre, ~mask, centres[0, 0] - 0.5 * config.cell_m, config.cell_m, zeros.astype(bool), zeros)
 
 
-def occupancy_graph(world: World, config: RouteConfig = RouteConfig(),
-                    terrain_cost: Callable[[np.ndarray, np.ndarray], np.ndarray] | None = None,
-                    ) -> tuple[np.ndarray, csr_matrix]:
-    """(nodes (V, 2) world xy of the free cells, adjacency (V, V)): the unannotated navigation graph,
-    each edge its length x the mean cost per metre of its two cells (`route_grid`)."""
-    return graph_of(route_grid(world, config, terrain_cost))
-
-
 def graph_of(grid) -> tuple[np.ndarray, csr_matrix]:
-    """(nodes, adjacency) of a `route_grid`'s free cells."""
+    """(nodes (V, 2) world xy of a `route_grid`'s free cells, adjacency (V, V)): the navigation graph,
+    each edge its length x the mean cost per metre of its two cells."""
     cells, adjacency = grid_graph_edges(~grid.forbidden, grid.cell_m, grid.cost)
     return grid.centres()[cells[:, 0], cells[:, 1]], adjacency
 

@@ -136,13 +136,11 @@ def register_site_cost(sub) -> None:
 
 
 def run_site_cost(args: argparse.Namespace) -> int:
-    import io
-
     import numpy as np
 
     from vrlpap_jax.errors import VrlpapError
     from vrlpap_jax.inference import load_run
-    from vrlpap_jax.io.atomic import atomic_write_bytes
+    from vrlpap_jax.io.atomic import atomic_write_npy
     from vrlpap_jax.io.images import read_image
     from vrlpap_jax.site_map import Orthophoto, cost_map, photo_cells
 
@@ -158,9 +156,7 @@ def run_site_cost(args: argparse.Namespace) -> int:
         print(f"vrlpap site-cost: note: the photo has {args.resolution:g} m a pixel, the model's patches "
               f"{run.patch.resolution_m:g} m; patches are resampled bilinearly, so costs may be off", file=sys.stderr)
     cost = np.where(inside, cost_map(photo, centres, inside, run.patch, run.cost, run.params), np.nan)
-    buf = io.BytesIO()
-    np.save(buf, cost.astype(np.float32))
-    atomic_write_bytes(args.out, buf.getvalue())
+    atomic_write_npy(args.out, cost.astype(np.float32))
     x, y = args.origin
     print(f"wrote {args.out}: {cost.shape[1]}x{cost.shape[0]} cells of {args.cell:g} m, "
           f"{int((~inside).sum())} unknown; for Nav2: vrlpap export-costmap {args.out} --resolution {args.cell:g} "

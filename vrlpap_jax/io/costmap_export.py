@@ -40,7 +40,6 @@ from __future__ import annotations
 
 import dataclasses
 import functools
-import io
 import json
 import os
 from pathlib import Path
@@ -52,7 +51,7 @@ import numpy as np
 import yaml
 
 from vrlpap_jax.errors import VrlpapError
-from vrlpap_jax.io.atomic import atomic_write_bytes, atomic_write_text
+from vrlpap_jax.io.atomic import atomic_write_bytes, atomic_write_npy, atomic_write_text
 
 FREE = 0
 MAX_GRADED = 252
@@ -174,9 +173,7 @@ def write_nav2_costmap(path_stem: str | os.PathLike, cost: np.ndarray, resolutio
            "occupied_thresh": OCCUPIED_THRESH, "free_thresh": FREE_THRESH}
     atomic_write_text(paths["yaml"], yaml.safe_dump(doc, sort_keys=False))
     float_cost = np.where(unknown | np.isnan(cost), np.nan, cost).astype(np.float32)
-    buf = io.BytesIO()
-    np.save(buf, float_cost)
-    atomic_write_bytes(paths["npy"], buf.getvalue())
+    atomic_write_npy(paths["npy"], float_cost)
     meta = {"convention": "nav2_costmap_2d bytes: 0 free, 1-252 = round(252 * cost / max_cost), 253 inscribed, "
                           "254 lethal, 255 unknown; rows of the .npy run along +y (OccupancyGrid order)",
             "max_cost": max_cost, "lethal_cost": mapping.lethal_cost, "resolution_m": float(resolution_m),
