@@ -86,8 +86,8 @@ def main(argv=None) -> int:
     demos, worlds = simulate_demos(base, "campus", args.demos, 11)
     adapt, adapt_worlds = simulate_demos(novel, "campus-novel", 3, 17, 20.0)
     train(base, demos, args.out / "before", is_free=demo_obstacle_checks(demos, worlds))
-    steps = args.adapt_steps or config.eval.adapt_steps
-    tune = dataclasses.replace(config.train, vis_steps=steps, cost_steps=steps)
+    tune = dataclasses.replace(config.train, vis_steps=args.adapt_steps or config.eval.adapt_steps,
+                               cost_steps=args.adapt_steps or config.eval.adapt_cost_steps)
     checks = demo_obstacle_checks([*adapt, *demos], {**adapt_worlds, **worlds})
     variants = {"plain": (tune, ()), "replay": (tune, demos),
                 "frozen_replay": (dataclasses.replace(tune, vis_steps=0), demos)}

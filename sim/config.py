@@ -109,8 +109,9 @@ class SimConfig:
 
 @checked(each(one_of(WORLD_NAMES, "train_worlds"), non_empty=True),
          one_of(WORLD_NAMES, "adapt_world"),
-         at_least(1, "train_demos", "trajectories", "trials", "park_trajectories", "adapt_demos", "adapt_steps",
+         at_least(1, "train_demos", "trajectories", "trials", "park_trajectories", "adapt_demos", "adapt_cost_steps",
                   "adapt_trajectories", "extended_goals"),
+         at_least(0, "adapt_steps"),
          above(0, "trajectory_s", "carrot_m", "adapt_demo_s", "extended_world_size_m", "extended_s", "within_m",
                "goal_tolerance_m"))
 @dataclasses.dataclass(frozen=True)
@@ -131,7 +132,8 @@ class EvalConfig:
     adapt_world: str = "campus-novel"  # world with a terrain the training never saw
     adapt_demos: int = 3  # fine-tuning demos in it (the paper: 3)
     adapt_demo_s: float = 20.0  # length limit of each, so the total stays <= 60 s
-    adapt_steps: int = 300  # fine-tuning steps per phase (f_vis, then J_c)
+    adapt_steps: int = 300  # fine-tuning steps of f_vis (phase 1; 0: f_vis frozen)
+    adapt_cost_steps: int = 300  # fine-tuning steps of J_c, f_vis frozen (phase 2)
     adapt_replay: bool = False  # replay the training demos while fine-tuning (train.replay_share of the triplets)
     adapt_trajectories: int = 2  # evaluation trajectories across the novel terrain
     extended_world_size_m: float = 140.0  # side of the park of the extended run (one lap around it)

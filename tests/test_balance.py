@@ -5,8 +5,17 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 import scipy.cluster.vq
+import scipy.spatial
 
-from vrlpap_jax.balance import BalanceConfig, assign, balance_dataset, kmeans, pair_weights, patch_features
+from vrlpap_jax.balance import (
+    BalanceConfig,
+    assign,
+    balance_dataset,
+    kmeans,
+    neighbour_driven_share,
+    pair_weights,
+    patch_features,
+)
 from vrlpap_jax.camera import jackal_calibration, scaled_calibration
 from vrlpap_jax.errors import ConfigError
 from vrlpap_jax.projection import PatchSpec
@@ -113,6 +122,17 @@ def test_balancing_a_subset_keeps_the_dataset_size(lopsided_dataset):
     assert report["distinct_after"] <= 1000 and np.sum(report["pairs_before"]) == 1000
 
 
+def assert_views_are_the_squares(views, dataset):
+    """Never-driven views on the squares (classes 1 and 3, only ever avoided) and nowhere else."""
+    x0, x1, y0, y1 = 1.6, 6.4, -1.2, 1.2  # square_world's square (demos start at the world origin)
+    m = 0.25  # half a patch: a patch centred this far inside is all square
+    xy = views.pose[:, :2]
+    inside = (xy[:, 0] > x0 + m) & (xy[:, 0] < x1 - m) & (xy[:, 1] > y0 + m) & (xy[:, 1] < y1 - m)
+    outside = (xy[:, 0] < x0 - m) | (xy[:, 0] > x1 + m) | (xy[:, 1] < y0 - m) | (xy[:, 1] > y1 + m)
+    assert inside.mean() > 0.9 and not outside.any()
+    return inside
+
+
 def test_never_driven_clusters_give_the_avoided_squares_patches(lopsided_dataset):
     """Classes 1 and 3 (the squares) are only ever avoided: their avoided patches, and only theirs,
     become the never-driven views (label-free: from appearance clusters)."""
@@ -120,15 +140,45 @@ def test_never_driven_clusters_give_the_avoided_squares_patches(lopsided_dataset
     balanced, report = balance_dataset(lopsided_dataset, SPEC, config)
     views = balanced.undriven
     assert views.size > 0 and len(report["undriven_clusters"]) >= 1
-    x0, x1, y0, y1 = 1.6, 6.4, -1.2, 1.2  # square_world's square (demos start at the world origin)
-    m = 0.25  # half a patch: a patch centred this far inside is all square
-    xy = views.pose[:, :2]
-    inside = (xy[:, 0] > x0 + m) & (xy[:, 0] < x1 - m) & (xy[:, 1] > y0 + m) & (xy[:, 1] < y1 - m)
-    outside = (xy[:, 0] < x0 - m) | (xy[:, 0] > x1 + m) | (xy[:, 1] < y0 - m) | (xy[:, 1] > y1 + m)
-    assert inside.mean() > 0.9 and not outside.any()
+    inside = assert_views_are_the_squares(views, lopsided_dataset)
     t = lopsided_dataset.triplets
     d = t.dissimilar_pose[:, :2]
-    in_square = (d[:, 0] > x0 + m) & (d[:, 0] < x1 - m) & (d[:, 1] > y0 + m) & (d[:, 1] < y1 - m)
+    m = 0.25
+    in_square = (d[:, 0] > 1.6 + m) & (d[:, 0] < 6.4 - m) & (d[:, 1] > -1.2 + m) & (d[:, 1] < 1.2 - m)
     assert inside.sum() > 0.8 * in_square.sum()  # most of the square's avoided patches are found
     off = balance_dataset(lopsided_dataset, SPEC, BalanceConfig(clusters=4, power=0.5, min_cell=20))[0]
     assert off.undriven.size == 0
+    rule = BalanceConfig(clusters=4, power=0.5, min_cell=20, undriven_max_share=0.02, undriven_rule="embedding")
+    assert balance_dataset(lopsided_dataset, SPEC, rule)[0].undriven.size == 0  # chosen while training instead
+    with pytest.raises(ConfigError, match="undriven_rule"):
+        balance_dataset(lopsided_dataset, SPEC, BalanceConfig(undriven_rule="labels"))
+
+
+def test_neighbour_driven_share_matches_scipy_kdtree():
+    rng = np.random.default_rng(5)
+    pool, pool_group = rng.normal(size=(400, 3)), rng.integers(0, 4, 400)
+    pool_driven = rng.random(400) < 0.4
+    query, query_group = rng.normal(size=(60, 3)), rng.integers(0, 5, 60)
+    k = 7
+    ours = neighbour_driven_share(query, query_group, pool, pool_driven, pool_group, k, chunk=16)
+    for q, g, share in zip(query, query_group, ours, strict=True):
+        others = pool_group != g
+        _, idx = scipy.spatial.cKDTree(pool[others]).query(q, k)
+        assert share == pytest.approx(pool_driven[others][idx].mean())
+    # A query whose group holds (almost) the whole pool has too few neighbours to judge: share 1.
+    lonely = neighbour_driven_share(query[:3], np.zeros(3, int), pool, pool_driven, np.zeros(400, int), k)
+    np.testing.assert_array_equal(lonely, 1.0)
+
+
+def test_never_driven_in_an_embedding_gives_the_avoided_squares_patches(lopsided_dataset):
+    """The "embedding" rule, with colour statistics standing in for f_vis: the squares' avoided
+    patches have no driven neighbours in other demos, the driven ground has."""
+    from vrlpap_jax.training import device_data, embedding_undriven_views, make_mesh
+
+    config = BalanceConfig(undriven_rule="embedding", undriven_max_share=0.05, undriven_neighbours=10,
+                           undriven_sample=3000)
+    views = embedding_undriven_views(lambda _, patches: patch_features(patches), {},
+                                     device_data(lopsided_dataset, make_mesh()), lopsided_dataset.frame_demo,
+                                     SPEC, config)
+    assert views.size > 100
+    assert_views_are_the_squares(views, lopsided_dataset)

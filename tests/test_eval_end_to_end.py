@@ -8,7 +8,7 @@ from sim.config import load_experiment_config
 from sim.eval.evaluation import PLANNERS, run_evaluation
 
 OVERRIDES = ["eval.trajectories=2", "eval.trials=1", "eval.trajectory_s=15.0", "eval.extended_s=30.0",
-             "eval.adapt_steps=20", "train.vis_steps=150", "train.cost_steps=100"]
+             "eval.adapt_steps=20", "eval.adapt_cost_steps=20", "train.vis_steps=150", "train.cost_steps=100"]
 
 
 # Every planner now drives the park and the extended lap too: ~11 closed-loop compiles (3 planner

@@ -24,6 +24,7 @@ from vrlpap_jax.io.images import write_image
 from vrlpap_jax.models import init_params, model_functions
 from vrlpap_jax.testing import class_mean_costs, preference_demos, procedural_class_tiles
 from vrlpap_jax.training import (
+    UNDRIVEN_VIEWS_FILE,
     Progress,
     batch_losses,
     cost_loss,
@@ -291,11 +292,14 @@ def test_sharded_training_on_4_devices_matches_1_device():
         np.testing.assert_allclose(a, b, rtol=1e-4, atol=1e-5)
 
 
-def test_the_undriven_loss_alone_puts_never_driven_ground_above_driven_ground(tmp_path):
-    """Class 2 is only ever the avoided square: ranked by L_u alone (no L_c, no route pairs), it
-    costs more than both classes that demos drive on."""
+@pytest.mark.parametrize("rule", ["clusters", "embedding"])
+def test_the_undriven_loss_alone_puts_never_driven_ground_above_driven_ground(tmp_path, rule):
+    """Class 2 is only ever the avoided square: found by either rule (appearance clusters before
+    training, neighbours in f_vis after its phase) and ranked by L_u alone (no L_c, no route pairs),
+    it costs more than both classes that demos drive on."""
     demos, worlds = preference_demos(CAL, procedural_class_tiles(3), [0.0, 1.0, 2.0], step_m=0.2)
     config = load_config("tiny", ["train.balance.clusters=4", "train.balance.min_cell=20",
+                                  f"train.balance.undriven_rule={rule}", "train.balance.undriven_sample=4000",
                                   "train.balance.undriven_max_share=0.02", "train.undriven_weight=1.0",
                                   "train.local_cost_weight=0", "train.vis_steps=100", "train.cost_steps=200",
                                   "train.learning_rate=0.003", "train.progress=false"])
@@ -304,3 +308,4 @@ def test_the_undriven_loss_alone_puts_never_driven_ground_above_driven_ground(tm
     assert cost_phase[-1]["loss_undriven"] < 0.5 * cost_phase[0]["loss_undriven"]
     mean = class_mean_costs(load_run(tmp_path / "run"), worlds, CAL, config.tiles.patch)
     assert mean[2] > max(mean[0], mean[1]), mean
+    assert (tmp_path / "run" / UNDRIVEN_VIEWS_FILE).exists() == (rule == "embedding")

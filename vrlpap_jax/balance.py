@@ -21,6 +21,13 @@ patches are (almost) only ever avoided is ground the people steered around where
 flower beds for instance. Its avoided patches become `TripletDataset.undriven`, and training ranks
 them above every driven patch (`train.undriven_weight`), not only above the patch they were an
 alternative to. Still label-free: it counts appearance clusters, not classes.
+
+Colour statistics do not tell flower beds from grass, nor mulch from dirt, so the rule can also
+work in the learned embedding (`undriven_rule` "embedding"): after f_vis is trained, an avoided
+patch is never-driven ground when at most `undriven_max_share` of its `undriven_neighbours`
+nearest patches in f_vis (driven and avoided patches of a uniform sample of the triplets) are
+driven ones (`neighbour_driven_share`). Neighbours come from other demos only: one demo sees the
+same ground from many frames, and those views would vouch for each other.
 """
 
 from __future__ import annotations
@@ -35,10 +42,15 @@ import numpy as np
 from vrlpap_jax.errors import ConfigError
 from vrlpap_jax.projection import PatchSpec, project_patches_from_frames
 from vrlpap_jax.triplets import TripletDataset, TripletSet, UndrivenViews
+from vrlpap_jax.validate import at_least, checked, one_of
 
 log = logging.getLogger(__name__)
 
 
+UNDRIVEN_RULES = ("clusters", "embedding")
+
+
+@checked(one_of(UNDRIVEN_RULES, "undriven_rule"), at_least(1, "undriven_neighbours", "undriven_sample"))
 @dataclasses.dataclass(frozen=True)
 class BalanceConfig:
     """How triplets are rebalanced before training (vrlpap_jax/balance.py)."""
@@ -55,6 +67,9 @@ class BalanceConfig:
     # driven ones (and that hold >= min_cell avoided patches) become `TripletDataset.undriven`,
     # which train.undriven_weight ranks above driven ground. < 0: off.
     undriven_max_share: float = -1.0
+    undriven_rule: str = "clusters"  # "clusters" (the k-means above) or "embedding" (neighbours in f_vis)
+    undriven_neighbours: int = 20  # "embedding": neighbours each avoided patch is judged by
+    undriven_sample: int = 20_000  # "embedding": triplets whose driven and avoided patches are embedded
 
 
 def patch_features(patches: jax.Array) -> jax.Array:
@@ -139,6 +154,10 @@ def pair_weights(driven: np.ndarray, avoided: np.ndarray, k: int, power: float, 
 def balance_dataset(dataset: TripletDataset, spec: PatchSpec, config: BalanceConfig) -> tuple[TripletDataset, dict]:
     """The dataset with its triplets resampled by `pair_weights` (module docstring) and a report
     (cluster sizes, pair-cell counts before and after, effective sample size)."""
+    if config.undriven_rule not in UNDRIVEN_RULES or config.undriven_neighbours < 1 or config.undriven_sample < 1:
+        raise ConfigError(f"triplet balance: undriven_rule must be one of {UNDRIVEN_RULES}, undriven_neighbours and "
+                          f"undriven_sample >= 1; got {config.undriven_rule!r}, {config.undriven_neighbours}, "
+                          f"{config.undriven_sample}")
     if config.clusters <= 0:
         return dataset, {}
     if config.clusters < 2 or not 0.0 <= config.power <= 1.0 or config.min_cell < 1:
@@ -173,16 +192,37 @@ def balance_dataset(dataset: TripletDataset, spec: PatchSpec, config: BalanceCon
     rows = undriven_rows(c_driven, c_avoided, k, config)
     undriven = UndrivenViews(np.asarray(t.frame_a)[rows], np.asarray(t.dissimilar_pose, np.float32)[rows])
     report["undriven_clusters"] = sorted({int(c) for c in c_avoided[rows]})
-    if config.undriven_max_share >= 0:
+    if config.undriven_max_share >= 0 and config.undriven_rule == "clusters":
         log.info("never-driven clusters %s: %d avoided patches", report["undriven_clusters"], undriven.size)
     return dataclasses.replace(dataset, triplets=balanced, undriven=undriven), report
 
 
 def undriven_rows(c_driven: np.ndarray, c_avoided: np.ndarray, k: int, config: BalanceConfig) -> np.ndarray:
     """(N,) whether each triplet's avoided patch lies in a cluster that demos (almost) never drive on."""
-    if config.undriven_max_share < 0:
+    if config.undriven_max_share < 0 or config.undriven_rule != "clusters":
         return np.zeros(len(c_avoided), bool)
     driven = np.bincount(c_driven, minlength=k)
     avoided = np.bincount(c_avoided, minlength=k)
     never = (driven <= config.undriven_max_share * (driven + avoided)) & (avoided >= config.min_cell)
     return never[c_avoided]
+
+
+def neighbour_driven_share(query: np.ndarray, query_group: np.ndarray, pool: np.ndarray, pool_driven: np.ndarray,
+                           pool_group: np.ndarray, k: int, chunk: int = 2048) -> np.ndarray:
+    """(Q,) share of driven rows among each query row's k nearest pool rows (Euclidean) whose group
+    differs from the query's; 1.0 (no evidence of never-driven ground) where fewer than k such rows exist.
+    query (Q, D), pool (P, D); query_group (Q,), pool_group (P,) ints; pool_driven (P,) bool."""
+    share = np.ones(len(query))
+    if not len(pool):
+        return share
+    per_group = np.bincount(pool_group, minlength=int(np.max(query_group, initial=0)) + 1)
+    others = len(pool_group) - per_group[query_group]
+    norms = np.sum(pool * pool, axis=1)
+    for start in range(0, len(query), chunk):
+        rows = slice(start, start + chunk)
+        q = query[rows]
+        d2 = np.sum(q * q, axis=1)[:, None] - 2.0 * q @ pool.T + norms[None]
+        d2[query_group[rows, None] == pool_group[None]] = np.inf
+        nearest = np.argpartition(d2, min(k, pool.shape[0]) - 1, axis=1)[:, :k]
+        share[rows] = np.where(others[rows] >= k, pool_driven[nearest].mean(axis=1), 1.0)
+    return share

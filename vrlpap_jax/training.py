@@ -22,7 +22,9 @@ from __future__ import annotations
 
 import dataclasses
 import functools
+import io
 import json
+import logging
 import math
 import os
 import sys
@@ -39,7 +41,7 @@ from jax.sharding import Mesh, NamedSharding
 from jax.sharding import PartitionSpec as P
 
 from vrlpap_jax import checkpoint as ckpt
-from vrlpap_jax.balance import BalanceConfig
+from vrlpap_jax.balance import BalanceConfig, neighbour_driven_share
 from vrlpap_jax.camera import Camera
 from vrlpap_jax.errors import ConfigError, VrlpapError
 from vrlpap_jax.models import (
@@ -57,6 +59,8 @@ from vrlpap_jax.validate import Relation, above, at_least, checked, one_of
 
 PHASES = ("vis", "cost", "joint")
 TRAINABLE = {"vis": ("vis",), "cost": ("cost",), "joint": ("vis", "cost")}
+log = logging.getLogger(__name__)
+UNDRIVEN_VIEWS_FILE = "undriven_views.npz"  # the "embedding" rule's never-driven views (frame, pose) of a run
 DISTANCE_EPS = 1e-12  # squared distances are floored here so the gradient of sqrt stays finite at 0
 
 
@@ -603,6 +607,7 @@ class _Run:
     last_saved: int = 0
     state: TrainState | None = None
     history: list = dataclasses.field(default_factory=list)
+    frame_demo: np.ndarray | None = None  # (F,) kept demo of each frame (the "embedding" never-driven rule)
 
     def save(self, phase: str | None) -> None:
         ckpt.save(self.manager, self.step, self.params, self.opt_state if self.opt_state is not None else {},
@@ -689,7 +694,8 @@ def _init_or_restore(config, demos: Sequence, run_dir: Path, resume: bool, init_
     if jax.process_index() == 0:
         _write_run_records(run_dir, config, arch, init_run, names, data.replay_demos, dataset, mesh)
     run = _Run(run_dir, config, mesh, device_data(dataset, mesh), arch, phase_plan(config.train),
-               ckpt.manager(run_dir, config.train.keep_checkpoints), replicate(params, mesh), key=key_batches)
+               ckpt.manager(run_dir, config.train.keep_checkpoints), replicate(params, mesh), key=key_batches,
+               frame_demo=dataset.frame_demo)
     if start_step is not None:
         _restore(run)
     return run
@@ -740,6 +746,9 @@ def _run_phase(run: _Run, phase: str, first: int, end: int, stop_after_steps: in
     """Steps run.step .. end of one phase (f_vis or J_c) in jitted calls of steps_per_call steps,
     logging each call and checkpointing every checkpoint_every_steps and at the phase's end."""
     tcfg, spec = run.config.train, run.config.tiles.patch
+    if phase != "vis" and tcfg.undriven_weight > 0 and tcfg.balance.undriven_rule == "embedding" \
+            and tcfg.balance.undriven_max_share >= 0:
+        _set_embedding_undriven(run, is_main)
     if run.opt_phase != phase or run.opt_state is None:
         optimizer = make_optimizer(tcfg, end - first)
         run.opt_state = replicate(jax.device_get(optimizer.init(trainable_part(run.params, phase))), run.mesh)
@@ -761,6 +770,60 @@ def _run_phase(run: _Run, phase: str, first: int, end: int, stop_after_steps: in
         _log_call(run, phase, metrics, n * tcfg.batch_size / elapsed, elapsed, progress, is_main)
         if run.step - run.last_saved >= tcfg.checkpoint_every_steps or run.step == end:
             run.save(phase)
+
+
+def _set_embedding_undriven(run: _Run, is_main: bool) -> None:
+    """Never-driven views by the "embedding" rule from the current f_vis (fixed in the cost phase, so a
+    resumed run finds the same ones), on the devices and in run_dir/UNDRIVEN_VIEWS_FILE."""
+    spec, model, balance = run.config.tiles.patch, run.config.model, run.config.train.balance
+    views = embedding_undriven_views(model_functions(spec.size_px, model).embed, run.params, run.data, run.frame_demo,
+                                     spec, balance)
+    run.data = run.data._replace(undriven=replicate(views, run.mesh))
+    if is_main:
+        buf = io.BytesIO()
+        np.savez(buf, frame=views.frame, pose=views.pose)
+        from vrlpap_jax.io.atomic import atomic_write_bytes
+
+        atomic_write_bytes(run.run_dir / UNDRIVEN_VIEWS_FILE, buf.getvalue())
+    log.info("never-driven ground in f_vis: %d of the sampled avoided patches", views.size)
+
+
+def embedding_undriven_views(embed: Callable, params: Params, data: TrainData, frame_demo: np.ndarray,
+                             spec: PatchSpec, config: BalanceConfig) -> UndrivenViews:
+    """The avoided patches of a uniform sample of `config.undriven_sample` triplets whose nearest patches
+    in f_vis, among the driven and avoided patches of other demos, are at most
+    `config.undriven_max_share` driven (`vrlpap_jax.balance`, the "embedding" rule), as views."""
+    rng = np.random.default_rng(config.seed)
+    n = int(data.frame_a.shape[0])
+    rows = np.sort(rng.choice(n, min(n, config.undriven_sample), replace=False))
+    frame = np.asarray(data.frame_a)[rows]
+    avoided_pose = np.asarray(data.dissimilar_pose)[rows]
+
+    @jax.jit
+    def embed_views(params, data, frames, poses):
+        patches, validity = cut_views(data, frames, poses, spec)
+        return embed(params, patches), validity
+
+    def embedded(poses: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        phi, valid = [], []
+        for start in range(0, len(rows), config.chunk):  # fixed-size chunks: one compile
+            m = min(config.chunk, len(rows) - start)
+            f, p = np.zeros(config.chunk, np.int32), np.zeros((config.chunk, 3), np.float32)
+            f[:m], p[:m] = frame[start:start + m], poses[start:start + m]
+            e, v = embed_views(params, data, jnp.asarray(f), jnp.asarray(p))
+            phi.append(np.asarray(e, np.float32)[:m])
+            valid.append(np.asarray(v)[:m] >= spec.min_validity)
+        return np.concatenate(phi), np.concatenate(valid)
+
+    phi_driven, ok_driven = embedded(np.asarray(data.ground_pose)[rows])
+    phi_avoided, ok_avoided = embedded(avoided_pose)
+    group = np.asarray(frame_demo)[frame]
+    pool = np.concatenate([phi_driven[ok_driven], phi_avoided[ok_avoided]])
+    pool_driven = np.concatenate([np.ones(ok_driven.sum(), bool), np.zeros(ok_avoided.sum(), bool)])
+    pool_group = np.concatenate([group[ok_driven], group[ok_avoided]])
+    share = neighbour_driven_share(phi_avoided, group, pool, pool_driven, pool_group, config.undriven_neighbours)
+    never = ok_avoided & (share <= config.undriven_max_share)
+    return UndrivenViews(frame[never].astype(np.int32), avoided_pose[never].astype(np.float32))
 
 
 def _log_call(run: _Run, phase: str, metrics: dict, rate: float, elapsed: float, progress: Progress,

@@ -356,7 +356,8 @@ def diagnose_variant(config, demos, worlds, out: Path, settings: DiagnosisSettin
     """Mines, trains and measures one variant into `out`; returns its summary."""
     from sim.demos.obstacle_checks import demo_obstacle_checks
     from vrlpap_jax.inference import load_run
-    from vrlpap_jax.training import train, training_dataset
+    from vrlpap_jax.training import UNDRIVEN_VIEWS_FILE, train, training_dataset
+    from vrlpap_jax.triplets import UndrivenViews
 
     out.mkdir(parents=True, exist_ok=True)
     class_names = tuple(dict.fromkeys(n for w in worlds.values() for n in w.class_names))
@@ -374,6 +375,11 @@ def diagnose_variant(config, demos, worlds, out: Path, settings: DiagnosisSettin
     run_dir = out / "run"
     train(config, demos, run_dir, is_free=is_free, dataset=dataset)
     t2 = time.time()
+    if (run_dir / UNDRIVEN_VIEWS_FILE).exists():  # the "embedding" rule chose them while training
+        with np.load(run_dir / UNDRIVEN_VIEWS_FILE) as v:
+            views = UndrivenViews(v["frame"], v["pose"])
+        teaching["undriven_views"] = undriven_view_classes(dataclasses.replace(dataset, undriven=views), demos,
+                                                           worlds, class_names)
     run = load_run(run_dir)
     driven_names = {class_names[c] for c in np.flatnonzero(np.asarray(teaching["demo_driving_s"]) > 0)}
     world, patches, labels = probe["evaluation"]

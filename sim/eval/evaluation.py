@@ -573,7 +573,7 @@ def adaptability(bench: Bench, trained: Trained) -> dict:
                                                ev.adapt_demo_s)
     t = time.time()
     tune = dataclasses.replace(config, train=dataclasses.replace(config.train, vis_steps=ev.adapt_steps,
-                                                                 cost_steps=ev.adapt_steps))
+                                                                 cost_steps=ev.adapt_cost_steps))
     replay = trained.demos if ev.adapt_replay else ()
     train(tune, adapt_demos, bench.out / "run_vrlpap_augmented", init_run=trained.run_dir, replay_demos=replay,
           is_free=demo_obstacle_checks([*adapt_demos, *replay], {**adapt_worlds, **trained.worlds}))

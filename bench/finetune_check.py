@@ -1,0 +1,117 @@
+"""How the main job's fine-tuning settings lift the novel terrain and keep the known class order.
+
+    vrlpap eval --out out/main                      # the trained run: out/main/run_vrlpap
+    python -m bench.finetune_check --run out/main/run_vrlpap --out /tmp/finetune \\
+        --variant "default:" --variant "cost1000: eval.adapt_cost_steps=1000" \\
+        --variant "replay25: train.replay_share=0.25"
+
+It simulates the main job's training demos and its fine-tuning demos in `eval.adapt_world` (the
+same worlds and seeds as `vrlpap eval`), fine-tunes --run on them once per variant (overrides of
+the experiment config; f_vis for `eval.adapt_steps`, J_c for `eval.adapt_cost_steps`, the training
+demos replayed when `eval.adapt_replay`), and scores pure-class patches of two campus-novel
+worlds the training never saw: a **validation** world (seed 4242, held-out texture seed; choose
+settings here) and the evaluation world (`eval.world_seed`; report only). Per variant and world:
+the mean learned cost per class, Kendall tau of the known classes against --run, and whether the
+novel terrain costs more than every sidewalk class. Terrain labels are read only to group the
+scores. Writes OUT/finetune.json and prints a table.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+REPO = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(REPO))
+
+SIDEWALKS = ("pavers", "concrete", "brick")
+VALIDATION_SEED = 4242  # the diagnosis' validation world seed (sim.eval.diagnosis)
+
+
+def class_costs(run_dir: Path, probes: dict) -> dict[str, dict[str, float]]:
+    """{world: {class: mean learned cost}} of each probe world's pure-class patches."""
+    import jax
+
+    from vrlpap_jax.inference import load_run
+
+    run = load_run(run_dir)
+    cost = jax.jit(run.cost)
+    out = {}
+    for name, (world, patches, labels) in probes.items():
+        c = np.concatenate([np.asarray(cost(run.params, patches[s:s + 512])) for s in range(0, len(patches), 512)])
+        out[name] = {n: float(c[labels == i].mean()) for i, n in enumerate(world.class_names) if (labels == i).any()}
+    return out
+
+
+def compare(costs: dict, before: dict) -> dict:
+    """Per world: tau of the known classes against `before`, and whether novel > every sidewalk."""
+    from sim.eval.quality import kendall_tau
+    from sim.world.worlds import NOVEL_CLASS
+
+    out = {}
+    for world, c in costs.items():
+        known = [k for k in c if k != NOVEL_CLASS and k in before[world]]
+        out[world] = {"costs": c, "tau_known_vs_before": kendall_tau([c[k] for k in known],
+                                                                     [before[world][k] for k in known]),
+                      "novel_above_sidewalks": bool(c[NOVEL_CLASS] > max(c[k] for k in SIDEWALKS if k in c))}
+    return out
+
+
+def main(argv=None) -> int:
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("--run", type=Path, required=True, help="the main job's trained run (OUT/run_vrlpap)")
+    p.add_argument("--out", type=Path, required=True)
+    p.add_argument("--config", default="default")
+    p.add_argument("--variant", action="append", default=[], metavar="'NAME: FIELD=VALUE ...'",
+                   help="fine-tuning settings (repeatable; 'default:' for the config as it is)")
+    args = p.parse_args(argv)
+
+    from sim.config import load_experiment_config
+    from sim.demos.obstacle_checks import demo_obstacle_checks
+    from sim.eval.diagnosis import DiagnosisSettings, parse_variant, probe_patches, training_demos
+    from sim.eval.evaluation import eval_world, eval_world_options, simulate_demos
+    from sim.world.worlds import make_world
+    from vrlpap_jax.config import apply_overrides
+    from vrlpap_jax.training import train
+
+    config = load_experiment_config(args.config)
+    ev = config.eval
+    variants = [parse_variant(v) for v in args.variant] or [("default", [])]
+    args.out.mkdir(parents=True, exist_ok=True)
+    demos, worlds = training_demos(config)
+    adapt, adapt_worlds = simulate_demos(config, ev.adapt_world, ev.adapt_demos, config.seed * 10 + 7, ev.adapt_demo_s)
+    checks = demo_obstacle_checks([*adapt, *demos], {**adapt_worlds, **worlds})
+    opts = eval_world_options(config, ev.adapt_world)
+    held_out = {**opts, "texture_seed": opts["texture_seed"] + 2 if opts["texture_seed"] else 0}
+    probe_worlds = {"validation": make_world(ev.adapt_world, VALIDATION_SEED, **held_out),
+                    "evaluation": eval_world(config, ev.adapt_world, ev.world_seed)}
+    settings = DiagnosisSettings(survey_stride=3)
+    probes = {k: (w, *probe_patches(config, w, settings)[:2]) for k, w in probe_worlds.items()}
+    before = class_costs(args.run, probes)
+    result = {"before": compare(before, before)}
+    for name, overrides in variants:
+        cfg = apply_overrides(config, overrides)
+        tune = dataclasses.replace(cfg.train, vis_steps=cfg.eval.adapt_steps, cost_steps=cfg.eval.adapt_cost_steps)
+        t = time.time()
+        train(dataclasses.replace(cfg, train=tune), adapt, args.out / name, init_run=args.run,
+              replay_demos=demos if cfg.eval.adapt_replay else (), is_free=checks)
+        result[name] = compare(class_costs(args.out / name, probes), before) | {"overrides": overrides,
+                                                                                "wall_s": time.time() - t}
+    print(f"{'variant':14s} {'world':10s} {'novel':>6s} {'tau':>5s} above-sidewalks")
+    for name, r in result.items():
+        for world in probes:
+            w = r[world]
+            print(f"{name:14s} {world:10s} {w['costs']['novel']:6.2f} {w['tau_known_vs_before']:5.2f} "
+                  f"{w['novel_above_sidewalks']}")
+    (args.out / "finetune.json").write_text(json.dumps(result, indent=2))
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
