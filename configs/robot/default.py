@@ -7,14 +7,16 @@ configs/robot/full.py, for a GPU. What is smaller here and why:
 - patches of 16 px at 2.5 cm (still 0.4 m of ground, the paper's size): at 320x180 the camera
   has about 2 cm/px at 3 m, so 1 cm patches would only interpolate;
 - f_vis with the reference layout but narrower (8/16 channels, 64-wide dense layers), trained
-  for 500 + 2000 steps of 128 triplets: XLA's CPU convolutions train the reference net at under
-  100 triplets/s on 2 cores, so the reference net is for the GPU;
+  for 4000 + 4000 steps of 128 triplets: XLA's CPU convolutions train the reference net at under
+  100 triplets/s on 2 cores, so the reference net is for the GPU; 4000 f_vis steps (was 500) order
+  the sidewalks (docs/preferences.md), 8000 did too but do not fit the budget;
 - triplets are rebalanced over 8 appearance clusters (square-root balancing, power 0.5; label-free,
   vrlpap_jax/balance.py); a joint phase of L_vis + L_c (train.joint_steps=300) was measured and left
   off: it lowered Kendall tau on the validation world from 0.67 to 0.33 (docs/preferences.md);
 - the cost phase also ranks route pairs (200 per demo: a demo's stretch against its straight shortcut,
-  route_weight 4), runs 2000 steps, and J_c ends in a softplus: chosen on the validation world
-  (Kendall tau 0.43 -> 0.79, docs/preferences.md);
+  route_weight 4) and J_c ends in a softplus: chosen on the validation world (Kendall tau 0.43 ->
+  0.79, docs/preferences.md); it also ranks never-driven ground above driven ground (L_u), the
+  avoided patches whose neighbours in f_vis from other demos are at most 10 % driven;
 - planner.weight_preference 8 (with the evaluation's 6 m carrot), chosen on the validation worlds (campus
   and park seed 4242, texture seed 3, and their lap) among 8 and 16 x carrots 2, 4, 6 with a run of this
   config: the fewest interventions (docs/evaluation.md), never on the evaluation trajectories.
@@ -41,6 +43,8 @@ def get_config() -> RobotConfig:
                           cost_output="softplus"),
         planner=PlannerConfig(samples_per_arc=40, weight_preference=8.0),
         triplets=TripletConfig(route_pairs_per_demo=200),
-        train=TrainConfig(batch_size=128, vis_steps=500, cost_steps=2000, progress=False, route_weight=4.0,
-                          balance=BalanceConfig(clusters=8, power=0.5)),
+        train=TrainConfig(batch_size=128, vis_steps=4000, cost_steps=4000, progress=False, route_weight=4.0,
+                          undriven_weight=1.0,
+                          balance=BalanceConfig(clusters=8, power=0.5, undriven_rule="embedding",
+                                                undriven_max_share=0.1)),
     )
