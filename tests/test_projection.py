@@ -268,3 +268,15 @@ def test_patches_from_a_frame_stack_equal_per_image_patches():
         single, v = project_patch(CAMERA, frames[int(index[n])], cams[n], grounds[n], SPEC)
         np.testing.assert_array_equal(np.asarray(stacked[n]), np.asarray(single))
         assert float(v_stacked[n]) == float(v)
+
+
+def test_a_frame_stack_of_more_than_2_31_pixels_compiles():
+    """5,000 full-resolution (1280x720) frames hold 4.6e9 pixels (a main job's demos at the paper's
+    camera): cutting patches from such a stack must not need an index past int32 (it did, with one
+    flat pixel index into the stack). Lowered only: nothing of that size is allocated."""
+    camera = jackal_calibration().camera()
+    frames = jax.ShapeDtypeStruct((5000, camera.height, camera.width, 3), jnp.uint8)
+    poses = jax.ShapeDtypeStruct((9, 3), jnp.float32)
+    lowered = jax.jit(project_patches_from_frames, static_argnums=5).lower(
+        camera, frames, jax.ShapeDtypeStruct((9,), jnp.int32), poses, poses, SPEC)
+    assert lowered.out_info[0].shape == (9, SPEC.size_px, SPEC.size_px, 3)

@@ -120,8 +120,8 @@ def bilinear_sample(image: jax.Array, uv: jax.Array, frame: jax.Array | None = N
 
     Like cv2.remap with INTER_LINEAR and BORDER_CONSTANT 0: neighbours outside the image count as
     zero. With `frame` (an int index, broadcastable to uv's leading shape), `image` is a stack
-    (F, H, W, C) and each point reads its own frame: one flat gather, so that vmapping over
-    points never copies whole frames. Returns float32 values (..., C) and inside (...,): the
+    (F, H, W, C) and each point reads its own frame: one gather, so that vmapping over points
+    never copies whole frames. Returns float32 values (..., C) and inside (...,): the
     point lies within the image.
     """
     height, width = image.shape[-3:-1]
@@ -133,14 +133,15 @@ def bilinear_sample(image: jax.Array, uv: jax.Array, frame: jax.Array | None = N
     u0, v0 = jnp.floor(u), jnp.floor(v)
     fu, fv = (u - u0)[..., None], (v - v0)[..., None]
     u0, v0 = u0.astype(jnp.int32), v0.astype(jnp.int32)
-    flat = image.reshape(-1, image.shape[-1])
-    base = 0 if frame is None else jnp.asarray(frame, jnp.int32) * (height * width)
+    # Index (frame, row, column) rather than a flattened stack: a stack of full-resolution frames
+    # holds more than 2**31 values, past what an int32 flat index reaches.
+    frames = () if frame is None else (jnp.broadcast_to(jnp.asarray(frame, jnp.int32), u0.shape),)
 
     def tap(du, dv):
         uu, vv = u0 + du, v0 + dv
         ok = (uu >= 0) & (uu < width) & (vv >= 0) & (vv < height)
-        idx = base + jnp.clip(vv, 0, height - 1) * width + jnp.clip(uu, 0, width - 1)
-        return jnp.where(ok[..., None], flat[idx].astype(jnp.float32), 0.0)
+        at = (*frames, jnp.clip(vv, 0, height - 1), jnp.clip(uu, 0, width - 1))
+        return jnp.where(ok[..., None], image.at[at].get(mode="promise_in_bounds").astype(jnp.float32), 0.0)
 
     top = tap(0, 0) * (1 - fu) + tap(1, 0) * fu
     bottom = tap(0, 1) * (1 - fu) + tap(1, 1) * fu
