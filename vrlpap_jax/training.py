@@ -218,7 +218,7 @@ def cut_views(data: TrainData, frames: jax.Array, ground_poses: jax.Array, spec:
     """Patches P(ground_pose, pose of frame) (M, S, S, 3) uint8 and their validity (M,), each cut
     from its own frame with that frame's camera.
 
-    Pixels are read straight from the frame stack (`project_patches_from_frames`, one flat gather):
+    Pixels are read straight from the frame stack (`project_patches_from_frames`, one gather):
     no per-patch copy of a whole frame, whatever the batch size.
     """
     def view(frame, ground_pose):
