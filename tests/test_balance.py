@@ -178,7 +178,7 @@ def test_never_driven_in_an_embedding_gives_the_avoided_squares_patches(lopsided
     config = BalanceConfig(undriven_rule="embedding", undriven_max_share=0.05, undriven_neighbours=10,
                            undriven_sample=3000)
     views = embedding_undriven_views(lambda _, patches: patch_features(patches), {},
-                                     device_data(lopsided_dataset, make_mesh()), lopsided_dataset.frame_demo,
-                                     SPEC, config)
+                                     device_data(lopsided_dataset, make_mesh()), lopsided_dataset.triplets,
+                                     lopsided_dataset.frame_demo, SPEC, config)
     assert views.size > 100
     assert_views_are_the_squares(views, lopsided_dataset)

@@ -54,7 +54,7 @@ from vrlpap_jax.models import (
     param_shapes,
 )
 from vrlpap_jax.projection import PatchSpec, project_patches_from_frames
-from vrlpap_jax.triplets import RoutePairs, TripletDataset, UndrivenViews
+from vrlpap_jax.triplets import RoutePairs, TripletDataset, TripletSet, UndrivenViews
 from vrlpap_jax.validate import Relation, above, at_least, checked, one_of
 
 PHASES = ("vis", "cost", "joint")
@@ -607,7 +607,9 @@ class _Run:
     last_saved: int = 0
     state: TrainState | None = None
     history: list = dataclasses.field(default_factory=list)
-    frame_demo: np.ndarray | None = None  # (F,) kept demo of each frame (the "embedding" never-driven rule)
+    # Host copies for the "embedding" never-driven rule: the triplets and each frame's kept demo.
+    triplets: TripletSet | None = None
+    frame_demo: np.ndarray | None = None
 
     def save(self, phase: str | None) -> None:
         ckpt.save(self.manager, self.step, self.params, self.opt_state if self.opt_state is not None else {},
@@ -695,7 +697,7 @@ def _init_or_restore(config, demos: Sequence, run_dir: Path, resume: bool, init_
         _write_run_records(run_dir, config, arch, init_run, names, data.replay_demos, dataset, mesh)
     run = _Run(run_dir, config, mesh, device_data(dataset, mesh), arch, phase_plan(config.train),
                ckpt.manager(run_dir, config.train.keep_checkpoints), replicate(params, mesh), key=key_batches,
-               frame_demo=dataset.frame_demo)
+               triplets=dataset.triplets, frame_demo=dataset.frame_demo)
     if start_step is not None:
         _restore(run)
     return run
@@ -776,8 +778,8 @@ def _set_embedding_undriven(run: _Run, is_main: bool) -> None:
     """Never-driven views by the "embedding" rule from the current f_vis (fixed in the cost phase, so a
     resumed run finds the same ones), on the devices and in run_dir/UNDRIVEN_VIEWS_FILE."""
     spec, model, balance = run.config.tiles.patch, run.config.model, run.config.train.balance
-    views = embedding_undriven_views(model_functions(spec.size_px, model).embed, run.params, run.data, run.frame_demo,
-                                     spec, balance)
+    views = embedding_undriven_views(model_functions(spec.size_px, model).embed, run.params, run.data, run.triplets,
+                                     run.frame_demo, spec, balance)
     run.data = run.data._replace(undriven=replicate(views, run.mesh))
     if is_main:
         buf = io.BytesIO()
@@ -788,16 +790,16 @@ def _set_embedding_undriven(run: _Run, is_main: bool) -> None:
     log.info("never-driven ground in f_vis: %d of the sampled avoided patches", views.size)
 
 
-def embedding_undriven_views(embed: Callable, params: Params, data: TrainData, frame_demo: np.ndarray,
-                             spec: PatchSpec, config: BalanceConfig) -> UndrivenViews:
-    """The avoided patches of a uniform sample of `config.undriven_sample` triplets whose nearest patches
-    in f_vis, among the driven and avoided patches of other demos, are at most
-    `config.undriven_max_share` driven (`vrlpap_jax.balance`, the "embedding" rule), as views."""
+def embedding_undriven_views(embed: Callable, params: Params, data: TrainData, triplets: TripletSet,
+                             frame_demo: np.ndarray, spec: PatchSpec, config: BalanceConfig) -> UndrivenViews:
+    """The avoided patches of a uniform sample of `config.undriven_sample` of the `triplets` (host
+    copies of data's) whose nearest patches in f_vis, among the driven and avoided patches of other
+    demos, are at most `config.undriven_max_share` driven (`vrlpap_jax.balance`, the "embedding"
+    rule), as views. frame_demo: (F,) the kept demo of each frame; data holds the frames."""
     rng = np.random.default_rng(config.seed)
-    n = int(data.frame_a.shape[0])
-    rows = np.sort(rng.choice(n, min(n, config.undriven_sample), replace=False))
-    frame = np.asarray(data.frame_a)[rows]
-    avoided_pose = np.asarray(data.dissimilar_pose)[rows]
+    rows = np.sort(rng.choice(triplets.size, min(triplets.size, config.undriven_sample), replace=False))
+    frame = np.asarray(triplets.frame_a)[rows]
+    avoided_pose = np.asarray(triplets.dissimilar_pose, np.float32)[rows]
 
     @jax.jit
     def embed_views(params, data, frames, poses):
@@ -815,7 +817,7 @@ def embedding_undriven_views(embed: Callable, params: Params, data: TrainData, f
             valid.append(np.asarray(v)[:m] >= spec.min_validity)
         return np.concatenate(phi), np.concatenate(valid)
 
-    phi_driven, ok_driven = embedded(np.asarray(data.ground_pose)[rows])
+    phi_driven, ok_driven = embedded(np.asarray(triplets.ground_pose, np.float32)[rows])
     phi_avoided, ok_avoided = embedded(avoided_pose)
     group = np.asarray(frame_demo)[frame]
     pool = np.concatenate([phi_driven[ok_driven], phi_avoided[ok_avoided]])
@@ -823,7 +825,7 @@ def embedding_undriven_views(embed: Callable, params: Params, data: TrainData, f
     pool_group = np.concatenate([group[ok_driven], group[ok_avoided]])
     share = neighbour_driven_share(phi_avoided, group, pool, pool_driven, pool_group, config.undriven_neighbours)
     never = ok_avoided & (share <= config.undriven_max_share)
-    return UndrivenViews(frame[never].astype(np.int32), avoided_pose[never].astype(np.float32))
+    return UndrivenViews(frame[never].astype(np.int32), avoided_pose[never])
 
 
 def _log_call(run: _Run, phase: str, metrics: dict, rate: float, elapsed: float, progress: Progress,
