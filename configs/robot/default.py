@@ -19,7 +19,8 @@ configs/robot/full.py, for a GPU. What is smaller here and why:
   avoided patches whose neighbours in f_vis from other demos are at most 10 % driven;
 - planner.weight_preference 8 (with the evaluation's 6 m carrot), chosen on the validation worlds (campus
   and park seed 4242, texture seed 3, and their lap) among 8 and 16 x carrots 2, 4, 6 with a run of this
-  config: the fewest interventions (docs/evaluation.md), never on the evaluation trajectories.
+  config's training before 4000-step phases (not swept again since): the fewest interventions
+  (docs/evaluation.md), never on the evaluation trajectories.
 """
 
 import dataclasses
