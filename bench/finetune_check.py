@@ -31,13 +31,13 @@ REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 
 SIDEWALKS = ("pavers", "concrete", "brick")
-VALIDATION_SEED = 4242  # the diagnosis' validation world seed (sim.eval.diagnosis)
 
 
 def class_costs(run_dir: Path, probes: dict) -> dict[str, dict[str, float]]:
     """{world: {class: mean learned cost}} of each probe world's pure-class patches."""
     import jax
 
+    from sim.eval.quality import class_costs as mean_per_class
     from vrlpap_jax.inference import load_run
 
     run = load_run(run_dir)
@@ -45,7 +45,7 @@ def class_costs(run_dir: Path, probes: dict) -> dict[str, dict[str, float]]:
     out = {}
     for name, (world, patches, labels) in probes.items():
         c = np.concatenate([np.asarray(cost(run.params, patches[s:s + 512])) for s in range(0, len(patches), 512)])
-        out[name] = {n: float(c[labels == i].mean()) for i, n in enumerate(world.class_names) if (labels == i).any()}
+        out[name] = {world.class_names[i]: m for i, m in mean_per_class(c, labels).items()}
     return out
 
 
@@ -74,9 +74,8 @@ def main(argv=None) -> int:
 
     from sim.config import load_experiment_config
     from sim.demos.obstacle_checks import demo_obstacle_checks
-    from sim.eval.diagnosis import DiagnosisSettings, parse_variant, probe_patches, training_demos
-    from sim.eval.evaluation import eval_world, eval_world_options, simulate_demos
-    from sim.world.worlds import make_world
+    from sim.eval.diagnosis import DiagnosisSettings, parse_variant, probe_patches, training_demos, validation_world
+    from sim.eval.evaluation import eval_world, simulate_demos
     from vrlpap_jax.config import apply_overrides
     from vrlpap_jax.training import train
 
@@ -87,11 +86,9 @@ def main(argv=None) -> int:
     demos, worlds = training_demos(config)
     adapt, adapt_worlds = simulate_demos(config, ev.adapt_world, ev.adapt_demos, config.seed * 10 + 7, ev.adapt_demo_s)
     checks = demo_obstacle_checks([*adapt, *demos], {**adapt_worlds, **worlds})
-    opts = eval_world_options(config, ev.adapt_world)
-    held_out = {**opts, "texture_seed": opts["texture_seed"] + 2 if opts["texture_seed"] else 0}
-    probe_worlds = {"validation": make_world(ev.adapt_world, VALIDATION_SEED, **held_out),
-                    "evaluation": eval_world(config, ev.adapt_world, ev.world_seed)}
     settings = DiagnosisSettings(survey_stride=3)
+    probe_worlds = {"validation": validation_world(config, ev.adapt_world, settings.validation_world_seed),
+                    "evaluation": eval_world(config, ev.adapt_world, ev.world_seed)}
     probes = {k: (w, *probe_patches(config, w, settings)[:2]) for k, w in probe_worlds.items()}
     before = class_costs(args.run, probes)
     result = {"before": compare(before, before)}

@@ -107,19 +107,25 @@ def triplet_features(dataset: TripletDataset, spec: PatchSpec, chunk: int = 4096
 
         return patch_features(jax.vmap(one)(frame_ids, ground))
 
+    def call(frame_ids, ground):
+        return (features(cameras, frames, poses, cam_of, frame_ids, ground),)
+
     t = dataset.triplets
-    out = []
-    for which in (t.ground_pose, t.dissimilar_pose):
-        parts = []
-        for start in range(0, t.size, chunk):
-            n = min(chunk, t.size - start)
-            ids = np.zeros(chunk, np.int32)
-            ground = np.zeros((chunk, 3), np.float32)
-            ids[:n], ground[:n] = t.frame_a[start:start + n], which[start:start + n]
-            parts.append(np.asarray(features(cameras, frames, poses, cam_of, jnp.asarray(ids),
-                                             jnp.asarray(ground)))[:n])
-        out.append(np.concatenate(parts))
-    return out[0], out[1]
+    (driven,) = in_chunks(call, t.frame_a, t.ground_pose, chunk)
+    (avoided,) = in_chunks(call, t.frame_a, t.dissimilar_pose, chunk)
+    return driven, avoided
+
+
+def in_chunks(call, frame_ids: np.ndarray, poses: np.ndarray, chunk: int) -> tuple[np.ndarray, ...]:
+    """`call(frame_ids (chunk,), poses (chunk, 3))` -> a tuple of arrays with a leading (chunk,) axis,
+    over views in fixed-size chunks (the last one padded: one compile), trimmed and concatenated."""
+    parts = []
+    for start in range(0, len(frame_ids), chunk):
+        n = min(chunk, len(frame_ids) - start)
+        ids, ground = np.zeros(chunk, np.int32), np.zeros((chunk, 3), np.float32)
+        ids[:n], ground[:n] = frame_ids[start:start + n], poses[start:start + n]
+        parts.append([np.asarray(x)[:n] for x in call(jnp.asarray(ids), jnp.asarray(ground))])
+    return tuple(np.concatenate(p) for p in zip(*parts, strict=True))
 
 
 def kmeans(x: np.ndarray, k: int, iterations: int, rng: np.random.Generator) -> np.ndarray:

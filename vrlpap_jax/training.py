@@ -22,7 +22,6 @@ from __future__ import annotations
 
 import dataclasses
 import functools
-import io
 import json
 import logging
 import math
@@ -41,7 +40,7 @@ from jax.sharding import Mesh, NamedSharding
 from jax.sharding import PartitionSpec as P
 
 from vrlpap_jax import checkpoint as ckpt
-from vrlpap_jax.balance import BalanceConfig, neighbour_driven_share
+from vrlpap_jax.balance import BalanceConfig, in_chunks, neighbour_driven_share
 from vrlpap_jax.camera import Camera
 from vrlpap_jax.errors import ConfigError, VrlpapError
 from vrlpap_jax.models import (
@@ -610,6 +609,7 @@ class _Run:
     # Host copies for the "embedding" never-driven rule: the triplets and each frame's kept demo.
     triplets: TripletSet | None = None
     frame_demo: np.ndarray | None = None
+    undriven_from_embedding: bool = False  # chosen in this invocation (once: by f_vis at its first phase after "vis")
 
     def save(self, phase: str | None) -> None:
         ckpt.save(self.manager, self.step, self.params, self.opt_state if self.opt_state is not None else {},
@@ -748,8 +748,8 @@ def _run_phase(run: _Run, phase: str, first: int, end: int, stop_after_steps: in
     """Steps run.step .. end of one phase (f_vis or J_c) in jitted calls of steps_per_call steps,
     logging each call and checkpointing every checkpoint_every_steps and at the phase's end."""
     tcfg, spec = run.config.train, run.config.tiles.patch
-    if phase != "vis" and tcfg.undriven_weight > 0 and tcfg.balance.undriven_rule == "embedding" \
-            and tcfg.balance.undriven_max_share >= 0:
+    if phase != "vis" and not run.undriven_from_embedding and tcfg.undriven_weight > 0 \
+            and tcfg.balance.undriven_rule == "embedding" and tcfg.balance.undriven_max_share >= 0:
         _set_embedding_undriven(run, is_main)
     if run.opt_phase != phase or run.opt_state is None:
         optimizer = make_optimizer(tcfg, end - first)
@@ -776,17 +776,16 @@ def _run_phase(run: _Run, phase: str, first: int, end: int, stop_after_steps: in
 
 def _set_embedding_undriven(run: _Run, is_main: bool) -> None:
     """Never-driven views by the "embedding" rule from the current f_vis (fixed in the cost phase, so a
-    resumed run finds the same ones), on the devices and in run_dir/UNDRIVEN_VIEWS_FILE."""
+    run resumed there finds the same ones), on the devices and in run_dir/UNDRIVEN_VIEWS_FILE."""
     spec, model, balance = run.config.tiles.patch, run.config.model, run.config.train.balance
     views = embedding_undriven_views(model_functions(spec.size_px, model).embed, run.params, run.data, run.triplets,
                                      run.frame_demo, spec, balance)
     run.data = run.data._replace(undriven=replicate(views, run.mesh))
+    run.undriven_from_embedding = True
     if is_main:
-        buf = io.BytesIO()
-        np.savez(buf, frame=views.frame, pose=views.pose)
-        from vrlpap_jax.io.atomic import atomic_write_bytes
+        from vrlpap_jax.io.atomic import atomic_write_npz
 
-        atomic_write_bytes(run.run_dir / UNDRIVEN_VIEWS_FILE, buf.getvalue())
+        atomic_write_npz(run.run_dir / UNDRIVEN_VIEWS_FILE, frame=views.frame, pose=views.pose)
     log.info("never-driven ground in f_vis: %d of the sampled avoided patches", views.size)
 
 
@@ -807,15 +806,8 @@ def embedding_undriven_views(embed: Callable, params: Params, data: TrainData, t
         return embed(params, patches), validity
 
     def embedded(poses: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        phi, valid = [], []
-        for start in range(0, len(rows), config.chunk):  # fixed-size chunks: one compile
-            m = min(config.chunk, len(rows) - start)
-            f, p = np.zeros(config.chunk, np.int32), np.zeros((config.chunk, 3), np.float32)
-            f[:m], p[:m] = frame[start:start + m], poses[start:start + m]
-            e, v = embed_views(params, data, jnp.asarray(f), jnp.asarray(p))
-            phi.append(np.asarray(e, np.float32)[:m])
-            valid.append(np.asarray(v)[:m] >= spec.min_validity)
-        return np.concatenate(phi), np.concatenate(valid)
+        phi, validity = in_chunks(lambda f, p: embed_views(params, data, f, p), frame, poses, config.chunk)
+        return phi.astype(np.float32), validity >= spec.min_validity
 
     phi_driven, ok_driven = embedded(np.asarray(triplets.ground_pose, np.float32)[rows])
     phi_avoided, ok_avoided = embedded(avoided_pose)

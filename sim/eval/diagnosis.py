@@ -395,6 +395,16 @@ def diagnose_variant(config, demos, worlds, out: Path, settings: DiagnosisSettin
     return summary
 
 
+def validation_world(config, kind: str, seed: int):
+    """A world of `kind` like the evaluation's but with seed `seed` and a texture sample neither the
+    training nor the evaluation worlds use: settings are chosen here."""
+    from sim.eval.evaluation import eval_world_options
+    from sim.world.worlds import make_world
+
+    opts = eval_world_options(config, kind)
+    return make_world(kind, seed, **{**opts, "texture_seed": opts["texture_seed"] + 2 if opts["texture_seed"] else 0})
+
+
 def run_diagnosis(config, out_dir: str | os.PathLike, variants: Sequence[tuple[str, list[str]]] = (),
                   settings: DiagnosisSettings = DiagnosisSettings(), progress=print) -> dict:
     """The baseline (config as given) and every variant; writes DIR/diagnosis.json and DIR/diagnosis.md."""
@@ -406,10 +416,8 @@ def run_diagnosis(config, out_dir: str | os.PathLike, variants: Sequence[tuple[s
     out.mkdir(parents=True, exist_ok=True)
     save_config(config, out / "config.json")
     def probe_worlds(cfg):
-        opts = eval_world_options(cfg, "campus")
-        held_out = {**opts, "texture_seed": opts["texture_seed"] + 2 if opts["texture_seed"] else 0}
-        return {"evaluation": make_world("campus", cfg.eval.world_seed, **opts),
-                "validation": make_world("campus", settings.validation_world_seed, **held_out)}
+        return {"evaluation": make_world("campus", cfg.eval.world_seed, **eval_world_options(cfg, "campus")),
+                "validation": validation_world(cfg, "campus", settings.validation_world_seed)}
 
     cache: dict[str, tuple] = {}
     results = {}

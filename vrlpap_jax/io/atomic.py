@@ -48,6 +48,13 @@ def atomic_write_npy(path: str | os.PathLike, array: np.ndarray) -> Path:
     return atomic_write_bytes(path, buf.getvalue())
 
 
+def atomic_write_npz(path: str | os.PathLike, **arrays: np.ndarray) -> Path:
+    """`arrays` as an uncompressed .npz file (no pickles), written atomically."""
+    buf = io.BytesIO()
+    np.savez(buf, allow_pickle=False, **{k: np.asarray(v) for k, v in arrays.items()})
+    return atomic_write_bytes(path, buf.getvalue())
+
+
 @contextlib.contextmanager
 def atomic_directory(path: str | os.PathLike, overwrite: bool = False) -> Iterator[Path]:
     """Yields a temp directory beside `path`; on success it is renamed to `path`.
