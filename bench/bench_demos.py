@@ -16,6 +16,11 @@ own noise), so 4096 robots do not need 4096 generated worlds.
     python -m bench.bench_demos --worlds 1 64 512 4096 --seconds 20 --out bench/demos_gpu.json
     python -m bench.bench_demos --scales 0.25 0.5 --worlds 1 --no-disk --compare-reference
 
+--compare-cpu-devices 1 2 runs the whole benchmark once per CPU device count, each in its own
+process (JAX fixes its devices at start), and prints each setting's rate against the first count's:
+on a CPU-only host demo generation shards its robots over one device per core (`vrlpap demos
+--cpu-devices`, `vrlpap_jax.host_devices`).
+
 --compare-reference runs every setting twice, with the frozen renderer of before the fast path
 (sim/world/render_reference.py) and with sim/world/render.py, one after the other in the same process, and
 prints the ratio of the two rates (on shared cores, wall-clock rates alone say little).
@@ -31,6 +36,7 @@ import json
 import math
 import platform
 import shutil
+import subprocess
 import sys
 import tempfile
 import time
@@ -45,6 +51,7 @@ from sim.demos.demonstrator import choose_episodes, cost_grid
 from sim.demos.generate import DemoTask, Plan, batch_runner, generate_to_disk, padded_batch, world_options
 from sim.world.worlds import make_world
 from vrlpap_jax.calibration import calibration_from_config
+from vrlpap_jax.host_devices import split_cpu
 
 
 def make_plan(config, robots: int, distinct_worlds: int, episodes_per_world: int, seed: int = 0) -> Plan:
@@ -122,7 +129,36 @@ def time_disk(plan: Plan) -> tuple[float, float]:
         shutil.rmtree(out, ignore_errors=True)
 
 
-def main(argv=None) -> int:
+def compare_cpu_devices(args) -> int:
+    """The benchmark once per CPU device count (a subprocess each), then each row's rate against the
+    first count's row of the same setting."""
+    passed = ["--scales", *map(str, args.scales), "--worlds", *map(str, args.worlds), "--seconds", str(args.seconds),
+              "--episode", str(args.episode), "--world", args.world, "--world-size", str(args.world_size),
+              "--distinct-worlds", str(args.distinct_worlds), "--episodes-per-world", str(args.episodes_per_world),
+              "--chunk-gb", str(args.chunk_gb), *(["--no-disk"] if args.no_disk else []),
+              *(["--compare-reference"] if args.compare_reference else [])]
+    docs = {}
+    with tempfile.TemporaryDirectory() as tmp:
+        for n in args.compare_cpu_devices:
+            out = Path(tmp) / f"{n}.json"
+            subprocess.run([sys.executable, "-m", "bench.bench_demos", *passed, "--cpu-devices", str(n),
+                            "--out", str(out)], check=True)
+            docs[n] = json.loads(out.read_text())
+    first, *others = args.compare_cpu_devices
+    for n in others:
+        for old, new in zip(docs[first]["rows"], docs[n]["rows"], strict=True):
+            print(f"{n} / {first} CPU devices at {new['width']}x{new['height']}, {new['robots']} robots, "
+                  f"{new['renderer']} renderer: {new['memory_sim_s_per_s'] / old['memory_sim_s_per_s']:.2f}x wall "
+                  f"({old['memory_sim_s_per_s']:.2f} -> {new['memory_sim_s_per_s']:.2f} sim-s/s)")
+    if args.out:
+        args.out.parent.mkdir(parents=True, exist_ok=True)
+        args.out.write_text(json.dumps({"benchmark": "demo generation by CPU device count",
+                                        "runs": {str(n): d for n, d in docs.items()}}, indent=2))
+        print(f"wrote {args.out}")
+    return 0
+
+
+def parse_arguments(argv=None) -> argparse.Namespace:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--worlds", type=int, nargs="+", default=[1, 4], help="robots (world x episode) per batch")
     p.add_argument("--scales", type=float, nargs="+", default=[0.5, 1.0],
@@ -140,8 +176,19 @@ def main(argv=None) -> int:
     p.add_argument("--compare-reference", action="store_true",
                    help="also run every setting with the renderer of before the fast path "
                         "(sim/world/render_reference.py)")
+    p.add_argument("--cpu-devices", type=int, default=None,
+                   help="CPU devices to shard the robots over (default: one per core)")
+    p.add_argument("--compare-cpu-devices", type=int, nargs="+", metavar="N",
+                   help="run the benchmark once per CPU device count, each in its own process, and compare")
     p.add_argument("--out", type=Path, help="write the results as JSON here")
-    args = p.parse_args(argv)
+    return p.parse_args(argv)
+
+
+def main(argv=None) -> int:
+    args = parse_arguments(argv)
+    if args.compare_cpu_devices:
+        return compare_cpu_devices(args)
+    split_cpu(args.cpu_devices)
 
     base = load_experiment_config("default")
     rows = []

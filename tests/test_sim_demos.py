@@ -15,6 +15,8 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 import scipy.sparse.csgraph
+from hypothesis import assume, given, settings
+from hypothesis import strategies as st
 
 from sim.config import DemonstratorConfig
 from sim.demos.demonstrator import (
@@ -141,6 +143,24 @@ def test_plan_route_unreachable_and_uniform_cost():
     assert path_cost(uniform, route.points) == pytest.approx(2.0 * route.length_m, rel=1e-3)
 
 
+@settings(max_examples=10, deadline=None)
+@given(st.floats(0.5, 59.5), st.floats(0.5, 59.5), st.floats(0.5, 59.5), st.floats(0.5, 59.5))
+def test_routes_cross_uniform_ground_in_a_straight_line(x0, y0, x1, y1):
+    """Across open ground of one cost a person walks straight: the route stays within a cell of the
+    segment between its ends, however far apart they are (the grid's staircase spans far more points
+    than one string-pulling pass reaches: 60 m at 0.1 m cells)."""
+    n = 600
+    uniform = CostGrid(np.full((n, n), 1.0), np.zeros((n, n), bool), np.zeros(2), 0.1, np.zeros((n, n), bool),
+                       np.full((n, n), 10.0))
+    a, b = np.array([x0, y0]), np.array([x1, y1])
+    assume(np.linalg.norm(b - a) > 1.0)
+    route = plan_route(uniform, a, b)
+    d, r = (b - a) / np.linalg.norm(b - a), route.points - a
+    off_line = np.abs(d[0] * r[:, 1] - d[1] * r[:, 0])
+    assert off_line.max() <= uniform.cell_m
+    assert route.length_m == pytest.approx(np.linalg.norm(b - a), rel=1e-3, abs=uniform.cell_m)
+
+
 def test_driver_steers_towards_route_and_stops_at_goal():
     route = pad_route(np.stack([np.linspace(0, 10, 101), np.zeros(101)], -1), 128)
     driver = driver_init(jax.random.key(0), DEMO_CONFIG)
@@ -242,12 +262,15 @@ GENERATION_SCRIPT = textwrap.dedent("""
 """)
 
 
+GENERATION_OVERRIDES = ["camera.image_scale=0.125", "sim.episode_s=15.0", "sim.texture_px=32"]
+
+
 @pytest.fixture(scope="module")
 def generated(tmp_path_factory):
     out = tmp_path_factory.mktemp("demos") / "out"
     envvars = {**os.environ, "XLA_FLAGS": "--xla_force_host_platform_device_count=4", "JAX_PLATFORMS": "cpu"}
-    overrides = ["camera.image_scale=0.125", "sim.episode_s=15.0", "sim.texture_px=32"]
-    proc = subprocess.run([sys.executable, "-c", GENERATION_SCRIPT, str(out), *overrides], cwd=REPO, env=envvars,
+    proc = subprocess.run([sys.executable, "-c", GENERATION_SCRIPT, str(out), *GENERATION_OVERRIDES], cwd=REPO,
+                          env=envvars,
                           capture_output=True, text=True, timeout=900)
     assert proc.returncode == 0, proc.stderr[-3000:]
     line = [ln for ln in proc.stdout.splitlines() if ln.startswith("RESULT ")][-1]
@@ -264,6 +287,34 @@ def test_generation_runs_sharded_and_deterministic(generated):
         assert d["same_frames"] and d["same_odom"] and d["same_truth"]
         assert d["frame_shape"] == [90, 160, 3] and d["dt"] == pytest.approx(0.1, abs=1e-4)
     assert (out / "config.json").is_file() and (out / "summary.json").is_file()
+
+
+def test_one_device_generates_the_demos_four_devices_did(generated):
+    """The device count splits the robots, not what they see: this process's single CPU device
+    simulates the fixture's two demos again and gets the same frames and poses."""
+    from sim.config import load_experiment_config
+    from sim.demos.generate import generate_in_memory, plan_demos
+    from vrlpap_jax.io.demo import find_demos, load_demo
+
+    _, out = generated
+    assert len(jax.devices()) == 1
+    config = load_experiment_config("tiny", GENERATION_OVERRIDES)
+    here = generate_in_memory(plan_demos(config, 2, seed=7))
+    there = [load_demo(p) for p in find_demos([out])]
+    for mine, theirs in zip(here, there, strict=True):
+        assert mine.name == theirs.name
+        np.testing.assert_array_equal(mine.frames(), theirs.frames())
+        np.testing.assert_array_equal(mine.odom_poses, theirs.odom_poses)
+
+
+@pytest.mark.parametrize("flags, asked, expected", [("", 3, 3), ("--xla_force_host_platform_device_count=2", 3, 2)])
+def test_split_cpu_makes_the_devices_asked_for_unless_xla_flags_say_otherwise(flags, asked, expected):
+    script = (f"import jax; from vrlpap_jax.host_devices import split_cpu; n = split_cpu({asked}); "
+              f"late = split_cpu({asked + 1}); print(n, late, len(jax.devices('cpu')))")
+    env = {**os.environ, "XLA_FLAGS": flags, "JAX_PLATFORMS": "cpu"}
+    proc = subprocess.run([sys.executable, "-c", script], env=env, capture_output=True, text=True, timeout=120)
+    assert proc.returncode == 0, proc.stderr[-2000:]
+    assert proc.stdout.split() == [str(expected)] * 3  # once started, the devices stay as they are
 
 
 def test_generated_demos_follow_the_route(generated):

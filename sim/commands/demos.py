@@ -37,6 +37,9 @@ def register_demos(sub) -> None:
                    help="continue an interrupted run into the same --out (same config): keep the demos it wrote, "
                         "simulate the rest")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
+    p.add_argument("--cpu-devices", type=positive_int,
+                   help="on a CPU, JAX devices to shard the robots over (default: one per core; 1: a single "
+                        "device)")
     add_experiment_arguments(p)
     p.set_defaults(run=run_demos)
 
@@ -88,7 +91,17 @@ def _differences(saved, current, where: str = "") -> list[str]:
     return [] if saved == current else [f"{where}: run {saved!r}, now {current!r}"]
 
 
+def device_summary(cpu_devices: int) -> str:
+    import jax
+
+    kind = jax.devices()[0].platform
+    return f"{cpu_devices} CPU devices" if kind == "cpu" else f"{len(jax.devices())} {kind} devices"
+
+
 def run_demos(args: argparse.Namespace) -> int:
+    from vrlpap_jax.host_devices import split_cpu
+
+    cpu_devices = split_cpu(args.cpu_devices)  # before JAX's first computation
     config = demos_config(args)
     if args.num < 1:
         raise VrlpapError(f"--num {args.num}: expected at least one demo")
@@ -112,7 +125,8 @@ def run_demos(args: argparse.Namespace) -> int:
     plan = plan_demos(config, args.num, progress=(lambda m: print(m, flush=True)) if show else None)
     print(f"planned {len(plan.tasks)} demos in {time.perf_counter() - start:.1f} s; simulating "
           f"{config.sim.episode_s:g} s episodes at {config.sim.physics_hz} Hz physics, "
-          f"{config.sim.camera_hz} Hz camera ({plan.calibration.width}x{plan.calibration.height})", flush=True)
+          f"{config.sim.camera_hz} Hz camera ({plan.calibration.width}x{plan.calibration.height}) on "
+          f"{device_summary(cpu_devices)}", flush=True)
     args.out.mkdir(parents=True, exist_ok=True)
     save_config(config, args.out / "config.json")
     sim_start = time.perf_counter()

@@ -172,8 +172,24 @@ def string_pull(points: np.ndarray, grid: CostGrid, max_skip: int = 80, step_m: 
     crosses no forbidden cell and costs no more than the stretch it replaces (so the route keeps
     to the same terrain but loses the 8-connected grid's 45-degree staircase). Shortcuts are sampled
     every step_m; the path's own segments at their midpoints, or every step_m too with fine_path
-    (for coarse cells, where a segment's midpoint lies on the border of two cells)."""
+    (for coarse cells, where a segment's midpoint lies on the border of two cells).
+
+    One pass reaches at most max_skip points ahead, so across open ground it leaves the staircase's
+    long-range bends (a straight run, then a diagonal one): passes over the pulled vertices repeat
+    until none is dropped, so a route crosses uniform ground in one straight line, as a person
+    walks it."""
     step_m = 0.5 * grid.cell_m if step_m is None else step_m
+    pulled = _pull_once(points, grid, max_skip, step_m, fine_path)
+    while True:
+        again = _pull_once(pulled, grid, max_skip, step_m, fine_path=True)  # long segments: sample them
+        if len(again) == len(pulled):
+            return pulled
+        pulled = again
+
+
+def _pull_once(points: np.ndarray, grid: CostGrid, max_skip: int, step_m: float, fine_path: bool) -> np.ndarray:
+    """One greedy pass of `string_pull`: from each kept point, the furthest of the next max_skip points
+    that a straight, free, no dearer segment reaches."""
     seg = np.linalg.norm(np.diff(points, axis=0), axis=1)
     if fine_path:
         cell_cost = np.array([segment_cost(grid, p, q, step_m) for p, q in itertools.pairwise(points)])

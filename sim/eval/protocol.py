@@ -97,15 +97,17 @@ def choices(config) -> list[str]:
         "table is in docs/evaluation.md, 'How settings were chosen'). The full config's weight 8 comes from an "
         "earlier sweep of tiny runs (commit 7ae368a).",
         f"- eval.route.terrain_weight = {config.eval.route.terrain_weight:g}{route_weight_note(config)}: the "
-        f"default {VALIDATED_ROUTE_WEIGHT:g} was chosen on the same validation worlds among 0, 2, 4, 8 by the same "
-        "rule (fewest interventions, then campus off-path time and Hausdorff; 4 and 8 tied on all three, and the "
-        "smaller weight, the route nearer the terrain-free one, was taken) with the main job's run at commit "
-        "e206672 (`python -m bench.validation_check --route-weights 0,2,4,8`).",
+        f"default {VALIDATED_ROUTE_WEIGHT:g} was chosen between 2 and 4 (4 had been chosen among 0, 2, 4, 8 at commit "
+        "e206672) with the main job's run at commit 558af30, after the demonstrator's references were made to cross "
+        "open ground straight: on the validation campus and park (seed 4242) and three validation laps (park seeds "
+        "4245, 5245, 6245), by the fewest interventions in all (2 against 3), then campus off-path time (a tie) "
+        "(`python -m bench.validation_check --route-weights 2,4 --planners vrlpap`, with `--world-seed 5242` and "
+        "`6242 --experiments extended`; docs/evaluation.md, 'The reference crosses open ground straight').",
     ]
 
 
 VALIDATED_WEIGHT, VALIDATED_CARROT_M = 8.0, 6.0  # the default config's pair, from the validation sweep
-VALIDATED_ROUTE_WEIGHT = 4.0  # the default eval.route.terrain_weight, from the validation sweep
+VALIDATED_ROUTE_WEIGHT = 2.0  # the default eval.route.terrain_weight, from the validation sweep
 
 
 def validated_note(config) -> str:

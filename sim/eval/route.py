@@ -46,8 +46,8 @@ class RouteConfig:
     spacing_m: float = 0.5  # spacing of the route's points (what the carrot slides along)
     # A planner with a terrain cost routes over its own cost of the site map (sim.eval.site_map): a
     # metre costs 1 + terrain_weight x the cell's cost. 0: every planner gets the terrain-free route.
-    # 4: chosen on the validation worlds (docs/evaluation.md, "How settings were chosen").
-    terrain_weight: float = 4.0
+    # 2: chosen on the validation worlds (docs/evaluation.md, "The reference crosses open ground straight").
+    terrain_weight: float = 2.0
 
 
 def grid_graph_edges(mask: np.ndarray, cell_m: float,
