@@ -262,6 +262,7 @@ GENERATION_SCRIPT = textwrap.dedent("""
 """)
 
 
+POSE_TOL = 1e-4  # m / rad after 15 s (measured 3e-6): float32 rounding of sharded and unsharded physics
 GENERATION_OVERRIDES = ["camera.image_scale=0.125", "sim.episode_s=15.0", "sim.texture_px=32"]
 
 
@@ -291,7 +292,8 @@ def test_generation_runs_sharded_and_deterministic(generated):
 
 def test_one_device_generates_the_demos_four_devices_did(generated):
     """The device count splits the robots, not what they see: this process's single CPU device
-    simulates the fixture's two demos again and gets the same frames and poses."""
+    simulates the fixture's two demos again and gets the same poses (to float32 rounding: the
+    compiled shards sum in another order) and the same frames but for a few edge pixels."""
     from sim.config import load_experiment_config
     from sim.demos.generate import generate_in_memory, plan_demos
     from vrlpap_jax.io.demo import find_demos, load_demo
@@ -303,8 +305,10 @@ def test_one_device_generates_the_demos_four_devices_did(generated):
     there = [load_demo(p) for p in find_demos([out])]
     for mine, theirs in zip(here, there, strict=True):
         assert mine.name == theirs.name
-        np.testing.assert_array_equal(mine.frames(), theirs.frames())
-        np.testing.assert_array_equal(mine.odom_poses, theirs.odom_poses)
+        pose_error = np.abs(mine.odom_poses - theirs.odom_poses).max()
+        frames, other = mine.frames().astype(int), theirs.frames().astype(int)
+        assert pose_error < POSE_TOL
+        assert np.mean(frames != other) < 1e-3 and np.abs(frames - other).mean() < 0.05
 
 
 @pytest.mark.parametrize("flags, asked, expected", [("", 3, 3), ("--xla_force_host_platform_device_count=2", 3, 2)])

@@ -167,7 +167,7 @@ def segment_cost(grid: CostGrid, a: np.ndarray, b: np.ndarray, step_m: float) ->
 
 
 def string_pull(points: np.ndarray, grid: CostGrid, max_skip: int = 80, step_m: float | None = None,
-                fine_path: bool = False) -> np.ndarray:
+                fine_path: bool = False, max_passes: int | None = None) -> np.ndarray:
     """String pulling: replaces stretches of the grid path by straight segments wherever the segment
     crosses no forbidden cell and costs no more than the stretch it replaces (so the route keeps
     to the same terrain but loses the 8-connected grid's 45-degree staircase). Shortcuts are sampled
@@ -176,15 +176,16 @@ def string_pull(points: np.ndarray, grid: CostGrid, max_skip: int = 80, step_m: 
 
     One pass reaches at most max_skip points ahead, so across open ground it leaves the staircase's
     long-range bends (a straight run, then a diagonal one): passes over the pulled vertices repeat
-    until none is dropped, so a route crosses uniform ground in one straight line, as a person
-    walks it."""
+    until none is dropped (or max_passes ran), so a route crosses uniform ground in one straight
+    line, as a person walks it."""
     step_m = 0.5 * grid.cell_m if step_m is None else step_m
-    pulled = _pull_once(points, grid, max_skip, step_m, fine_path)
-    while True:
+    pulled, passes = _pull_once(points, grid, max_skip, step_m, fine_path), 1
+    while max_passes is None or passes < max_passes:
         again = _pull_once(pulled, grid, max_skip, step_m, fine_path=True)  # long segments: sample them
         if len(again) == len(pulled):
-            return pulled
-        pulled = again
+            break
+        pulled, passes = again, passes + 1
+    return pulled
 
 
 def _pull_once(points: np.ndarray, grid: CostGrid, max_skip: int, step_m: float, fine_path: bool) -> np.ndarray:
