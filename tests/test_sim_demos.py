@@ -271,8 +271,7 @@ def generated(tmp_path_factory):
     out = tmp_path_factory.mktemp("demos") / "out"
     envvars = {**os.environ, "XLA_FLAGS": "--xla_force_host_platform_device_count=4", "JAX_PLATFORMS": "cpu"}
     proc = subprocess.run([sys.executable, "-c", GENERATION_SCRIPT, str(out), *GENERATION_OVERRIDES], cwd=REPO,
-                          env=envvars,
-                          capture_output=True, text=True, timeout=900)
+                          env=envvars, capture_output=True, text=True, timeout=900)
     assert proc.returncode == 0, proc.stderr[-3000:]
     line = [ln for ln in proc.stdout.splitlines() if ln.startswith("RESULT ")][-1]
     return json.loads(line[len("RESULT "):]), out
