@@ -129,14 +129,14 @@ def time_disk(plan: Plan) -> tuple[float, float]:
         shutil.rmtree(out, ignore_errors=True)
 
 
-def compare_cpu_devices(args) -> int:
-    """The benchmark once per CPU device count (a subprocess each), then each row's rate against the
-    first count's row of the same setting."""
-    passed = ["--scales", *map(str, args.scales), "--worlds", *map(str, args.worlds), "--seconds", str(args.seconds),
-              "--episode", str(args.episode), "--world", args.world, "--world-size", str(args.world_size),
-              "--distinct-worlds", str(args.distinct_worlds), "--episodes-per-world", str(args.episodes_per_world),
-              "--chunk-gb", str(args.chunk_gb), *(["--no-disk"] if args.no_disk else []),
-              *(["--compare-reference"] if args.compare_reference else [])]
+def compare_cpu_devices(args, argv: list[str]) -> int:
+    """The benchmark once per CPU device count (a subprocess each, with this call's other arguments),
+    then each row's rate against the first count's row of the same setting."""
+    passed, skipping = [], False
+    for token in argv:  # drop --compare-cpu-devices and its counts; later --cpu-devices / --out win
+        skipping = token == "--compare-cpu-devices" or (skipping and token.isdigit())
+        if not skipping:
+            passed.append(token)
     docs = {}
     with tempfile.TemporaryDirectory() as tmp:
         for n in args.compare_cpu_devices:
@@ -185,9 +185,10 @@ def parse_arguments(argv=None) -> argparse.Namespace:
 
 
 def main(argv=None) -> int:
+    argv = sys.argv[1:] if argv is None else list(argv)
     args = parse_arguments(argv)
     if args.compare_cpu_devices:
-        return compare_cpu_devices(args)
+        return compare_cpu_devices(args, argv)
     split_cpu(args.cpu_devices)
 
     base = load_experiment_config("default")

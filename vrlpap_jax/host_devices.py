@@ -27,9 +27,7 @@ def split_cpu(count: int | None = None) -> int:
     """Makes the CPU backend `count` devices (default: `usable_cores()`) and returns the CPU device count
     JAX will have. Once JAX has computed something its devices are fixed, and so is the count returned;
     XLA_FLAGS' --xla_force_host_platform_device_count, where set, is kept."""
-    forced = _FORCED.search(os.environ.get("XLA_FLAGS", ""))
-    if forced:
-        return int(forced.group(1))
-    with contextlib.suppress(RuntimeError):  # JAX has started (a library caller, a test): keep its devices
-        jax.config.update("jax_num_cpu_devices", usable_cores() if count is None else int(count))
+    if not _FORCED.search(os.environ.get("XLA_FLAGS", "")):
+        with contextlib.suppress(RuntimeError):  # JAX has started (a library caller, a test): keep its devices
+            jax.config.update("jax_num_cpu_devices", usable_cores() if count is None else int(count))
     return len(jax.devices("cpu"))

@@ -91,17 +91,16 @@ def _differences(saved, current, where: str = "") -> list[str]:
     return [] if saved == current else [f"{where}: run {saved!r}, now {current!r}"]
 
 
-def device_summary(cpu_devices: int) -> str:
+def device_summary() -> str:
     import jax
 
-    kind = jax.devices()[0].platform
-    return f"{cpu_devices} CPU devices" if kind == "cpu" else f"{len(jax.devices())} {kind} devices"
+    return f"{len(jax.devices())} {jax.devices()[0].platform.upper()} devices"
 
 
 def run_demos(args: argparse.Namespace) -> int:
     from vrlpap_jax.host_devices import split_cpu
 
-    cpu_devices = split_cpu(args.cpu_devices)  # before JAX's first computation
+    split_cpu(args.cpu_devices)  # before JAX's first computation
     config = demos_config(args)
     if args.num < 1:
         raise VrlpapError(f"--num {args.num}: expected at least one demo")
@@ -126,7 +125,7 @@ def run_demos(args: argparse.Namespace) -> int:
     print(f"planned {len(plan.tasks)} demos in {time.perf_counter() - start:.1f} s; simulating "
           f"{config.sim.episode_s:g} s episodes at {config.sim.physics_hz} Hz physics, "
           f"{config.sim.camera_hz} Hz camera ({plan.calibration.width}x{plan.calibration.height}) on "
-          f"{device_summary(cpu_devices)}", flush=True)
+          f"{device_summary()}", flush=True)
     args.out.mkdir(parents=True, exist_ok=True)
     save_config(config, args.out / "config.json")
     sim_start = time.perf_counter()
