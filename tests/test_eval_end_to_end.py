@@ -37,6 +37,7 @@ def test_results_follow_the_schema(report):
         assert {"hausdorff_m", "hausdorff_max_m", "off_path_s", "interventions", "novel_s"} <= set(
             on_disk["adaptability"][name])
     assert on_disk["adaptability"]["fine_tune"]["driving_s"] <= 60.0
+    assert on_disk["adaptability"]["trajectories"]["count"] >= 1
     assert set(on_disk["extended"]) == set(PLANNERS) == set(on_disk["park"])  # every planner, both CDFs
     for ext in on_disk["extended"].values():
         assert ext["goals"] == 4 and 0 <= ext["within_1m_fraction"] <= 1 and ext["length_m"] > 0

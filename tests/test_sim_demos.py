@@ -15,12 +15,16 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 import scipy.sparse.csgraph
+import scipy.spatial
 from hypothesis import assume, given, settings
 from hypothesis import strategies as st
 
 from sim.config import DemonstratorConfig
 from sim.demos.demonstrator import (
+    ACROSS_END_CLEARANCE_M,
+    AROUND_SHARE,
     LENGTH_COST_PER_M,
+    MIN_ACROSS_M,
     CostGrid,
     choose_episodes,
     driver_command,
@@ -32,8 +36,9 @@ from sim.demos.demonstrator import (
     resample_polyline,
 )
 from sim.world.jackal import constants
-from sim.world.worlds import cost_at, is_unsafe_at, make_world, obstacle_distance
+from sim.world.worlds import cost_at, is_unsafe_at, make_world, obstacle_distance, terrain_at
 from vrlpap_jax.cli import main
+from vrlpap_jax.errors import VrlpapError
 
 REPO = Path(__file__).resolve().parents[1]
 PATCHES = REPO.parent / "shared" / "data" / "terrain_patches"
@@ -73,6 +78,34 @@ def test_route_cheaper_than_straight_line(world, episodes):
         # Non-trivial: the route is longer than the straight line and leaves it by T or more.
         assert e.route.length_m > e.straight_length_m
         assert e.deviation_m >= DEMO_CONFIG.min_detour_m
+
+
+def _dense_metres_on(world, class_id, points, step_m=0.01):
+    """Independent reference: metres of a polyline on a class by the world's own smooth terrain lookup."""
+    dense = resample_polyline(np.asarray(points, float), step_m)
+    mid = 0.5 * (dense[1:] + dense[:-1])
+    seg = np.linalg.norm(np.diff(dense, axis=0), axis=1)
+    return float(np.sum((np.asarray(terrain_at(world, jnp.asarray(mid, jnp.float32))) == class_id) * seg))
+
+
+def test_trajectories_across_a_terrain_cross_it_and_go_round():
+    """The adaptability experiment's trajectories: the straight line runs across the novel terrain,
+    the ends keep clear of it, and the demonstrator's route goes round it."""
+    world = make_world("campus-novel", 3, size_m=20.0, max_obstacles=16, texture_px=16)
+    novel = world.class_names.index("novel")
+    cells = np.asarray(world.class_map) == novel
+    chosen = choose_episodes(world, 3, 2, DEMO_CONFIG, EPISODE_S, across=cells)
+    assert len(chosen) == 2
+    r, c = np.nonzero(cells)
+    centres = np.asarray(world.origin_m) + (np.stack([c, r], -1) + 0.5) * float(world.cell_m)
+    tree, cell = scipy.spatial.cKDTree(centres), float(world.cell_m)
+    for e in chosen:
+        straight = _dense_metres_on(world, novel, np.stack([e.start_xy, e.goal_xy]))
+        assert straight >= MIN_ACROSS_M - 2 * cell  # the smooth boundary moves by less than a cell
+        assert tree.query(np.stack([e.start_xy, e.goal_xy]))[0].min() >= ACROSS_END_CLEARANCE_M - cell
+        assert _dense_metres_on(world, novel, e.route.points) <= AROUND_SHARE * straight + 2 * cell
+    with pytest.raises(VrlpapError, match="across the given cells"):
+        choose_episodes(world, 3, 2, DEMO_CONFIG, EPISODE_S, across=np.zeros_like(cells))
 
 
 def test_route_avoids_unsafe_terrain_and_obstacles(world, episodes):

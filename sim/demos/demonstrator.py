@@ -158,6 +158,13 @@ def path_cost(grid: CostGrid, points: np.ndarray, step_m: float = 0.02) -> float
     return float(np.sum(grid.cost_at(mid) * seg))
 
 
+def metres_on(grid: CostGrid, cells: np.ndarray, points: np.ndarray, step_m: float = 0.05) -> float:
+    """Metres of a polyline over the cells where `cells` (rows, cols) is true, sampled every step_m."""
+    dense = resample_polyline(np.asarray(points, float), step_m)
+    seg = np.linalg.norm(np.diff(dense, axis=0), axis=1)
+    return float(np.sum(cells[grid.cell_of(0.5 * (dense[1:] + dense[:-1]))] * seg))
+
+
 def segment_cost(grid: CostGrid, a: np.ndarray, b: np.ndarray, step_m: float) -> float:
     """Cost of the straight segment a-b: its length times the mean cost at its midpoints of
     ceil(length / step_m) equal pieces."""
@@ -274,7 +281,8 @@ class Episode:
 
 
 def choose_episodes(world: World, seed: int, num: int, config: DemonstratorConfig, episode_s: float,
-                    grid: CostGrid | None = None, coverage: ClassCoverage | None = None) -> list[Episode]:
+                    grid: CostGrid | None = None, coverage: ClassCoverage | None = None,
+                    across: np.ndarray | None = None) -> list[Episode]:
     """`num` informative start/goal pairs with their routes in one world (deterministic under seed).
 
     Candidates (`candidate_pairs`): both ends on the world's cheap terrain, the straight line
@@ -282,7 +290,11 @@ def choose_episodes(world: World, seed: int, num: int, config: DemonstratorConfi
     if the straight line costs >= min_cost_ratio x the route, the route leaves it by
     >= min_detour_m and fits in max_route_fraction of the episode at cruise speed. Raises
     VrlpapError when too few pass. With `coverage` (plan_demos, when config.balance_classes) the
-    choice is class-balanced instead (`choose_balanced`) and `coverage` is updated.
+    choice is class-balanced instead (`choose_balanced`) and `coverage` is updated. With `across`
+    (rows, cols) bool, only pairs whose straight line crosses those cells for >= MIN_ACROSS_M, whose
+    ends are ACROSS_END_CLEARANCE_M from them and whose route goes round them (on them for at most
+    AROUND_SHARE of that) are kept: trajectories that put a given terrain in the way (the
+    adaptability experiment's, across the novel terrain).
     """
     grid = cost_grid(world, config) if grid is None else grid
     graph = grid_graph(grid)
@@ -295,13 +307,18 @@ def choose_episodes(world: World, seed: int, num: int, config: DemonstratorConfi
         return choose_balanced(world, grid, graph, rng, num, config, coverage, max_route_m, min_straight, max_straight)
     found: list[Episode] = []
     planned = 0
-    for start, goal in candidate_pairs(grid, rng, max(20_000, 50 * config.pair_attempts), min_straight, max_straight,
-                                       constants.FOOTPRINT_RADIUS_M + config.obstacle_margin_m):
+    pairs = candidate_pairs(grid, rng, max(20_000, 50 * config.pair_attempts), min_straight, max_straight,
+                            constants.FOOTPRINT_RADIUS_M + config.obstacle_margin_m, through=across)
+    if across is not None:
+        clear_m = ndimage.distance_transform_edt(~across) * grid.cell_m
+        pairs = [p for p in pairs if metres_on(grid, across, p) >= MIN_ACROSS_M
+                 and clear_m[grid.cell_of(p)].min() >= ACROSS_END_CLEARANCE_M]
+    for start, goal in pairs:
         if any(np.linalg.norm(e.start_xy - start) < 1.0 and np.linalg.norm(e.goal_xy - goal) < 1.0 for e in found):
             continue
         planned += 1
         episode = _evaluate_pair(grid, graph, start, goal, config, max_route_m)
-        if episode is not None:
+        if episode is not None and (across is None or _goes_round(grid, across, episode)):
             found.append(episode)
         if len(found) == num or planned >= config.pair_attempts:
             break
@@ -310,13 +327,27 @@ def choose_episodes(world: World, seed: int, num: int, config: DemonstratorConfi
             f"world {world.name!r} (seed {int(world.seed)}): found {len(found)} of {num} informative start/goal "
             f"pairs in {planned} planned candidates (straight line >= {config.min_cost_ratio}x the route's hidden "
             f"cost, detour >= {config.min_detour_m} m, route <= {max_route_m:.1f} m for a {episode_s:g} s "
-            "episode); try a longer episode, a larger world or another seed")
+            f"episode{', across the given cells' if across is not None else ''}); try a longer episode, a larger "
+            "world or another seed")
     return found
+
+
+# A trajectory "across" a terrain: its straight line crosses at least this much of it, its ends
+# are this far from it (reaching the goal must not need it), and the route drives on at most this
+# share of that (it goes round).
+MIN_ACROSS_M = 2.0
+ACROSS_END_CLEARANCE_M = 1.5
+AROUND_SHARE = 0.25
+
+
+def _goes_round(grid: CostGrid, cells: np.ndarray, episode: Episode) -> bool:
+    straight = metres_on(grid, cells, np.stack([episode.start_xy, episode.goal_xy]))
+    return metres_on(grid, cells, episode.route.points) <= AROUND_SHARE * straight
 
 
 def candidate_pairs(grid: CostGrid, rng: np.random.Generator, count: int, min_length_m: float,
                     max_length_m: float, clearance_m: float, kind: str = "detour", end_cost_quantile: float = 0.25,
-                    shuffle: bool = False) -> np.ndarray:
+                    shuffle: bool = False, through: np.ndarray | None = None) -> np.ndarray:
     """Up to `count` (start, goal) pairs (N, 2, 2), most promising first, from `count` random draws.
 
     Ends: allowed cells in the cheapest `end_cost_quantile` of the allowed terrain. Straight line:
@@ -324,7 +355,8 @@ def candidate_pairs(grid: CostGrid, rng: np.random.Generator, count: int, min_le
     by clearance_m and its mean cost per metre at least 1.5x the ends' (it crosses undesirable
     terrain); "straight", clear and on the ends' cheap terrain all along (the line is the route);
     "blocked", through an obstacle (BLOCKED_DEPTH_M deep, so odometry drift cannot clear it).
-    Sorted by that cost contrast (shuffle: random order).
+    Sorted by that cost contrast (shuffle: random order). With `through` (rows, cols) bool, each
+    line is aimed through a random one of those cells and runs on past it.
     """
     allowed = ~grid.forbidden
     if not allowed.any():
@@ -335,6 +367,14 @@ def candidate_pairs(grid: CostGrid, rng: np.random.Generator, count: int, min_le
     a = cells[rng.integers(len(cells), size=count)] + rng.uniform(-0.5, 0.5, (count, 2)) * grid.cell_m
     angle = rng.uniform(-np.pi, np.pi, count)
     length = rng.uniform(min_length_m, max(max_length_m, min_length_m), count)
+    if through is not None:
+        if not through.any():
+            return np.zeros((0, 2, 2))
+        tr, tc = np.nonzero(through)
+        pick = rng.integers(len(tr), size=count)
+        aim = grid.origin_m + (np.stack([tc[pick], tr[pick]], -1) + 0.5) * grid.cell_m - a
+        angle = np.arctan2(aim[:, 1], aim[:, 0])
+        length = np.maximum(length, np.linalg.norm(aim, axis=1) + rng.uniform(0.0, 0.5 * max_length_m, count))
     b = a + np.stack([np.cos(angle), np.sin(angle)], -1) * length[:, None]
     t = np.linspace(0.0, 1.0, 64)[None, :, None]
     line = a[:, None] + t * (b - a)[:, None]
@@ -349,7 +389,7 @@ def candidate_pairs(grid: CostGrid, rng: np.random.Generator, count: int, min_le
     shape_ok = {"detour": clear & (contrast >= 1.5),
                 "straight": clear & np.all(line_cost <= cheap_cost + 1e-9, axis=1),
                 "blocked": closest < -BLOCKED_DEPTH_M}[kind]
-    ok = inside & ends_ok & shape_ok
+    ok = inside & ends_ok & shape_ok & (length <= max(max_length_m, min_length_m))
     order = rng.permutation(int(ok.sum())) if shuffle else np.argsort(-contrast[ok], kind="stable")
     return np.stack([a[ok], b[ok]], 1)[order]
 

@@ -13,7 +13,8 @@
    the same MJX Jackal with the same arc planner and the same safety operator;
 4. park: distance-to-reference CDF of VRL-PAP and pure geometric in a park world;
 5. adaptability: a campus world with a novel terrain across the shortcut; VRL-PAP before and
-   after fine-tuning on 3 demos (<= 60 s of driving) there, and the segmentation baseline;
+   after fine-tuning on 3 demos (<= 60 s of driving) there, and the segmentation baseline, on
+   trajectories whose straight line crosses the novel terrain and whose reference goes round it;
 6. extended deployment: a long park run through 4 sequential goals;
 7. report: results.json, report.md and figures under out_dir.
 
@@ -60,7 +61,7 @@ from sim.eval.metrics import avoided_classes, driven_metrics, driven_off_path_se
 from sim.eval.route import occupancy_router, route_through, shortest_route
 from sim.eval.site_map import render_orthophoto
 from sim.world import env
-from sim.world.worlds import WORLD_NAMES, World, make_world, terrain_at, world_class_names
+from sim.world.worlds import NOVEL_CLASS, WORLD_NAMES, World, make_world, terrain_at, world_class_names
 from vrlpap_jax.calibration import calibration_from_config
 from vrlpap_jax.config import save_config
 from vrlpap_jax.errors import VrlpapError
@@ -96,10 +97,14 @@ def _task(episode: Episode) -> Task:
     return Task(start, episode.goal_xy[None].astype(np.float32), episode.route.points.astype(np.float32))
 
 
-def evaluation_tasks(world: World, config, num: int, seed: int, seconds: float) -> list[Task]:
-    """`num` informative trajectories (the demonstrator's own choice of start/goal and route)."""
+def evaluation_tasks(world: World, config, num: int, seed: int, seconds: float,
+                     across_class: str | None = None) -> list[Task]:
+    """`num` informative trajectories (the demonstrator's own choice of start/goal and route); with
+    `across_class`, only ones whose straight line crosses that terrain and whose reference goes
+    round it (choose_episodes' `across`)."""
     demo = dataclasses.replace(config.sim.demonstrator, pair_attempts=max(config.sim.demonstrator.pair_attempts, 200))
-    episodes = choose_episodes(world, seed, num, demo, seconds, cost_grid(world, demo))
+    across = None if across_class is None else np.asarray(world.class_map) == world.class_names.index(across_class)
+    episodes = choose_episodes(world, seed, num, demo, seconds, cost_grid(world, demo), across=across)
     return [_task(e) for e in episodes]
 
 
@@ -315,8 +320,8 @@ def trial_metrics(summary: dict, task: Task, world: World, within_m: float) -> d
     m["length_m"] = summary["driven_m"]
     m["within_1m_fraction"] = driven["within_fraction"]
     m["cdf"] = driven["cdf"]
-    if "novel" in world.class_names:
-        novel = world.class_names.index("novel")
+    if NOVEL_CLASS in world.class_names:
+        novel = world.class_names.index(NOVEL_CLASS)
         m["novel_s"] = driven_off_path_seconds(summary["times_s"], summary["terrain"],
                                                np.arange(len(world.class_names)) == novel, summary["carried"])
     return m
@@ -560,6 +565,20 @@ def cdf_summary(rows: list[dict]) -> dict:
     return {"cdf": cdf, "trials": len(rows), **mean_std(rows, ("within_1m_fraction", "interventions", "length_m"))}
 
 
+def adaptability_tasks(world: World, config) -> tuple[list[Task], bool]:
+    """The adaptability trajectories and whether they run across the novel terrain: trajectories
+    whose straight line crosses it and whose reference goes round it, as the paper puts the novel
+    terrain in the robot's way; where the world has none (a small world whose patch lies against its
+    edge), informative trajectories of the world instead, said so in the log and the report."""
+    ev = config.eval
+    try:
+        return evaluation_tasks(world, config, ev.adapt_trajectories, ev.world_seed + 2, ev.trajectory_s,
+                                across_class=NOVEL_CLASS), True
+    except VrlpapError as e:
+        log(f"adaptability: no trajectory across the novel terrain ({e}); informative trajectories instead")
+        return evaluation_tasks(world, config, ev.adapt_trajectories, ev.world_seed + 2, ev.trajectory_s), False
+
+
 def adaptability(bench: Bench, trained: Trained) -> dict:
     """Step 5: fine-tune VRL-PAP on a few demos of a world with a novel terrain; the initial and the
     augmented planner and segmentation across it."""
@@ -579,7 +598,7 @@ def adaptability(bench: Bench, trained: Trained) -> dict:
           is_free=demo_obstacle_checks([*adapt_demos, *replay], {**adapt_worlds, **trained.worlds}))
     augmented_run = load_run(bench.out / "run_vrlpap_augmented")
     bench.timings["fine_tune_s"] = time.time() - t
-    tasks = evaluation_tasks(novel_world, config, ev.adapt_trajectories, ev.world_seed + 2, ev.trajectory_s)
+    tasks, across = adaptability_tasks(novel_world, config)
     stats = cost_statistics(augmented_run.cost, augmented_run.params, trained.training_tiles)
     vrlpap = trained.planners["vrlpap"]
     planners = {"initial": vrlpap,
@@ -595,6 +614,7 @@ def adaptability(bench: Bench, trained: Trained) -> dict:
         metrics[name] = mean_std(rows, (*TABLE_METRICS, "novel_s", "reached"))
     metrics["fine_tune"] = {"demos": len(adapt_demos), "driving_s": float(sum(d.duration_s for d in adapt_demos)),
                             "wall_s": bench.timings["fine_tune_s"]}
+    metrics["trajectories"] = {"count": len(tasks), "across_novel": across}
     return {"world": novel_world, "tasks": tasks, "runs": runs, "metrics": metrics, "run": augmented_run,
             "calibration": stats}
 

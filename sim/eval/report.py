@@ -10,6 +10,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from sim.demos.demonstrator import MIN_ACROSS_M
 from sim.eval.baselines import labelled_tiles
 from sim.eval.figures import pyplot, save_figure
 from sim.eval.protocol import choices, planner_setup, protocol_changes, sensor_line
@@ -242,11 +243,22 @@ def _park_lines(results: dict, figs: dict) -> list[str]:
     return [*lines, "", f"![park CDF]({figs['park_cdf']}) ![park]({figs['park']})", ""]
 
 
+def _adapt_trajectories_line(t: dict | None) -> str:
+    if t is None:  # results.json of a main job before the trajectories were recorded
+        return ""
+    if t["across_novel"]:
+        return (f"{t['count']} trajectories, each with its straight line across the novel terrain (at least "
+                f"{MIN_ACROSS_M:g} m of it) and the demonstrator's reference round it.\n")
+    return (f"{t['count']} trajectories: the world has none across the novel terrain, so these are informative "
+            "trajectories that may not meet it (the table then says little about adaptation).\n")
+
+
 def _adapt_lines(results: dict, figs: dict) -> list[str]:
     a = results["adaptability"]
     lines = ["## Adaptability: novel terrain\n",
              f"Fine-tuned on {a['fine_tune']['demos']} demos, {a['fine_tune']['driving_s']:.0f} s of driving, "
              f"{a['fine_tune']['wall_s']:.0f} s wall time. Mean ± std over trajectories.\n",
+             _adapt_trajectories_line(a.get("trajectories")),
              "| planner | Hausdorff (sum) m | Hausdorff (max) m | off-path s | on novel s | interventions |",
              "|---|---|---|---|---|---|"]
     for name in ("initial", "augmented", "segmentation"):
