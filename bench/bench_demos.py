@@ -77,19 +77,19 @@ def make_plan(config, robots: int, distinct_worlds: int, episodes_per_world: int
 @contextlib.contextmanager
 def renderer(name: str):
     """Demo generation renders with `name`: "fast" (sim/world/render.py) or "reference" (the frozen
-    sim/world/render_reference.py, same CameraRays fields)."""
+    sim/world/render_reference.py, with its own camera rays)."""
     sim.demos.generate._cached_runner.cache_clear()  # a runner compiled with the other renderer
     if name == "fast":
         yield
         return
     from sim.world import render_reference
 
-    fast = sim.world.env.render_rays
-    sim.world.env.render_rays = render_reference.render_rays
+    fast = sim.world.env.camera_rays, sim.world.env.render_rays
+    sim.world.env.camera_rays, sim.world.env.render_rays = render_reference.camera_rays, render_reference.render_rays
     try:
         yield
     finally:
-        sim.world.env.render_rays = fast
+        sim.world.env.camera_rays, sim.world.env.render_rays = fast
         sim.demos.generate._cached_runner.cache_clear()
 
 

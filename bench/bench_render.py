@@ -80,7 +80,8 @@ def main() -> None:
             if args.compare_reference:
                 ref = jax.jit(jax.vmap(lambda r, w, p, k: render_reference.render_rays(r, w, p, k, ref_spec),
                                        in_axes=axes))
-                rows.append(compare(fn, ref, (rays, world, poses[:batch], keys[:batch]), args.rounds))
+                rows.append(compare(fn, ref, (world, poses[:batch], keys[:batch]), args.rounds, rays,
+                                    render_reference.camera_rays(calibration.camera(), calibration.base_from_camera)))
                 rows[-1].update(size=f"{calibration.width}x{calibration.height}", batch=batch)
                 print(f"  {rows[-1]['size']} batch {batch}: {rows[-1]['cpu_ratio']:.2f}x less CPU time per frame",
                       flush=True)
@@ -105,16 +106,18 @@ def main() -> None:
            args.out)
 
 
-def compare(fast, reference, args: tuple, rounds: int) -> dict:
-    """Median wall and CPU ms per frame of `fast` and `reference` called in alternating rounds."""
-    batch = args[2].shape[0]
+def compare(fast, reference, args: tuple, rounds: int, rays, ref_rays) -> dict:
+    """Median wall and CPU ms per frame of fast(rays, *args) and reference(ref_rays, *args) called in
+    alternating rounds (each renderer with its own camera rays)."""
+    batch = args[1].shape[0]
     times = {"fast": [], "ref": []}
-    for fn in (fast, reference):
-        jax.block_until_ready(fn(*args))  # compile
+    calls = {"ref": (reference, (ref_rays, *args)), "fast": (fast, (rays, *args))}
+    for fn, a in calls.values():
+        jax.block_until_ready(fn(*a))  # compile
     for _ in range(rounds):
-        for name, fn in (("ref", reference), ("fast", fast)):
+        for name, (fn, a) in calls.items():
             wall, cpu = time.perf_counter(), time.process_time()
-            jax.block_until_ready(fn(*args))
+            jax.block_until_ready(fn(*a))
             times[name].append((time.perf_counter() - wall, time.process_time() - cpu))
     row = {}
     for name, t in times.items():

@@ -114,3 +114,17 @@ def test_blend_classes_is_blend_at():
     got = jax.jit(rd.blend_classes)(world, xy[:, 0], xy[:, 1])
     for e, g in zip(expected, got, strict=True):
         np.testing.assert_array_equal(np.asarray(g), np.asarray(e))
+
+
+def test_frame_noise_is_the_stored_pattern_rolled(calibration):
+    """The noise window of the tiled pattern holds what np.roll of the pattern gives (the frozen
+    renderer rolls it), for any shift the key draws."""
+    rays = rd.camera_rays(calibration.camera(), calibration.base_from_camera)
+    pattern = np.asarray(rd.noise_pattern(calibration.height, calibration.width))
+    noise = jax.jit(rd.frame_noise)
+    for key in jax.random.split(jax.random.key(5), 16):
+        shift_key, sign_key = jax.random.split(key)
+        shift = np.asarray(jax.random.randint(shift_key, (2,), 0, jnp.array(pattern.shape[:2])))
+        sign = 1.0 if bool(jax.random.bernoulli(sign_key)) else -1.0
+        expected = np.roll(pattern, tuple(shift), axis=(0, 1)).astype(np.float32) * sign / rd.NOISE_SCALE
+        np.testing.assert_array_equal(np.asarray(noise(rays, key)), expected)

@@ -75,7 +75,7 @@ class CameraRays:
     view_azimuth: () bearing of the view's centre from the base x axis; strip_bearings: (S, 2)
     smallest and largest bearing of the rays of each strip of `strip_columns` image columns,
     relative to view_azimuth (radians; each strip tests only the obstacles it can see).
-    noise: (H, W, 3) int8 sensor-noise pattern (`noise_pattern`).
+    noise: (2H, 2W, 3) int8 sensor-noise pattern (`noise_pattern`) tiled 2 x 2 (`frame_noise`).
     """
 
     origin: jax.Array
@@ -125,7 +125,7 @@ def camera_rays(camera: Camera, base_from_camera: jax.Array,
     columns = strip_width(camera.width, strip_target)
     return CameraRays(origin=o, dirs=d, ground_xy=g, ground_t=t, footprint_major=major_vec, footprint_minor=minor,
                       view_azimuth=view_az, strip_bearings=_strip_bearings(d, view_az, columns),
-                      noise=noise_pattern(camera.height, camera.width), strip_columns=columns)
+                      noise=jnp.tile(noise_pattern(camera.height, camera.width), (2, 2, 1)), strip_columns=columns)
 
 
 def _central_diff(a: jax.Array, axis: int) -> jax.Array:
@@ -194,13 +194,16 @@ def frame_noise(rays: CameraRays, key: jax.Array) -> jax.Array:
 
     The camera's stored noise pattern, rolled by a random offset and flipped in sign at random:
     per-pixel random numbers cost more than the rest of the frame on a CPU, and sensor noise
-    needs only the right scale and no structure, not fresh draws per pixel.
+    needs only the right scale and no structure, not fresh draws per pixel. The roll is one
+    window of the 2 x 2 tiled pattern: the same values as `jnp.roll`, whose dynamic wrap-around
+    XLA fuses into the whole frame's computation, at half the frame's cost on a CPU.
     """
     shift_key, sign_key = jax.random.split(key)
-    h, w, _ = rays.noise.shape
+    h, w = rays.noise.shape[0] // 2, rays.noise.shape[1] // 2
     shift = jax.random.randint(shift_key, (2,), 0, jnp.array([h, w]))
     sign = jnp.where(jax.random.bernoulli(sign_key), 1.0, -1.0) / NOISE_SCALE
-    return jnp.roll(rays.noise, (shift[0], shift[1]), axis=(0, 1)).astype(jnp.float32) * sign
+    window = jax.lax.dynamic_slice(rays.noise, (h - shift[0], w - shift[1], 0), (h, w, 3))
+    return window.astype(jnp.float32) * sign
 
 
 @struct.dataclass
