@@ -39,7 +39,9 @@ def main() -> None:
     parser.add_argument("--out", default=None)
     args = parser.parse_args()
     on_gpu = jax.devices()[0].platform != "cpu"
-    batches = args.batch or ([4096, 65536, 262144] if on_gpu else [256, 2048])
+    # GPU: at 262,144 patches XLA's convolution autotuning asked for 41-61 GB of scratch and the
+    # benchmark outran 80 s on an H200 (bench/RESULTS.md), so the largest batch is 65,536.
+    batches = args.batch or ([4096, 16384, 65536] if on_gpu else [256, 2048])
     ceilings = measure_ceilings(on_gpu)
     config = ModelConfig()
     fns = model_functions(args.patch_px, config)
