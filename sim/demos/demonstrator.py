@@ -280,6 +280,14 @@ class Episode:
         return float(np.arctan2(d[1], d[0]))
 
 
+# A trajectory "across" a terrain: its straight line crosses at least this much of it, its ends
+# are this far from it (reaching the goal must not need it), and the route drives on at most this
+# share of that (it goes round).
+MIN_ACROSS_M = 2.0
+ACROSS_END_CLEARANCE_M = 1.5
+AROUND_SHARE = 0.25
+
+
 def choose_episodes(world: World, seed: int, num: int, config: DemonstratorConfig, episode_s: float,
                     grid: CostGrid | None = None, coverage: ClassCoverage | None = None,
                     across: np.ndarray | None = None) -> list[Episode]:
@@ -330,14 +338,6 @@ def choose_episodes(world: World, seed: int, num: int, config: DemonstratorConfi
             f"episode{', across the given cells' if across is not None else ''}); try a longer episode, a larger "
             "world or another seed")
     return found
-
-
-# A trajectory "across" a terrain: its straight line crosses at least this much of it, its ends
-# are this far from it (reaching the goal must not need it), and the route drives on at most this
-# share of that (it goes round).
-MIN_ACROSS_M = 2.0
-ACROSS_END_CLEARANCE_M = 1.5
-AROUND_SHARE = 0.25
 
 
 def _goes_round(grid: CostGrid, cells: np.ndarray, episode: Episode) -> bool:

@@ -243,9 +243,7 @@ def _park_lines(results: dict, figs: dict) -> list[str]:
     return [*lines, "", f"![park CDF]({figs['park_cdf']}) ![park]({figs['park']})", ""]
 
 
-def _adapt_trajectories_line(t: dict | None) -> str:
-    if t is None:  # results.json of a main job before the trajectories were recorded
-        return ""
+def _adapt_trajectories_line(t: dict) -> str:
     if t["across_novel"]:
         return (f"{t['count']} trajectories, each with its straight line across the novel terrain (at least "
                 f"{MIN_ACROSS_M:g} m of it) and the demonstrator's reference round it.\n")
@@ -258,7 +256,7 @@ def _adapt_lines(results: dict, figs: dict) -> list[str]:
     lines = ["## Adaptability: novel terrain\n",
              f"Fine-tuned on {a['fine_tune']['demos']} demos, {a['fine_tune']['driving_s']:.0f} s of driving, "
              f"{a['fine_tune']['wall_s']:.0f} s wall time. Mean ± std over trajectories.\n",
-             _adapt_trajectories_line(a.get("trajectories")),
+             _adapt_trajectories_line(a["trajectories"]),
              "| planner | Hausdorff (sum) m | Hausdorff (max) m | off-path s | on novel s | interventions |",
              "|---|---|---|---|---|---|"]
     for name in ("initial", "augmented", "segmentation"):
