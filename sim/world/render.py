@@ -195,8 +195,8 @@ def frame_noise(rays: CameraRays, key: jax.Array) -> jax.Array:
     The camera's stored noise pattern, rolled by a random offset and flipped in sign at random:
     per-pixel random numbers cost more than the rest of the frame on a CPU, and sensor noise
     needs only the right scale and no structure, not fresh draws per pixel. The roll is one
-    window of the 2 x 2 tiled pattern: the same values as `jnp.roll`, whose dynamic wrap-around
-    XLA fuses into the whole frame's computation, at half the frame's cost on a CPU.
+    window of the 2 x 2 tiled pattern, the same values as `jnp.roll`: XLA fused jnp.roll's dynamic
+    wrap-around into the whole frame's computation, which then took twice as long on a CPU.
     """
     shift_key, sign_key = jax.random.split(key)
     h, w = rays.noise.shape[0] // 2, rays.noise.shape[1] // 2
