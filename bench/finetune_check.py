@@ -11,8 +11,8 @@ the experiment config; f_vis for `eval.adapt_steps`, J_c for `eval.adapt_cost_st
 demos replayed when `eval.adapt_replay`), and scores pure-class patches of two campus-novel
 worlds the training never saw: a **validation** world (seed 4242, held-out texture seed; choose
 settings here) and the evaluation world (`eval.world_seed`; report only). Per variant and world:
-the mean learned cost per class, Kendall tau of the known classes against --run, and whether the
-novel terrain costs more than every sidewalk class. Terrain labels are read only to group the
+the mean learned cost per class, Kendall tau of the known classes against --run, and how much more
+the novel terrain costs than the dearest sidewalk class (the way round it). Terrain labels are read only to group the
 scores. Writes OUT/finetune.json and prints a table.
 """
 
@@ -57,9 +57,11 @@ def compare(costs: dict, before: dict) -> dict:
     out = {}
     for world, c in costs.items():
         known = [k for k in c if k != NOVEL_CLASS and k in before[world]]
+        dearest_sidewalk = max(c[k] for k in SIDEWALKS if k in c)
         out[world] = {"costs": c, "tau_known_vs_before": kendall_tau([c[k] for k in known],
                                                                      [before[world][k] for k in known]),
-                      "novel_above_sidewalks": bool(c[NOVEL_CLASS] > max(c[k] for k in SIDEWALKS if k in c))}
+                      "novel_above_sidewalks": bool(c[NOVEL_CLASS] > dearest_sidewalk),
+                      "novel_over_dearest_sidewalk": c[NOVEL_CLASS] - dearest_sidewalk}
     return out
 
 
@@ -100,12 +102,13 @@ def main(argv=None) -> int:
               replay_demos=demos if cfg.eval.adapt_replay else (), is_free=checks)
         result[name] = compare(class_costs(args.out / name, probes), before) | {"overrides": overrides,
                                                                                 "wall_s": time.time() - t}
-    print(f"{'variant':14s} {'world':10s} {'novel':>6s} {'tau':>5s} above-sidewalks")
+    print(f"{'variant':14s} {'world':10s} {'novel':>6s} {'brick':>6s} {'grass':>6s} {'tau':>5s} "
+          f"{'over sidewalks':>14s}")
     for name, r in result.items():
         for world in probes:
-            w = r[world]
-            print(f"{name:14s} {world:10s} {w['costs']['novel']:6.2f} {w['tau_known_vs_before']:5.2f} "
-                  f"{w['novel_above_sidewalks']}")
+            w, c = r[world], r[world]["costs"]
+            print(f"{name:14s} {world:10s} {c['novel']:6.2f} {c['brick']:6.2f} {c['grass']:6.2f} "
+                  f"{w['tau_known_vs_before']:5.2f} {w['novel_over_dearest_sidewalk']:14.2f}")
     (args.out / "finetune.json").write_text(json.dumps(result, indent=2))
     return 0
 

@@ -18,6 +18,7 @@ from vrlpap_jax.camera import jackal_calibration, scaled_calibration
 from vrlpap_jax.checkpoint import CheckpointError, latest_step
 from vrlpap_jax.cli import main
 from vrlpap_jax.config import RobotConfig, config_from_dict, load_config
+from vrlpap_jax.errors import ConfigError
 from vrlpap_jax.inference import load_run
 from vrlpap_jax.io.demo import write_demo
 from vrlpap_jax.io.images import write_image
@@ -26,6 +27,7 @@ from vrlpap_jax.testing import class_mean_costs, preference_demos, procedural_cl
 from vrlpap_jax.training import (
     UNDRIVEN_VIEWS_FILE,
     Progress,
+    anchor_loss,
     batch_losses,
     cost_loss,
     l2_distance,
@@ -70,6 +72,15 @@ def test_undriven_loss_matches_a_loop_over_valid_pairs():
     got = undriven_loss(jnp.asarray(c_d), jnp.asarray(ok_d), jnp.asarray(c_u), jnp.asarray(ok_u), 0.5)
     np.testing.assert_allclose(got, np.mean(pairs), atol=LOSS_TOL)
     assert float(undriven_loss(jnp.zeros(3), jnp.ones(3), jnp.full(2, 2.0), jnp.ones(2), 1.0)) == 0.0
+
+
+def test_anchor_loss_matches_a_loop_over_counted_patches():
+    rng = np.random.default_rng(1)
+    new, old = rng.normal(size=(6, 3)), rng.normal(size=(6, 3))
+    ok = rng.random((6, 3)) > 0.4
+    want = np.mean([(new[i, j] - old[i, j]) ** 2 for i in range(6) for j in range(3) if ok[i, j]])
+    np.testing.assert_allclose(anchor_loss(jnp.asarray(new), jnp.asarray(old), jnp.asarray(ok)), want, atol=LOSS_TOL)
+    assert float(anchor_loss(jnp.ones(4), jnp.zeros(4), jnp.zeros(4, bool))) == 0.0
 
 
 def test_l2_gradient_is_finite_at_zero_distance():
@@ -158,6 +169,42 @@ def test_load_run_and_fine_tune_init(run, setup, tmp_path):
     fine = train(config, demos[:1], tmp_path / "fine", init_run=run.run_dir, stop_after_steps=0)
     for a, b in zip(jax.tree.leaves(fine.params), jax.tree.leaves(run.params), strict=True):
         np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+
+
+def _fine_tune(old_demos, run, tmp_path, name, anchor_weight, **kw):
+    """Fine-tunes `run` on a demo that contradicts it (class 1 driven, class 0 avoided), old demos replayed."""
+    new_demos, _ = preference_demos(CAL, procedural_class_tiles(3), [1.0, 0.0, 2.0], pairs=[(1, 0)], step_m=0.2,
+                                    seed=7)
+    tune = load_config("tiny", [*OVERRIDES, "train.vis_steps=50", "train.cost_steps=100",
+                                f"train.anchor_weight={anchor_weight}", "train.progress=false"])
+    return train(tune, new_demos, tmp_path / name, init_run=kw.pop("init_run", run.run_dir),
+                 replay_demos=old_demos, **kw)
+
+
+def test_an_anchored_fine_tune_keeps_the_costs_the_replayed_ground_had(run, setup, tmp_path):
+    """L_a holds the cost of replayed ground where the init run had it: against the same fine-tune
+    without it, every class moves less, and the anchor's loss starts at 0 (params = init params)."""
+    _, demos, worlds, config = setup
+    before = class_mean_costs(load_run(run.run_dir), worlds, CAL, config.tiles.patch)
+    moved = {}
+    for w in (0.0, 10.0):
+        result = _fine_tune(demos, run, tmp_path, f"w{w:g}", w)
+        after = class_mean_costs(load_run(result.run_dir), worlds, CAL, config.tiles.patch)
+        moved[w] = np.abs(np.subtract(list(after.values()), list(before.values())))
+        assert ("loss_anchor" in result.metrics[0]) == (w > 0)
+    assert np.all(moved[10.0] < moved[0.0]), moved
+    assert np.mean(moved[10.0]) < 0.5 * np.mean(moved[0.0]), moved
+
+
+def test_a_resumed_anchored_fine_tune_anchors_to_the_run_it_started_from(run, setup, tmp_path):
+    demos = setup[1]
+    whole = _fine_tune(demos, run, tmp_path, "whole", 10.0)
+    _fine_tune(demos, run, tmp_path, "parts", 10.0, stop_after_steps=100)
+    resumed = _fine_tune(demos, run, tmp_path, "parts", 10.0, init_run=None, resume=True)
+    for a, b in zip(jax.tree.leaves(resumed.params), jax.tree.leaves(whole.params), strict=True):
+        np.testing.assert_allclose(np.asarray(a), np.asarray(b), atol=RESUME_TOL)
+    with pytest.raises(ConfigError, match="--init"):
+        _fine_tune(demos, run, tmp_path, "no_init", 10.0, init_run=None)
 
 
 def test_checkpoint_of_another_architecture_is_a_clear_error(run, setup, tmp_path):

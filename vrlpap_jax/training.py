@@ -6,6 +6,11 @@
 Phases, in order (TrainConfig): `vis_steps` of L_vis on f_vis, then `cost_steps` of L_c on J_c
 with f_vis frozen (the paper's order), then optionally `joint_steps` of L_vis + cost_weight * L_c
 on both. Each phase has its own optax optimiser (AdamW, warmup + cosine schedule, clipping).
+Fine-tuning with replayed old demos adds `anchor_weight` * L_a to every phase:
+
+    L_a   = mean over the replayed triplets' patches of (J_c(f_vis(I)) - J_c0(f_vis0(I)))^2
+
+with f_vis0, J_c0 the run fine-tuning starts from, so ground the model knew keeps its cost.
 
 Scale: the dataset (frames, poses, triplet indices) lives on device, replicated; every step draws
 its batch of triplet indices on device from fold_in(key, step), cuts the three patches of each
@@ -69,8 +74,8 @@ DISTANCE_EPS = 1e-12  # squared distances are floored here so the gradient of sq
                   "at least one training step over vis_steps, cost_steps and joint_steps"),
          above(0, "learning_rate", "grad_clip_norm", "margin_vis", "margin_cost", "frame_scale"),
          at_least(0.0, "weight_decay", "cost_weight", "local_cost_weight", "route_weight", "route_margin",
-                  "undriven_weight"),
-         at_least(1, "route_batch", "undriven_batch"),
+                  "undriven_weight", "anchor_weight"),
+         at_least(1, "route_batch", "undriven_batch", "anchor_batch"),
          one_of(("cosine", "constant"), "schedule"),
          one_of(("float32", "bfloat16"), "compute_dtype"))
 @dataclasses.dataclass(frozen=True)
@@ -104,6 +109,8 @@ class TrainConfig:
     progress: bool = True  # print a progress line (steps, rate, ETA) to stderr
     balance: BalanceConfig = BalanceConfig()  # label-free rebalancing of the mined triplets (vrlpap_jax/balance.py)
     replay_share: float = 0.5  # fine-tuning with replayed old demos: share of triplets drawn from them
+    anchor_weight: float = 0.0  # fine-tuning with replayed old demos: weight of L_a (their ground keeps its cost)
+    anchor_batch: int = 256  # triplets of each batch (every batch_size / anchor_batch-th) that L_a looks at
 
 
 class TrainData(NamedTuple):
@@ -119,6 +126,7 @@ class TrainData(NamedTuple):
     dissimilar_pose: jax.Array  # (N, 3) float32
     routes: RoutePairs  # route pairs (R >= 1: a dataset without any carries one pair with no views)
     undriven: UndrivenViews  # never-driven ground (U >= 0; U = 0: L_u is off)
+    replayed: jax.Array  # (N,) bool: the triplet comes from a replayed old demo (fine-tuning)
 
 
 class TrainState(NamedTuple):
@@ -171,6 +179,13 @@ def undriven_loss(c_driven: jax.Array, driven_ok: jax.Array, c_undriven: jax.Arr
     return jnp.sum(pair * hinge) / jnp.maximum(jnp.sum(pair), 1.0)
 
 
+def anchor_loss(costs: jax.Array, init_costs: jax.Array, ok: jax.Array) -> jax.Array:
+    """() L_a = mean over the `ok` entries of (costs - init_costs)^2: how far the cost of ground the
+    init run knew has moved. All three arrays have one shape."""
+    ok = ok.astype(jnp.float32)
+    return jnp.sum(ok * jnp.square(costs - init_costs)) / jnp.maximum(jnp.sum(ok), 1.0)
+
+
 def route_loss(route_cost: jax.Array, length: jax.Array, far_share: jax.Array, margin: float) -> jax.Array:
     """(R,) L_r = max((C_stretch - C_shortcut) / len_shortcut + margin * far_share, 0): the driven
     stretch must cost less than its shortcut, by a margin that grows with how far the shortcut leaves it."""
@@ -200,7 +215,8 @@ def replicate(tree, mesh: Mesh):
     return jax.tree.map(put, tree)
 
 
-def device_data(dataset: TripletDataset, mesh: Mesh) -> TrainData:
+def device_data(dataset: TripletDataset, mesh: Mesh, replayed: np.ndarray | None = None) -> TrainData:
+    """The dataset on `mesh`, replicated; replayed: (N,) bool, the triplets of replayed old demos."""
     t, routes = dataset.triplets, dataset.routes
     if not routes.size:  # one pair nobody sees: the route loss masks it out
         routes = RoutePairs(np.zeros((1, *routes.pose.shape[1:]), np.float32),
@@ -208,7 +224,8 @@ def device_data(dataset: TripletDataset, mesh: Mesh) -> TrainData:
                             np.zeros((1,), np.float32))
     host = TrainData(dataset.frames, dataset.frame_poses.astype(np.float32), dataset.frame_camera.astype(np.int32),
                      jax.tree.map(np.asarray, stack_cameras([c.camera() for c in dataset.calibrations])),
-                     t.frame_a, t.frame_s, t.ground_pose, t.dissimilar_pose, routes, dataset.undriven)
+                     t.frame_a, t.frame_s, t.ground_pose, t.dissimilar_pose, routes, dataset.undriven,
+                     np.zeros(t.size, bool) if replayed is None else np.asarray(replayed, bool))
     return replicate(host, mesh)
 
 
@@ -316,10 +333,12 @@ def route_losses(fns: ModelFunctions, compute: Params, route_batch: tuple, phase
 
 def batch_losses(fns: ModelFunctions, params: Params, patches: jax.Array, validity: jax.Array, phase: str,
                  config: TrainConfig, min_validity: float, route_batch: tuple | None = None,
-                 undriven_batch: tuple | None = None) -> tuple[jax.Array, dict]:
+                 undriven_batch: tuple | None = None, anchor_batch: tuple | None = None) -> tuple[jax.Array, dict]:
     """Scalar loss of a batch of triplet patches (B, 3, S, S, 3) and its metrics; with a route batch
     the cost loss is local_cost_weight * L_c + route_weight * L_r, with a batch of never-driven
-    patches (U, S, S, 3) and their validity (U,) it adds undriven_weight * L_u.
+    patches (U, S, S, 3) and their validity (U,) it adds undriven_weight * L_u. anchor_batch
+    (`anchor_costs`): the init run's costs of every `stride`-th triplet and where they count; every
+    phase then adds anchor_weight * L_a.
 
     Triplets with any patch below min_validity (rare: mining checked them) are masked out.
     """
@@ -347,6 +366,11 @@ def batch_losses(fns: ModelFunctions, params: Params, patches: jax.Array, validi
         cost_term = cost_term + config.undriven_weight * mean_u
         extra_metrics = {**extra_metrics, "loss_undriven": mean_u}
     loss = {"vis": mean_vis, "cost": cost_term, "joint": mean_vis + config.cost_weight * cost_term}[phase]
+    if anchor_batch is not None:
+        init_costs, ok, stride = anchor_batch
+        mean_a = anchor_loss(costs[::stride], init_costs, ok)
+        loss = loss + config.anchor_weight * mean_a
+        extra_metrics = {**extra_metrics, "loss_anchor": mean_a}
     metrics = {**extra_metrics,
         "loss": loss, "loss_vis": mean_vis, "loss_cost": mean_c, "valid_fraction": jnp.mean(mask),
         # Share of triplets already ordered: d(a, s) < d(a, d), and c_a, c_s < c_d.
@@ -358,14 +382,28 @@ def batch_losses(fns: ModelFunctions, params: Params, patches: jax.Array, validi
     return loss, metrics
 
 
+def anchor_costs(fns: ModelFunctions, init_params: Params, data: TrainData, indices: jax.Array, patches: jax.Array,
+                 validity: jax.Array, config: TrainConfig, min_validity: float) -> tuple[jax.Array, jax.Array, int]:
+    """L_a's batch: the init run's costs (B / stride, 3) of every `stride`-th triplet of the batch
+    (strided, so each device of a sharded batch keeps its share), whether each counts (a replayed
+    triplet's valid patch), and the stride."""
+    stride = max(config.batch_size // config.anchor_batch, 1)
+    sub = patches[::stride]
+    compute = cast_params(init_params, _dtype(config))
+    init_costs = fns.cost(compute, sub.reshape(-1, *sub.shape[2:])).reshape(sub.shape[:2])
+    ok = data.replayed[indices[::stride]][:, None] & (validity[::stride] >= min_validity)
+    return jax.lax.stop_gradient(init_costs), ok, stride
+
+
 def make_train_call(fns: ModelFunctions, spec: PatchSpec, config: TrainConfig, phase: str,
                     optimizer: optax.GradientTransformation, mesh: Mesh, num_steps: int) -> Callable:
-    """jit((state, data) -> (state, metrics averaged over the steps)) running `num_steps` steps."""
+    """jit((state, data, init_params) -> (state, metrics averaged over the steps)) running `num_steps`
+    steps. init_params: the run a fine-tune starts from (L_a), or None."""
     batch_sharding = NamedSharding(mesh, P("data"))
     if config.batch_size % mesh.size:
         raise ConfigError(f"train.batch_size {config.batch_size} must be a multiple of the {mesh.size} devices")
 
-    def one_step(state: TrainState, data: TrainData):
+    def one_step(state: TrainState, data: TrainData, init_params: Params | None):
         key = jax.random.fold_in(state.key, state.step)
         indices = jax.random.randint(key, (config.batch_size,), 0, data.frame_a.shape[0])
         indices = jax.lax.with_sharding_constraint(indices, batch_sharding)
@@ -374,10 +412,12 @@ def make_train_call(fns: ModelFunctions, spec: PatchSpec, config: TrainConfig, p
             if phase != "vis" and config.route_weight > 0 else None
         undriven = cut_undriven_batch(data, jax.random.fold_in(key, 2), config.undriven_batch, spec) \
             if phase != "vis" and config.undriven_weight > 0 and data.undriven.frame.shape[0] else None
+        anchored = anchor_costs(fns, init_params, data, indices, patches, validity, config, spec.min_validity) \
+            if init_params is not None and config.anchor_weight > 0 else None
 
         def loss_fn(trainable):
             return batch_losses(fns, {**state.params, **trainable}, patches, validity, phase, config,
-                                spec.min_validity, routes, undriven)
+                                spec.min_validity, routes, undriven, anchored)
 
         grads, metrics = jax.grad(loss_fn, has_aux=True)(trainable_part(state.params, phase))
         updates, opt_state = optimizer.update(grads, state.opt_state, trainable_part(state.params, phase))
@@ -385,8 +425,8 @@ def make_train_call(fns: ModelFunctions, spec: PatchSpec, config: TrainConfig, p
         metrics["grad_norm"] = optax.tree.norm(grads)
         return TrainState(state.step + 1, {**state.params, **trainable}, opt_state, state.key), metrics
 
-    def call(state: TrainState, data: TrainData):
-        state, metrics = jax.lax.scan(lambda s, _: one_step(s, data), state, None, length=num_steps)
+    def call(state: TrainState, data: TrainData, init_params: Params | None = None):
+        state, metrics = jax.lax.scan(lambda s, _: one_step(s, data, init_params), state, None, length=num_steps)
         return state, jax.tree.map(jnp.mean, metrics)
 
     # Everything but the batch axis inside the step is replicated; pinning the state's sharding on
@@ -576,14 +616,19 @@ def replay_mix(dataset: TripletDataset, num_new_demos: int, replay_share: float,
 
     if not 0.0 <= replay_share < 1.0:
         raise ConfigError(f"train.replay_share must be in [0, 1), got {replay_share}")
-    kept_new = sum(r.kept for r in dataset.reports[:num_new_demos])
     t = dataset.triplets
-    is_replay = dataset.frame_demo[t.frame_a] >= kept_new
-    if kept_new == 0 or not is_replay.any():
+    is_replay = replayed_triplets(dataset, num_new_demos)
+    if is_replay.all() or not is_replay.any():
         return dataset
     weights = np.where(is_replay, replay_share / is_replay.sum(), (1.0 - replay_share) / (~is_replay).sum())
     chosen = np.sort(np.random.default_rng(seed).choice(t.size, t.size, replace=True, p=weights / weights.sum()))
     return dataclasses.replace(dataset, triplets=TripletSet(*(np.asarray(a)[chosen] for a in t)))
+
+
+def replayed_triplets(dataset: TripletDataset, num_new_demos: int) -> np.ndarray:
+    """(N,) bool: the triplets that come from the demos after the first `num_new_demos` (replayed)."""
+    kept_new = sum(r.kept for r in dataset.reports[:num_new_demos])
+    return dataset.frame_demo[np.asarray(dataset.triplets.frame_a)] >= kept_new
 
 
 @dataclasses.dataclass
@@ -610,6 +655,7 @@ class _Run:
     triplets: TripletSet | None = None
     frame_demo: np.ndarray | None = None
     undriven_from_embedding: bool = False  # chosen in this invocation (once: by f_vis at its first phase after "vis")
+    init_params: Params | None = None  # the run a fine-tune started from, when L_a anchors to it
 
     def save(self, phase: str | None) -> None:
         ckpt.save(self.manager, self.step, self.params, self.opt_state if self.opt_state is not None else {},
@@ -684,23 +730,40 @@ def _init_or_restore(config, demos: Sequence, run_dir: Path, resume: bool, init_
     key_init, key_batches = jax.random.split(jax.random.key(config.seed))
     params = init_params(key_init, spec.size_px, config.model)
     arch = architecture(spec, config.model, params)
-    if init_run is not None and start_step is None:
+    replayed = replayed_triplets(dataset, len(demos)) if data.replay_demos else None
+    anchored = replayed is not None and replayed.any() and config.train.anchor_weight > 0
+    if anchored and start_step is not None and init_run is None:
+        init_run = _recorded_init_run(run_dir)  # a resumed fine-tune anchors to the run it started from
+    loaded = None
+    if init_run is not None and (start_step is None or anchored):
         from vrlpap_jax.inference import load_run
 
         loaded = load_run(init_run)
         ckpt.check_architecture(init_run, loaded.architecture, arch)
-        params = jax.tree.map(jnp.asarray, loaded.params)
+        if start_step is None:
+            params = jax.tree.map(jnp.asarray, loaded.params)
+    if anchored and loaded is None:
+        raise ConfigError("train.anchor_weight > 0 anchors a fine-tune to the run it starts from: give --init RUN")
     names = list(demo_names or [str(getattr(d, "path", d.name)) for d in demos])
     if start_step is not None:  # refuse a resume that cannot continue this run before rewriting its records
         _check_resumable(run_dir, start_step, arch, names)
     if jax.process_index() == 0:
         _write_run_records(run_dir, config, arch, init_run, names, data.replay_demos, dataset, mesh)
-    run = _Run(run_dir, config, mesh, device_data(dataset, mesh), arch, phase_plan(config.train),
+    run = _Run(run_dir, config, mesh, device_data(dataset, mesh, replayed), arch, phase_plan(config.train),
                ckpt.manager(run_dir, config.train.keep_checkpoints), replicate(params, mesh), key=key_batches,
-               triplets=dataset.triplets, frame_demo=dataset.frame_demo)
+               triplets=dataset.triplets, frame_demo=dataset.frame_demo,
+               init_params=replicate(loaded.params, mesh) if anchored else None)
     if start_step is not None:
         _restore(run)
     return run
+
+
+def _recorded_init_run(run_dir: Path) -> str | None:
+    """The init run that run_dir's run.json records (a fine-tune being resumed), or None."""
+    try:
+        return json.loads((run_dir / "run.json").read_text()).get("init_run") or None
+    except (OSError, ValueError):
+        return None
 
 
 def _write_run_records(run_dir: Path, config, arch: dict, init_run, names: list[str], replay_demos, dataset,
@@ -764,7 +827,7 @@ def _run_phase(run: _Run, phase: str, first: int, end: int, stop_after_steps: in
             n = min(n, stop_after_steps - run.step)
         call = cached_train_call(spec, run.config.model, _step_settings(tcfg), phase, end - first, run.mesh, n)
         t0 = time.perf_counter()
-        run.state, metrics = call(run.state, run.data)
+        run.state, metrics = call(run.state, run.data, run.init_params)
         metrics = {k: float(v) for k, v in jax.device_get(metrics).items()}
         elapsed = time.perf_counter() - t0
         run.step = int(run.state.step)
