@@ -21,6 +21,7 @@ from hypothesis import strategies as st
 
 from sim.config import DemonstratorConfig
 from sim.demos.demonstrator import (
+    ACROSS_DISTINCT_END_M,
     ACROSS_END_CLEARANCE_M,
     AROUND_SHARE,
     LENGTH_COST_PER_M,
@@ -90,8 +91,8 @@ def _dense_metres_on(world, class_id, points, step_m=0.01):
 
 def test_trajectories_across_a_terrain_cross_it_and_go_round():
     """The adaptability experiment's trajectories: the straight line runs across the novel terrain,
-    the ends keep clear of it, and the demonstrator's route goes round it."""
-    world = make_world("campus-novel", 3, size_m=20.0, max_obstacles=16, texture_px=16)
+    the ends keep clear of it, the demonstrator's route goes round it, and no two share an end."""
+    world = make_world("campus-novel", 0, size_m=20.0, max_obstacles=16, texture_px=16)
     novel = world.class_names.index("novel")
     cells = np.asarray(world.class_map) == novel
     chosen = choose_episodes(world, 3, 2, DEMO_CONFIG, EPISODE_S, across=cells)
@@ -104,6 +105,8 @@ def test_trajectories_across_a_terrain_cross_it_and_go_round():
         assert straight >= MIN_ACROSS_M - 2 * cell  # the smooth boundary moves by less than a cell
         assert tree.query(np.stack([e.start_xy, e.goal_xy]))[0].min() >= ACROSS_END_CLEARANCE_M - cell
         assert _dense_metres_on(world, novel, e.route.points) <= AROUND_SHARE * straight + 2 * cell
+    ends = [np.stack([e.start_xy, e.goal_xy]) for e in chosen]
+    assert scipy.spatial.distance.cdist(*ends).min() >= ACROSS_DISTINCT_END_M  # two crossings, not one twice
     with pytest.raises(VrlpapError, match="across the given cells"):
         choose_episodes(world, 3, 2, DEMO_CONFIG, EPISODE_S, across=np.zeros_like(cells))
 

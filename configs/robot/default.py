@@ -45,7 +45,7 @@ def get_config() -> RobotConfig:
         planner=PlannerConfig(samples_per_arc=40, weight_preference=8.0),
         triplets=TripletConfig(route_pairs_per_demo=200),
         train=TrainConfig(batch_size=128, vis_steps=4000, cost_steps=4000, progress=False, route_weight=4.0,
-                          undriven_weight=1.0,
+                          undriven_weight=1.0, anchor_weight=1.0,
                           balance=BalanceConfig(clusters=8, power=0.5, undriven_rule="embedding",
                                                 undriven_max_share=0.1)),
     )

@@ -286,6 +286,10 @@ class Episode:
 MIN_ACROSS_M = 2.0
 ACROSS_END_CLEARANCE_M = 1.5
 AROUND_SHARE = 0.25
+# Two kept pairs are the same task when both ends are this close; trajectories across a terrain
+# must not share an end at all (else they cross it by nearly one line and count as one).
+SAME_TASK_END_M = 1.0
+ACROSS_DISTINCT_END_M = 3.0
 
 
 def choose_episodes(world: World, seed: int, num: int, config: DemonstratorConfig, episode_s: float,
@@ -301,8 +305,8 @@ def choose_episodes(world: World, seed: int, num: int, config: DemonstratorConfi
     choice is class-balanced instead (`choose_balanced`) and `coverage` is updated. With `across`
     (rows, cols) bool, only pairs whose straight line crosses those cells for >= MIN_ACROSS_M, whose
     ends are ACROSS_END_CLEARANCE_M from them and whose route goes round them (on them for at most
-    AROUND_SHARE of that) are kept: trajectories that put a given terrain in the way (the
-    adaptability experiment's, across the novel terrain).
+    AROUND_SHARE of that) are kept, no two within ACROSS_DISTINCT_END_M at any end: trajectories that
+    put a given terrain in the way (the adaptability experiment's, across the novel terrain).
     """
     grid = cost_grid(world, config) if grid is None else grid
     graph = grid_graph(grid)
@@ -322,7 +326,7 @@ def choose_episodes(world: World, seed: int, num: int, config: DemonstratorConfi
         pairs = [p for p in pairs if metres_on(grid, across, p) >= MIN_ACROSS_M
                  and clear_m[grid.cell_of(p)].min() >= ACROSS_END_CLEARANCE_M]
     for start, goal in pairs:
-        if any(np.linalg.norm(e.start_xy - start) < 1.0 and np.linalg.norm(e.goal_xy - goal) < 1.0 for e in found):
+        if any(_same_task(e, start, goal, across is not None) for e in found):
             continue
         planned += 1
         episode = _evaluate_pair(grid, graph, start, goal, config, max_route_m)
@@ -338,6 +342,16 @@ def choose_episodes(world: World, seed: int, num: int, config: DemonstratorConfi
             f"episode{', across the given cells' if across is not None else ''}); try a longer episode, a larger "
             "world or another seed")
     return found
+
+
+def _same_task(kept: Episode, start: np.ndarray, goal: np.ndarray, across: bool) -> bool:
+    """Whether (start, goal) repeats a kept episode: both ends within SAME_TASK_END_M of its ends or,
+    for trajectories across a terrain, any end within ACROSS_DISTINCT_END_M of either of its ends."""
+    if not across:
+        return bool(np.linalg.norm(kept.start_xy - start) < SAME_TASK_END_M
+                    and np.linalg.norm(kept.goal_xy - goal) < SAME_TASK_END_M)
+    ends = np.stack([kept.start_xy, kept.goal_xy])
+    return bool(np.min(np.linalg.norm(ends[:, None] - np.stack([start, goal])[None], axis=-1)) < ACROSS_DISTINCT_END_M)
 
 
 def _goes_round(grid: CostGrid, cells: np.ndarray, episode: Episode) -> bool:

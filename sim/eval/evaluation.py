@@ -613,7 +613,10 @@ def adaptability(bench: Bench, trained: Trained) -> dict:
         rows = [trial_metrics(r[0], t, novel_world, ev.within_m) for r, t in zip(res, tasks, strict=True)]
         metrics[name] = mean_std(rows, (*TABLE_METRICS, "novel_s", "reached"))
     metrics["fine_tune"] = {"demos": len(adapt_demos), "driving_s": float(sum(d.duration_s for d in adapt_demos)),
-                            "wall_s": bench.timings["fine_tune_s"]}
+                            "wall_s": bench.timings["fine_tune_s"], "vis_steps": ev.adapt_steps,
+                            "cost_steps": ev.adapt_cost_steps, "replayed_demos": len(replay),
+                            "replay_share": config.train.replay_share if replay else 0.0,
+                            "anchor_weight": config.train.anchor_weight if replay else 0.0}
     metrics["trajectories"] = {"count": len(tasks), "across_novel": across}
     return {"world": novel_world, "tasks": tasks, "runs": runs, "metrics": metrics, "run": augmented_run,
             "calibration": stats}

@@ -251,11 +251,19 @@ def _adapt_trajectories_line(t: dict) -> str:
             "trajectories that may not meet it (the table then says little about adaptation).\n")
 
 
+def _fine_tune_line(f: dict) -> str:
+    how = f"{f['vis_steps']} steps of f_vis, then {f['cost_steps']} of J_c"
+    if f["replayed_demos"]:
+        how += (f"; the {f['replayed_demos']} training demos replayed ({f['replay_share']:.0%} of the triplets)"
+                + (f", their ground anchored to the initial costs (weight {f['anchor_weight']:g})"
+                   if f["anchor_weight"] else ""))
+    return (f"Fine-tuned on {f['demos']} demos, {f['driving_s']:.0f} s of driving, {f['wall_s']:.0f} s wall time: "
+            f"{how}. Mean ± std over trajectories.\n")
+
+
 def _adapt_lines(results: dict, figs: dict) -> list[str]:
     a = results["adaptability"]
-    lines = ["## Adaptability: novel terrain\n",
-             f"Fine-tuned on {a['fine_tune']['demos']} demos, {a['fine_tune']['driving_s']:.0f} s of driving, "
-             f"{a['fine_tune']['wall_s']:.0f} s wall time. Mean ± std over trajectories.\n",
+    lines = ["## Adaptability: novel terrain\n", _fine_tune_line(a["fine_tune"]),
              _adapt_trajectories_line(a["trajectories"]),
              "| planner | Hausdorff (sum) m | Hausdorff (max) m | off-path s | on novel s | interventions |",
              "|---|---|---|---|---|---|"]
