@@ -7,7 +7,9 @@
 2. 3 demos of <= 20 s in campus-novel, the novel terrain textured with scikit-image's gravel
    photo and a hidden cost of 10; fine-tuned from `before` three ways:
    `plain` (--init only, the issue's check), `replay` (--init with the old demos replayed,
-   train.replay_share of the triplets), `frozen_replay` (replay and f_vis frozen: no vis phase);
+   train.replay_share of the triplets), `frozen_replay` (replay and f_vis frozen: no vis phase),
+   `anchored_replay` (replay, the replayed ground anchored to `before`'s costs with the main job's
+   train.anchor_weight);
 3. every run scores the real photos of each class and the novel texture's patches
    (`vrlpap_jax.inference`, as `vrlpap cost` does); per run: the mean cost per class, Kendall
    tau of the known classes against `before`, and whether the novel terrain costs more than
@@ -90,7 +92,10 @@ def main(argv=None) -> int:
                                cost_steps=args.adapt_steps or config.eval.adapt_cost_steps)
     checks = demo_obstacle_checks([*adapt, *demos], {**adapt_worlds, **worlds})
     variants = {"plain": (tune, ()), "replay": (tune, demos),
-                "frozen_replay": (dataclasses.replace(tune, vis_steps=0), demos)}
+                "frozen_replay": (dataclasses.replace(tune, vis_steps=0), demos),
+                # The main job's anchor (the tiny config leaves it off).
+                "anchored_replay": (dataclasses.replace(
+                    tune, anchor_weight=load_experiment_config("default").train.anchor_weight), demos)}
     for name, (train_config, replay) in variants.items():
         train(dataclasses.replace(base, train=train_config), adapt, args.out / name, init_run=args.out / "before",
               replay_demos=replay, is_free=checks)

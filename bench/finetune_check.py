@@ -12,8 +12,8 @@ demos replayed when `eval.adapt_replay`), and scores pure-class patches of two c
 worlds the training never saw: a **validation** world (seed 4242, held-out texture seed; choose
 settings here) and the evaluation world (`eval.world_seed`; report only). Per variant and world:
 the mean learned cost per class, Kendall tau of the known classes against --run, and how much more
-the novel terrain costs than the dearest sidewalk class (the way round it). Terrain labels are read only to group the
-scores. Writes OUT/finetune.json and prints a table.
+the novel terrain costs than the dearest sidewalk class (the way round it). Terrain labels are
+read only to group the scores. Writes OUT/finetune.json and prints a table.
 """
 
 from __future__ import annotations

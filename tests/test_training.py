@@ -183,7 +183,7 @@ def _fine_tune(old_demos, run, tmp_path, name, anchor_weight, **kw):
 
 def test_an_anchored_fine_tune_keeps_the_costs_the_replayed_ground_had(run, setup, tmp_path):
     """L_a holds the cost of replayed ground where the init run had it: against the same fine-tune
-    without it, every class moves less, and the anchor's loss starts at 0 (params = init params)."""
+    without it, every class moves less (less than half on average); its loss is logged when it is on."""
     _, demos, worlds, config = setup
     before = class_mean_costs(load_run(run.run_dir), worlds, CAL, config.tiles.patch)
     moved = {}

@@ -732,8 +732,8 @@ def _init_or_restore(config, demos: Sequence, run_dir: Path, resume: bool, init_
     arch = architecture(spec, config.model, params)
     replayed = replayed_triplets(dataset, len(demos)) if data.replay_demos else None
     anchored = replayed is not None and replayed.any() and config.train.anchor_weight > 0
-    if anchored and start_step is not None and init_run is None:
-        init_run = _recorded_init_run(run_dir)  # a resumed fine-tune anchors to the run it started from
+    if start_step is not None and init_run is None:
+        init_run = _recorded_init_run(run_dir)  # a resumed fine-tune keeps (and anchors to) the run it started from
     loaded = None
     if init_run is not None and (start_step is None or anchored):
         from vrlpap_jax.inference import load_run

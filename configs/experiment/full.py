@@ -1,17 +1,21 @@
-"""Paper-sized experiment, for a GPU (configs/robot/full.py plus more demos and trials):
+"""Paper-sized experiment, for a GPU (configs/robot/full.py plus more demos and trials; the default's
+demonstrations: class-balanced pairs, 4 training texture samples, the evaluation's another, replayed
+and anchored fine-tuning):
 
     vrlpap eval --out REPORT --config full
 """
 
 from configs.robot import full as robot
-from sim.config import EvalConfig, ExperimentConfig, SimConfig
+from sim.config import DemonstratorConfig, EvalConfig, ExperimentConfig, SimConfig
 
 
 def get_config() -> ExperimentConfig:
     return ExperimentConfig.extend(
         robot.get_config(),
-        sim=SimConfig(episode_s=60.0, num_worlds=16),
+        sim=SimConfig(episode_s=60.0, num_worlds=16, texture_seed=2, texture_variants=4,
+                      demonstrator=DemonstratorConfig(balance_classes=True, balance_candidates=12,
+                                                      end_cost_quantile=0.5, straight_every=12, blocked_every=12)),
         eval=EvalConfig(train_demos=32, trajectories=4, trials=5, trajectory_s=90.0, park_trajectories=4,
-                        adapt_demos=3, adapt_demo_s=20.0, adapt_steps=500, adapt_cost_steps=1000, adapt_trajectories=4,
-                        extended_world_size_m=140.0, extended_s=900.0),
+                        adapt_demos=3, adapt_demo_s=20.0, adapt_steps=300, adapt_cost_steps=1000, adapt_trajectories=4,
+                        adapt_replay=True, extended_world_size_m=140.0, extended_s=900.0, texture_seed=1),
     )

@@ -28,6 +28,7 @@ from sim.commands import WORLD_CHOICES, add_experiment_arguments, experiment_con
 from vrlpap_jax.errors import VrlpapError
 
 OPEN_GROUND_GRID_M = 0.5  # spacing of the candidate starts searched for the most open one
+SPIN_POLL_S = 0.1  # how soon the bridge notices Ctrl-C or SIGTERM when no timer is due
 
 
 def register_sim_ros2(sub) -> None:
@@ -101,13 +102,20 @@ def run_sim_ros2(args: argparse.Namespace) -> int:
     sense = jax.jit(lambda state: env.sense(sim, world, state))
 
     import signal
+    import threading
 
+    stop_requested = threading.Event()
+    node = None
+
+    # As the planner node does (vrlpap_jax/ros2/node.py): once the bridge spins, a signal only sets
+    # a flag the spin loop checks, so no interrupt is raised inside a timer callback or rclpy's C code.
     def interrupt(signum, frame):
-        raise KeyboardInterrupt
+        if node is None:
+            raise KeyboardInterrupt  # still compiling: nothing to stop
+        stop_requested.set()
 
     rclpy.init(args=["vrlpap_sim_ros2", "--ros-args", *args.ros_args], signal_handler_options=SignalHandlerOptions.NO)
-    previous = signal.signal(signal.SIGTERM, interrupt)
-    node = None
+    previous = {sig: signal.signal(sig, interrupt) for sig in (signal.SIGINT, signal.SIGTERM)}
     try:
         state = reset_state(jax.numpy.asarray(start), jax.random.key(seed))
         print(f"vrlpap sim-ros2: {world.name} (seed {seed}), start {start[0]:.2f} {start[1]:.2f} "
@@ -116,11 +124,13 @@ def run_sim_ros2(args: argparse.Namespace) -> int:
         jax.block_until_ready(advance(state, jax.numpy.zeros(2)).odom_pose)  # compile before the first period
         node = make_bridge_node(sim, calibration, config, advance, sense, state, obs)
         print("vrlpap sim-ros2: running", flush=True)
-        rclpy.spin(node)
+        while not stop_requested.is_set():
+            rclpy.spin_once(node, timeout_sec=SPIN_POLL_S)
     except KeyboardInterrupt:
         pass
     finally:
-        signal.signal(signal.SIGTERM, previous)
+        for sig, handler in previous.items():
+            signal.signal(sig, handler)
         if node is not None:
             node.destroy_node()
         rclpy.try_shutdown()
