@@ -458,9 +458,12 @@ class Trained:
     summary: dict
 
 
-def train_contenders(bench: Bench) -> Trained:
+def train_contenders(bench: Bench, trained_run: Path | None = None) -> Trained:
     """Steps 1-2: demos in every training world kind, VRL-PAP on them (unlabelled), the segmentation
-    baseline on their ground-truth labels, and the four planners."""
+    baseline on their ground-truth labels, and the four planners. trained_run: a main job's
+    VRL-PAP run (OUT/run_vrlpap) trained on these demos, copied instead of trained again."""
+    import shutil
+
     from vrlpap_jax.inference import load_run
     from vrlpap_jax.training import train
 
@@ -475,7 +478,10 @@ def train_contenders(bench: Bench) -> Trained:
     log(f"{len(demos)} demos, {sum(d.duration_s for d in demos):.0f} s of driving; training VRL-PAP")
     run_dir = bench.out / "run_vrlpap"
     t = time.time()
-    train(config, demos, run_dir, is_free=demo_obstacle_checks(demos, worlds))
+    if trained_run is None:
+        train(config, demos, run_dir, is_free=demo_obstacle_checks(demos, worlds))
+    else:
+        shutil.copytree(trained_run, run_dir, dirs_exist_ok=True)
     vrlpap_run = load_run(run_dir)
     timings["train_s"] = time.time() - t
     log("training the segmentation baseline on its own labelled site")

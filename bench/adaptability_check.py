@@ -1,0 +1,57 @@
+"""The main job's adaptability step alone, from a finished main job's trained run, with overrides.
+
+    vrlpap eval --out out/main
+    python -m bench.adaptability_check --main out/main --out /tmp/adapt_off --set train.anchor_weight=0
+
+Simulates the main job's training demos again (the same worlds and seeds; the fine-tune replays
+them), copies OUT/run_vrlpap instead of training it, trains the segmentation baseline, then runs
+`sim.eval.evaluation.adaptability` as `vrlpap eval` does: the fine-tune on the campus-novel
+demos and the initial, fine-tuned and segmentation planners across the novel terrain, with the
+main job's trajectories and keys. Without overrides it repeats the main job's adaptability table;
+with them (the fine-tune's settings, say) it is an ablation against it. Writes
+OUT/adaptability.json and prints the table.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from pathlib import Path
+
+REPO = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(REPO))
+
+METRICS = ("novel_s", "hausdorff_m", "off_path_s", "interventions")
+
+
+def main(argv=None) -> int:
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("--main", type=Path, required=True, help="a finished main job's folder (holds run_vrlpap)")
+    p.add_argument("--out", type=Path, required=True)
+    p.add_argument("--config", default="default", help="the main job's config")
+    p.add_argument("--set", dest="overrides", action="append", default=[], metavar="FIELD=VALUE")
+    args = p.parse_args(argv)
+
+    from sim.config import load_experiment_config
+    from sim.eval import evaluation as ev
+
+    if not (args.main / "run_vrlpap" / "run.json").exists():
+        print(f"adaptability_check: error: {args.main / 'run_vrlpap'} is not a main job's trained run "
+              "(expected OUT/run_vrlpap/run.json of `vrlpap eval --out OUT`)", file=sys.stderr)
+        return 2
+    config = load_experiment_config(args.config, args.overrides)
+    bench = ev.make_bench(ev.closed_loop_config(config), args.out)
+    trained = ev.train_contenders(bench, trained_run=args.main / "run_vrlpap")
+    metrics = ev.adaptability(bench, trained)["metrics"]
+    print(f"{'planner':14s} " + " ".join(f"{m:>20s}" for m in METRICS))
+    for name in ("initial", "augmented", "segmentation"):
+        r = metrics[name]
+        print(f"{name:14s} " + " ".join(f"{r[m]:11.2f} ± {r[m + '_std']:6.2f}" for m in METRICS))
+    (args.out / "adaptability.json").write_text(json.dumps(metrics | {"overrides": args.overrides}, indent=2,
+                                                           default=float))
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
