@@ -35,10 +35,13 @@ def main(argv=None) -> int:
 
     from sim.config import load_experiment_config
     from sim.eval import evaluation as ev
+    from vrlpap_jax.errors import VrlpapError
+    from vrlpap_jax.inference import read_run_info
 
-    if not (args.main / "run_vrlpap" / "run.json").exists():
-        print(f"adaptability_check: error: {args.main / 'run_vrlpap'} is not a main job's trained run "
-              "(expected OUT/run_vrlpap/run.json of `vrlpap eval --out OUT`)", file=sys.stderr)
+    try:  # before minutes of simulation: is it a run at all?
+        read_run_info(args.main / "run_vrlpap")
+    except VrlpapError as e:
+        print(f"adaptability_check: error: {e} (expected OUT/run_vrlpap of `vrlpap eval --out OUT`)", file=sys.stderr)
         return 2
     config = load_experiment_config(args.config, args.overrides)
     bench = ev.make_bench(ev.closed_loop_config(config), args.out)

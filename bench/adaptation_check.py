@@ -91,11 +91,10 @@ def main(argv=None) -> int:
     tune = dataclasses.replace(config.train, vis_steps=args.adapt_steps or config.eval.adapt_steps,
                                cost_steps=args.adapt_steps or config.eval.adapt_cost_steps)
     checks = demo_obstacle_checks([*adapt, *demos], {**adapt_worlds, **worlds})
+    main_job_anchor = load_experiment_config("default").train.anchor_weight  # the tiny config leaves it off
     variants = {"plain": (tune, ()), "replay": (tune, demos),
                 "frozen_replay": (dataclasses.replace(tune, vis_steps=0), demos),
-                # The main job's anchor (the tiny config leaves it off).
-                "anchored_replay": (dataclasses.replace(
-                    tune, anchor_weight=load_experiment_config("default").train.anchor_weight), demos)}
+                "anchored_replay": (dataclasses.replace(tune, anchor_weight=main_job_anchor), demos)}
     for name, (train_config, replay) in variants.items():
         train(dataclasses.replace(base, train=train_config), adapt, args.out / name, init_run=args.out / "before",
               replay_demos=replay, is_free=checks)
