@@ -16,7 +16,7 @@ from sim.demos.demonstrator import (
     resample_polyline,
 )
 from sim.demos.obstacle_checks import obstacle_check
-from sim.eval.diagnosis import distinct_locations, parse_variant, rigid_fit
+from sim.eval.diagnosis import class_role_means, distinct_locations, parse_variant, rigid_fit
 from sim.world.textures import photo_sample, photo_texture
 from sim.world.worlds import make_world, obstacle_distance, terrain_at
 from vrlpap_jax.errors import VrlpapError
@@ -156,6 +156,18 @@ def test_distinct_locations_and_variant_parsing():
         parse_variant("x: novalue")
 
 
+def test_class_role_means_match_a_loop():
+    rng = np.random.default_rng(0)
+    costs = rng.uniform(0, 3, (200, 3))
+    driven, avoided = rng.integers(0, 3, 200), rng.integers(1, 4, 200)  # class 3 never driven, 0 never avoided
+    got_driven, got_avoided = class_role_means(costs, driven, avoided, 5)
+    for c in range(5):
+        d = [costs[i, 0] for i in range(200) if driven[i] == c]
+        a = [costs[i, 2] for i in range(200) if avoided[i] == c]
+        assert got_driven[c] == pytest.approx(np.mean(d)) if d else np.isnan(got_driven[c])
+        assert got_avoided[c] == pytest.approx(np.mean(a)) if a else np.isnan(got_avoided[c])
+
+
 def test_build_dataset_applies_each_demo_its_own_obstacle_check():
     from vrlpap_jax.camera import jackal_calibration, scaled_calibration
     from vrlpap_jax.projection import PatchSpec
@@ -186,6 +198,9 @@ def test_diagnose_command_end_to_end(tmp_path):
         assert teaching["triplets"] == sum(map(sum, teaching["pair_matrix"]))
         assert -1.0 <= learning["kendall_tau"] <= 1.0 and 0.0 <= learning["knn_accuracy_balanced"] <= 1.0
         assert (tmp_path / name / "pairs.png").is_file()
+        role = learning["training_costs"]
+        driven_classes = np.asarray(teaching["driven_triplet_share"]) > 0
+        assert np.isfinite(np.asarray(role["driven"])[driven_classes]).all() and role["triplets"] > 0
     assert "| balanced |" in (tmp_path / "diagnosis.md").read_text()
 
 

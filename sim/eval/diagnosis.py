@@ -12,7 +12,11 @@ it measures
   two-class kNN for the look-alike pairs, class-mean distances over the classes' spread), the
   learned per-class cost against the hidden one (Kendall tau over all classes and over the
   classes with >= `min_patches` patches) and whether every never-driven class is learned
-  dearer than every driven one.
+  dearer than every driven one;
+- what J_c learned on the training ground itself: its mean cost of the training triplets' own
+  driven patches (anchors) and avoided patches (dissimilar), per class. A class whose driven
+  and avoided views cost very differently was learned by place (this ground was driven, that
+  ground avoided), not by kind of ground.
 
 Variants (`--variant "NAME: field=value field=value"`) train on the same demos with other
 settings, or simulate new demos when they change `sim.*` or `eval.*`, and are compared in one
@@ -48,6 +52,7 @@ class DiagnosisSettings:
     """How the embedding and costs are probed (not part of the project config: diagnosis only)."""
 
     min_patches: int = 100  # classes with at least this many probe patches count for "tau (>= N)"
+    role_sample: int = 20_000  # training triplets whose own patches J_c scores (per-class driven / avoided cost)
     knn_k: int = 5  # neighbours of the kNN accuracy
     knn_per_class: int = 300  # class-balanced kNN sample: at most this many patches per class
     survey_spacing_m: float = 3.0  # probe poses on a lattice this coarse over the evaluation world
@@ -170,6 +175,37 @@ def teaching_summary(tc: TripletClasses, demos: Sequence, class_names: Sequence[
         "demo_driving_s": driven_s.tolist(),
         "odometry_fit_residual_m": tc.fit_residual_m,
     }
+
+
+def class_role_means(costs: np.ndarray, driven: np.ndarray, avoided: np.ndarray, num_classes: int
+                     ) -> tuple[np.ndarray, np.ndarray]:
+    """(C,) mean cost of the driven patches (anchor column of costs (N, 3)) and (C,) of the avoided ones
+    (dissimilar column), by the class of each; NaN where a class has none."""
+    def mean_by(values, classes):
+        total = np.bincount(classes, values, minlength=num_classes)
+        count = np.bincount(classes, minlength=num_classes)
+        return np.where(count > 0, total / np.maximum(count, 1), np.nan)
+
+    return mean_by(costs[:, 0], driven), mean_by(costs[:, 2], avoided)
+
+
+def training_role_costs(run, dataset, tc: TripletClasses, settings: DiagnosisSettings) -> dict:
+    """J_c of a sample of the training triplets' own patches: {"driven": [C], "avoided": [C]} class means."""
+    from vrlpap_jax.training import cut_batch, device_data, make_mesh
+
+    data = device_data(dataset, make_mesh(jax.devices()[:1]))
+    rng = np.random.default_rng(settings.seed)
+    rows = np.sort(rng.choice(tc.driven.size, min(settings.role_sample, tc.driven.size), replace=False))
+
+    @jax.jit
+    def costs(params, data, index):  # data as an argument, not a closure: the frames stay out of the program
+        patches, _ = cut_batch(data, index, run.patch)
+        return run.cost(params, patches.reshape(-1, *patches.shape[2:])).reshape(-1, 3)
+
+    c = np.concatenate([np.asarray(costs(run.params, data, jnp.asarray(rows[i:i + 1024], jnp.int32)))
+                        for i in range(0, rows.size, 1024)])
+    driven, avoided = class_role_means(c, tc.driven[rows], tc.avoided[rows], len(tc.class_names))
+    return {"driven": driven.tolist(), "avoided": avoided.tolist(), "triplets": int(rows.size)}
 
 
 # --------------------------------------------------------------------------- the learned model
@@ -388,6 +424,7 @@ def diagnose_variant(config, demos, worlds, out: Path, settings: DiagnosisSettin
     learning = {k: v for k, v in learning.items() if not k.startswith("_")}
     validation = learning_summary(run, *probe["validation"][1:], probe["validation"][0], driven_names, settings)
     validation = {k: v for k, v in validation.items() if not k.startswith("_")}
+    learning["training_costs"] = training_role_costs(run, dataset, tc, settings)
     summary = {"teaching": teaching, "learning": learning, "validation": validation, "figures": figs,
                "timings_s": {"mining": t1 - t0, "training": t2 - t1, "probe": time.time() - t2},
                "driving_s": float(sum(d.duration_s for d in demos))}
@@ -463,12 +500,14 @@ def summary_markdown(results: dict) -> str:
         if t.get("undriven_views"):
             lines += ["Never-driven views (label-free clusters) by class: "
                       + ", ".join(f"{k} {v}" for k, v in t["undriven_views"].items()), ""]
-        lines += ["| class | driven patches | avoided patches | driven triplets | avoided triplets | demo driving s |",
-                  "|---|---|---|---|---|---|"]
+        role = lr["training_costs"]
+        lines += ["| class | driven patches | avoided patches | driven triplets | avoided triplets | demo driving s "
+                  "| J_c of its driven training patches | J_c of its avoided training patches |",
+                  "|---|---|---|---|---|---|---|---|"]
         for i, n in enumerate(t["class_names"]):
             lines.append(f"| {n} | {t['driven_patches'][i]} | {t['avoided_patches'][i]} | "
                          f"{t['driven_triplet_share'][i]:.1%} | {t['avoided_triplet_share'][i]:.1%} | "
-                         f"{t['demo_driving_s'][i]:.0f} |")
+                         f"{t['demo_driving_s'][i]:.0f} | {role['driven'][i]:.3f} | {role['avoided'][i]:.3f} |")
         va = r["validation"]
         lines += ["", "| class | hidden cost | evaluation patches | learned J_c | validation patches | learned J_c |",
                   "|---|---|---|---|---|---|"]
