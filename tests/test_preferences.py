@@ -160,12 +160,13 @@ def test_class_role_means_match_a_loop():
     rng = np.random.default_rng(0)
     costs = rng.uniform(0, 3, (200, 3))
     driven, avoided = rng.integers(0, 3, 200), rng.integers(1, 4, 200)  # class 3 never driven, 0 never avoided
+    def loop_mean(column, classes, c):
+        values = [costs[i, column] for i in range(200) if classes[i] == c]
+        return np.mean(values) if values else np.nan
+
     got_driven, got_avoided = class_role_means(costs, driven, avoided, 5)
-    for c in range(5):
-        d = [costs[i, 0] for i in range(200) if driven[i] == c]
-        a = [costs[i, 2] for i in range(200) if avoided[i] == c]
-        assert got_driven[c] == pytest.approx(np.mean(d)) if d else np.isnan(got_driven[c])
-        assert got_avoided[c] == pytest.approx(np.mean(a)) if a else np.isnan(got_avoided[c])
+    np.testing.assert_allclose(got_driven, [loop_mean(0, driven, c) for c in range(5)], equal_nan=True)
+    np.testing.assert_allclose(got_avoided, [loop_mean(2, avoided, c) for c in range(5)], equal_nan=True)
 
 
 def test_build_dataset_applies_each_demo_its_own_obstacle_check():
