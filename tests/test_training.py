@@ -31,6 +31,7 @@ from vrlpap_jax.training import (
     batch_losses,
     cost_loss,
     l2_distance,
+    separated,
     train,
     triplet_loss,
     undriven_loss,
@@ -81,6 +82,34 @@ def test_anchor_loss_matches_a_loop_over_counted_patches():
     want = np.mean([(new[i, j] - old[i, j]) ** 2 for i in range(6) for j in range(3) if ok[i, j]])
     np.testing.assert_allclose(anchor_loss(jnp.asarray(new), jnp.asarray(old), jnp.asarray(ok)), want, atol=LOSS_TOL)
     assert float(anchor_loss(jnp.ones(4), jnp.zeros(4), jnp.zeros(4, bool))) == 0.0
+
+
+def test_separated_matches_a_numpy_median_over_valid_triplets():
+    rng = np.random.default_rng(2)
+    phi = rng.normal(size=(9, 3, 4)).astype(np.float32)
+    mask = (rng.random(9) > 0.3).astype(np.float32)
+    d_as = np.linalg.norm(phi[:, 0] - phi[:, 1], axis=-1)
+    d_ad = np.linalg.norm(phi[:, 0] - phi[:, 2], axis=-1)
+    for factor in (0.5, 1.0, 2.0):
+        want = d_ad > factor * np.median(d_as[mask > 0])
+        np.testing.assert_array_equal(np.asarray(separated(jnp.asarray(phi), jnp.asarray(mask), factor)), want)
+
+
+def test_the_cost_loss_ranks_only_separated_triplets(setup):
+    _, _, _, config = setup
+    fns = model_functions(16, config.model)
+    params = init_params(jax.random.key(0), 16, config.model)
+    patches = jnp.asarray(np.random.default_rng(0).integers(0, 256, (8, 3, 16, 16, 3), dtype=np.uint8))
+    validity = jnp.ones((8, 3))
+    phi = fns.embed(params, patches.reshape(24, 16, 16, 3)).reshape(8, 3, -1)
+    costs = fns.cost_of_embedding(params, phi.reshape(24, -1)).reshape(8, 3)
+    keep = np.asarray(separated(phi, jnp.ones(8), 1.0)) > 0
+    assert 0 < keep.sum() < 8
+    l_c = np.asarray(cost_loss(costs[:, 0], costs[:, 1], costs[:, 2], config.train.margin_cost))
+    _, metrics = batch_losses(fns, params, patches, validity, "cost",
+                              dataclasses.replace(config.train, cost_min_separation=1.0), 0.85)
+    np.testing.assert_allclose(metrics["loss_cost"], l_c[keep].mean(), rtol=1e-5)
+    np.testing.assert_allclose(metrics["cost_ranked_fraction"], keep.mean(), atol=LOSS_TOL)
 
 
 def test_l2_gradient_is_finite_at_zero_distance():

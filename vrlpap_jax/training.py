@@ -74,7 +74,7 @@ DISTANCE_EPS = 1e-12  # squared distances are floored here so the gradient of sq
                   "at least one training step over vis_steps, cost_steps and joint_steps"),
          above(0, "learning_rate", "grad_clip_norm", "margin_vis", "margin_cost", "frame_scale"),
          at_least(0.0, "weight_decay", "cost_weight", "local_cost_weight", "route_weight", "route_margin",
-                  "undriven_weight", "anchor_weight"),
+                  "undriven_weight", "anchor_weight", "cost_min_separation"),
          at_least(1, "route_batch", "undriven_batch", "anchor_batch"),
          one_of(("cosine", "constant"), "schedule"),
          one_of(("float32", "bfloat16"), "compute_dtype"))
@@ -96,6 +96,10 @@ class TrainConfig:
     margin_cost: float = 1.0  # delta_c of L_c (cost units)
     cost_weight: float = 1.0  # weight of L_c in the joint phase
     local_cost_weight: float = 1.0  # weight of the paper's per-triplet L_c within the cost loss
+    # L_c ranks only triplets whose avoided patch lies at least this many times the batch's median
+    # d(anchor, similar) from the anchor in f_vis (0: every triplet). Closer ones look like the
+    # ground the demo drove: the demo preferred that place (or route), not a kind of ground.
+    cost_min_separation: float = 0.0
     route_weight: float = 0.0  # weight of the route ranking loss L_r within the cost loss (needs route pairs)
     route_margin: float = 1.0  # delta_r of L_r (cost per metre), scaled by each pair's far share
     route_batch: int = 32  # route pairs per gradient step
@@ -154,6 +158,15 @@ def l2_distance(a: jax.Array, b: jax.Array) -> jax.Array:
 def triplet_loss(phi_a: jax.Array, phi_s: jax.Array, phi_d: jax.Array, margin: float) -> jax.Array:
     """(N,) L_vis = max(|a - s| - |a - d| + margin, 0) for embeddings (N, k)."""
     return jax.nn.relu(l2_distance(phi_a, phi_s) - l2_distance(phi_a, phi_d) + margin)
+
+
+def separated(phi: jax.Array, mask: jax.Array, factor: float) -> jax.Array:
+    """(B,) float mask: the avoided embedding phi[:, 2] lies more than factor x the median (over the
+    `mask`ed triplets) of |phi_a - phi_s| from the anchor phi[:, 0]. No gradient flows through it."""
+    phi = jax.lax.stop_gradient(phi)
+    d_as, d_ad = l2_distance(phi[:, 0], phi[:, 1]), l2_distance(phi[:, 0], phi[:, 2])
+    scale = jnp.nanmedian(jnp.where(mask > 0, d_as, jnp.nan))
+    return (d_ad > factor * scale).astype(jnp.float32)
 
 
 def cost_loss(c_a: jax.Array, c_s: jax.Array, c_d: jax.Array, margin: float) -> jax.Array:
@@ -352,7 +365,8 @@ def batch_losses(fns: ModelFunctions, params: Params, patches: jax.Array, validi
     costs = fns.cost_of_embedding(compute, phi_for_cost.reshape(B * 3, -1)).reshape(B, 3)
     l_c = cost_loss(costs[:, 0], costs[:, 1], costs[:, 2], config.margin_cost)
     mean_vis = jnp.sum(mask * l_vis) / count
-    mean_c = jnp.sum(mask * l_c) / count
+    cost_mask = mask * separated(phi, mask, config.cost_min_separation) if config.cost_min_separation else mask
+    mean_c = jnp.sum(cost_mask * l_c) / jnp.maximum(jnp.sum(cost_mask), 1.0)
     cost_term, extra_metrics = config.local_cost_weight * mean_c, {}
     if route_batch is not None:
         mean_r, extra_metrics = route_losses(fns, compute, route_batch, phase, config)
@@ -373,6 +387,7 @@ def batch_losses(fns: ModelFunctions, params: Params, patches: jax.Array, validi
         extra_metrics = {**extra_metrics, "loss_anchor": mean_a}
     metrics = {**extra_metrics,
         "loss": loss, "loss_vis": mean_vis, "loss_cost": mean_c, "valid_fraction": jnp.mean(mask),
+        "cost_ranked_fraction": jnp.sum(cost_mask) / count,
         # Share of triplets already ordered: d(a, s) < d(a, d), and c_a, c_s < c_d.
         "vis_order": jnp.sum(mask * (l2_distance(phi[:, 0], phi[:, 1]) < l2_distance(phi[:, 0], phi[:, 2]))) / count,
         "cost_order": jnp.sum(mask * (jnp.maximum(costs[:, 0], costs[:, 1]) < costs[:, 2])) / count,
