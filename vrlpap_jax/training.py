@@ -96,7 +96,7 @@ class TrainConfig:
     margin_cost: float = 1.0  # delta_c of L_c (cost units)
     cost_weight: float = 1.0  # weight of L_c in the joint phase
     local_cost_weight: float = 1.0  # weight of the paper's per-triplet L_c within the cost loss
-    # L_c ranks only triplets whose avoided patch lies at least this many times the batch's median
+    # L_c ranks only triplets whose avoided patch lies more than this many times the batch's median
     # d(anchor, similar) from the anchor in f_vis (0: every triplet). Closer ones look like the
     # ground the demo drove: the demo preferred that place (or route), not a kind of ground.
     cost_min_separation: float = 0.0
