@@ -95,12 +95,17 @@ def test_separated_matches_a_numpy_median_over_valid_triplets():
         np.testing.assert_array_equal(np.asarray(separated(jnp.asarray(phi), jnp.asarray(mask), factor)), want)
 
 
-def test_the_cost_loss_ranks_only_separated_triplets(setup):
-    _, _, _, config = setup
+def random_batch(config):
+    """Model functions, initial params and a batch of 8 random 16 px triplets with full validity."""
     fns = model_functions(16, config.model)
     params = init_params(jax.random.key(0), 16, config.model)
     patches = jnp.asarray(np.random.default_rng(0).integers(0, 256, (8, 3, 16, 16, 3), dtype=np.uint8))
-    validity = jnp.ones((8, 3))
+    return fns, params, patches, jnp.ones((8, 3))
+
+
+def test_the_cost_loss_ranks_only_separated_triplets(setup):
+    config = setup[3]
+    fns, params, patches, validity = random_batch(config)
     phi = fns.embed(params, patches.reshape(24, 16, 16, 3)).reshape(8, 3, -1)
     costs = fns.cost_of_embedding(params, phi.reshape(24, -1)).reshape(8, 3)
     keep = np.asarray(separated(phi, jnp.ones(8), 1.0)) > 0
@@ -248,11 +253,8 @@ def test_checkpoint_of_another_architecture_is_a_clear_error(run, setup, tmp_pat
 
 
 def test_bfloat16_loss_is_close_to_float32(setup):
-    _, _, _, config = setup
-    fns = model_functions(16, config.model)
-    params = init_params(jax.random.key(0), 16, config.model)
-    patches = jnp.asarray(np.random.default_rng(0).integers(0, 256, (8, 3, 16, 16, 3), dtype=np.uint8))
-    validity = jnp.ones((8, 3))
+    config = setup[3]
+    fns, params, patches, validity = random_batch(config)
     full, _ = batch_losses(fns, params, patches, validity, "joint", config.train, 0.85)
     half, _ = batch_losses(fns, params, patches, validity, "joint",
                            dataclasses.replace(config.train, compute_dtype="bfloat16"), 0.85)
