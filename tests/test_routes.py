@@ -1,18 +1,20 @@
-"""Route pairs (a demo's stretch against its straight shortcut): mining against NumPy and the
-patch projection, the route loss against a loop, and the dataset's frame bookkeeping."""
+"""Route pairs (a demo's stretch against its straight shortcut or its mirror image): mining against
+NumPy and the patch projection, the route loss against a loop, and the dataset's frame bookkeeping."""
 
 import dataclasses
 
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
 from vrlpap_jax.camera import jackal_calibration, scaled_calibration
 from vrlpap_jax.config import load_config
 from vrlpap_jax.projection import project_patch
 from vrlpap_jax.testing import preference_demos, procedural_class_tiles
 from vrlpap_jax.training import route_costs, route_loss
-from vrlpap_jax.triplets import build_dataset, distance_to_path, mine_routes
+from vrlpap_jax.triplets import build_dataset, distance_to_path, mine_routes, mirrored
 
 LOSS_TOL = 1e-5
 GEOMETRY_TOL = 1e-4  # metres / radians, float32 poses
@@ -87,6 +89,64 @@ def test_no_route_pair_passes_a_check_that_refuses_every_shortcut(demos, config)
     assert routes.size == 0
     straight = np.stack([np.linspace(0, 8, 81), np.zeros(81), np.zeros(81)], -1)
     assert mine_routes(straight, CAL.camera(), config.tiles.patch, config.triplets, np.random.default_rng(0)).size == 0
+
+
+coordinate = st.floats(-20.0, 20.0, allow_nan=False)
+
+
+@settings(max_examples=60, deadline=None)
+@given(st.lists(st.tuples(coordinate, coordinate, st.floats(-np.pi, np.pi)), min_size=1, max_size=8),
+       st.tuples(coordinate, coordinate), st.floats(0.0, 2 * np.pi))
+def test_mirrored_is_the_reflection_across_the_chord(states, a, angle):
+    states, a = np.asarray(states), np.asarray(a)
+    b = a + 5.0 * np.array([np.cos(angle), np.sin(angle)])
+    out = mirrored(states, a, b)
+    # The Householder reflection I - 2 n n^T about the line's normal n, as an independent form.
+    n = np.array([-np.sin(angle), np.cos(angle)])
+    householder = np.eye(2) - 2.0 * np.outer(n, n)
+    np.testing.assert_allclose(out[:, :2], a + (states[:, :2] - a) @ householder.T, atol=1e-9)
+    heading = np.stack([np.cos(states[:, 2]), np.sin(states[:, 2])], 1) @ householder.T
+    np.testing.assert_allclose(np.stack([np.cos(out[:, 2]), np.sin(out[:, 2])], 1), heading, atol=1e-9)
+    for end in (a, b):  # the reflection keeps every distance to the line's points
+        np.testing.assert_allclose(np.linalg.norm(out[:, :2] - end, axis=1),
+                                   np.linalg.norm(states[:, :2] - end, axis=1), atol=1e-9)
+    np.testing.assert_allclose(mirrored(out, a, b)[:, :2], states[:, :2], atol=1e-9)
+
+
+def bulge_demo(radius=3.0):
+    """Poses along y = 0 from x = -8 to 8 that go round the half circle of `radius` above the origin."""
+    arc = np.linspace(np.pi, 0.0, 95)
+    xy = np.concatenate([np.stack([np.linspace(-8, -radius, 50, endpoint=False), np.zeros(50)], 1),
+                         np.stack([radius * np.cos(arc), radius * np.sin(arc)], 1),
+                         np.stack([np.linspace(radius, 8, 50)[1:], np.zeros(49)], 1)])
+    step = np.gradient(xy, axis=0)
+    return np.concatenate([xy, np.arctan2(step[:, 1], step[:, 0])[:, None]], 1)
+
+
+def test_mirror_pairs_go_the_other_way_round_as_far(config):
+    poses = bulge_demo()
+    tc = dataclasses.replace(config.triplets, route_mirrors=True)
+    routes = mine_routes(poses, CAL.camera(), config.tiles.patch, tc, np.random.default_rng(0))
+    mirror = np.isclose(routes.length[:, 0], routes.length[:, 1])
+    shortcuts = mine_routes(poses, CAL.camera(), config.tiles.patch, config.triplets, np.random.default_rng(0))
+    assert 0 < mirror.sum() <= tc.route_pairs_per_demo and not np.isclose(*shortcuts.length.T).any()
+    s = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(poses[:, :2], axis=0), axis=1))])
+    for pose, length in zip(routes.pose[mirror], routes.length[mirror], strict=True):
+        stretch, other = pose[0].astype(float), pose[1].astype(float)
+        np.testing.assert_allclose(other[[0, -1], :2], stretch[[0, -1], :2], atol=GEOMETRY_TOL)
+        first, last = (int(np.argmin(np.linalg.norm(poses[:, :2] - p, axis=1))) for p in stretch[[0, -1], :2])
+        np.testing.assert_allclose(length[0], s[last] - s[first], rtol=1e-4)
+        # Each point of the other side is as far from the chord as the stretch at that arc length,
+        # on the other side of it.
+        chord = stretch[-1, :2] - stretch[0, :2]
+        normal = np.array([-chord[1], chord[0]]) / np.linalg.norm(chord)
+        at = np.linspace(s[first], s[last], len(other))
+        driven = np.stack([np.interp(at, s, poses[:, k]) for k in (0, 1)], 1)
+        np.testing.assert_allclose((other[:, :2] - stretch[0, :2]) @ normal,
+                                   -(driven - stretch[0, :2]) @ normal, atol=1e-3)
+    refused = mine_routes(poses, CAL.camera(), config.tiles.patch, tc, np.random.default_rng(0),
+                          is_free=lambda states: bool(np.all(states[:, 1] > -0.5)))
+    assert np.all(refused.pose[:, 1, :, 1] > -0.5 - GEOMETRY_TOL)
 
 
 def test_the_dataset_keeps_the_frames_route_pairs_read(demos, config):

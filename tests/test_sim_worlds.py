@@ -81,6 +81,51 @@ def test_every_campus_seed_has_all_sidewalk_materials_and_novel(seed):
         assert present(w, c), f"seed {seed}: no {c}"
 
 
+@pytest.mark.parametrize("material", ["pavers", "concrete", "brick"])
+def test_a_fork_has_two_equal_branches_and_the_demonstrator_takes_the_cheaper(material):
+    from sim.demos.demonstrator import CostGrid, plan_route
+
+    names = wl.world_class_names("campus")
+    cid = {c: i for i, c in enumerate(names)}
+    grid = wl._Grid(200, 0.1)  # 20 m
+    cls = np.full((200, 200), cid["grass"], np.int32)
+    path = ((0.0, 10.0), (20.0, 10.0), 2.0, material)
+    cls[np.abs(grid.Y - 10.0) < 1.0] = cid[material]
+    wl._fork(np.random.default_rng(0), grid, cls, cid, [path], path, (-50.0, -50.0, 1.0),
+             ("pavers", "concrete", "brick"))
+    flowers = cls == cid["flowers"]
+    centre = np.array([grid.X[flowers].mean(), grid.Y[flowers].mean()])
+    assert abs(centre[1] - 10.0) < 0.05
+    d = np.hypot(grid.X - centre[0], grid.Y - centre[1])
+    # The bed: flowers edged with mulch; round it a ring as wide as the path, a half of each material.
+    inner = d[~np.isin(cls, [cid["flowers"], cid["mulch"]])].min()
+    ring = (d >= inner + 0.1) & (d < inner + 1.9)
+    halves = [ring & (grid.Y > 10.05), ring & (grid.Y < 9.95)]
+    kinds = [np.unique(cls[h]) for h in halves]
+    assert all(len(k) == 1 for k in kinds) and kinds[0] != kinds[1] and cid[material] in np.concatenate(kinds)
+    assert abs(halves[0].sum() - halves[1].sum()) <= 0.02 * halves[0].sum()
+    # Along the path the hidden costs pick the cheaper branch (its ground, not its length).
+    costs = np.array([wl.DEFAULT_COSTS[c] for c in names])[cls] + 1e-3
+    cost_grid = CostGrid(costs, np.zeros_like(flowers), np.zeros(2), 0.1, np.zeros_like(flowers), np.zeros(cls.shape))
+    route = plan_route(cost_grid, (2.0, 10.0), (18.0, 10.0))
+    r, c = cost_grid.cell_of(route.points)
+    taken = [halves[i][r, c].sum() for i in range(2)]
+    cheaper = int(wl.DEFAULT_COSTS[names[kinds[1][0]]] < wl.DEFAULT_COSTS[names[kinds[0][0]]])
+    assert taken[cheaper] > 20 and taken[1 - cheaper] == 0
+
+
+def test_forks_change_only_worlds_that_ask_for_them():
+    plain = np.asarray(wl.make_world("campus", seed=5).class_map)
+    assert np.array_equal(np.asarray(wl.make_world("campus", seed=5, forks=0).class_map), plain)
+    forked = wl.make_world("campus", seed=5, forks=2)
+    flowers = forked.class_id("flowers")
+    assert (np.asarray(forked.class_map) == flowers).sum() > (plain == flowers).sum()
+    assert np.array_equal(np.asarray(wl.make_world("park", seed=5, forks=2).class_map),
+                          np.asarray(wl.make_world("park", seed=5).class_map))
+    with pytest.raises(VrlpapError, match="forks"):
+        wl.make_world("campus", forks=-1)
+
+
 def test_sizes_and_static_fields(worlds):
     assert wl.world_bounds(worlds["campus"])[2] >= 30.0
     x0, y0, x1, y1 = wl.world_bounds(worlds["park"])

@@ -21,9 +21,13 @@ and a route that detours a bed may drive on ground locally dearer than the strai
 it. So the mined triplets contradict the person's costs wherever that happens. Route pairs state what a
 demonstration does imply: every stretch Γ(ti..tj) of a demo is at most as dear as the straight
 shortcut Γ(ti) -> Γ(tj) (a stretch of a cheapest route is a cheapest route between its ends), as
-long as the shortcut is free of obstacles and leaves the stretch by more than T somewhere. Each pair
-holds K points along the stretch and along the shortcut, each with up to V frames that see it;
-`vrlpap_jax.training` ranks their integrated costs.
+long as the shortcut is free of obstacles and leaves the stretch by more than T somewhere. With
+`route_mirrors`, each stretch is also at most as dear as its mirror image across its chord: a path
+between the same ends, exactly as long, that goes round the other side of whatever the stretch
+went round (the other branch of a fork, the other way round a bed). It needs no labels and holds
+for any cost per metre, as long as the mirror is free of obstacles. Each pair holds K points along
+the stretch and along its alternative, each with up to V frames that see it; `vrlpap_jax.training`
+ranks their integrated costs.
 
 Hypothesised paths and obstacles: the robot-side demo format has no obstacle map (a camera and
 odometry only), so by default the one hypothesis is the straight segment from start to end,
@@ -80,6 +84,7 @@ class TripletConfig:
     dissimilars_per_triple: int = 1  # dissimilar states drawn per (t1, t2, t3) triple
     seed: int = 0  # seed of the host-side subsampling (NumPy)
     route_pairs_per_demo: int = 0  # (stretch, shortcut) pairs per demo for the route ranking loss; 0: none
+    route_mirrors: bool = False  # also as many (stretch, its mirror across the chord) pairs per demo
     route_points: int = 12  # K: points sampled along each side of a route pair
     route_views: int = 4  # V: frames kept per point that see it (one is drawn per training step)
     route_min_span_m: float = 2.0  # a stretch is at least this long along the demo (metres)
@@ -123,12 +128,13 @@ class MiningReport:
 
 
 class RoutePairs(NamedTuple):
-    """(stretch, shortcut) pairs as indices. R pairs, side 0 the driven stretch, side 1 its shortcut.
+    """(stretch, alternative) pairs as indices. R pairs, side 0 the driven stretch, side 1 its straight
+    shortcut or (`TripletConfig.route_mirrors`) its mirror image across the chord.
 
     pose: (R, 2, K, 3) float32 ground poses along each side, in the demo's shifted odometry frame;
     frame: (R, 2, K, V) int32 frames that see each point (-1: no more views);
     length: (R, 2) float32 metres of each side;
-    far_share: (R,) float32 share of the shortcut farther than T from the stretch (the pair's margin scale).
+    far_share: (R,) float32 share of the alternative farther than T from the stretch (the pair's margin scale).
     """
 
     pose: np.ndarray
@@ -397,12 +403,29 @@ def _segment_states(start_xy: np.ndarray, end_xy: np.ndarray, num: int) -> np.nd
     return np.concatenate([straight_path(start_xy, end_xy, num), np.full((num, 1), np.arctan2(chord[1], chord[0]))], 1)
 
 
+def mirrored(states: np.ndarray, a_xy: np.ndarray, b_xy: np.ndarray) -> np.ndarray:
+    """States (N, 3) reflected across the line through a_xy and b_xy (headings reflected too)."""
+    u = (b_xy - a_xy) / max(float(np.linalg.norm(b_xy - a_xy)), 1e-9)
+    d = states[:, :2] - a_xy
+    xy = a_xy + 2.0 * (d @ u)[:, None] * u - d
+    return np.concatenate([xy, (2.0 * np.arctan2(u[1], u[0]) - states[:, 2:3])], 1)
+
+
+def _along_stretch(poses: np.ndarray, s: np.ndarray, a: int, b: int, num: int) -> np.ndarray:
+    """(num, 3) states evenly spaced by arc length along poses[a..b] (s: their cumulative arc length)."""
+    t = np.linspace(s[a], s[b], num)
+    xy = np.stack([np.interp(t, s[a:b + 1], poses[a:b + 1, k]) for k in (0, 1)], 1)
+    return np.concatenate([xy, poses[np.searchsorted(s[a:b + 1], t).clip(0, b - a) + a, 2:3]], 1)
+
+
 def mine_routes(poses: np.ndarray, camera: Camera, spec: PatchSpec, config: TripletConfig, rng: np.random.Generator,
                 is_free: Callable[[np.ndarray], bool] | None = None) -> RoutePairs:
-    """(stretch, shortcut) pairs of one demo (poses (T, 3), frames local to the demo): stretches of
-    route_min_span_m..route_max_span_m between poses 0.5 m apart along the demo, whose straight
-    shortcut leaves the stretch by more than T and passes `is_free`; both sides need at least half
-    their K points in view of some frame (stretch points: an earlier frame, as anchors are seen)."""
+    """(stretch, alternative) pairs of one demo (poses (T, 3), frames local to the demo): stretches of
+    route_min_span_m..route_max_span_m between poses 0.5 m apart along the demo, against their straight
+    shortcut and (route_mirrors) their mirror image across the chord, up to route_pairs_per_demo of
+    each. An alternative must leave the stretch by more than T and pass `is_free`; both sides need at
+    least half their K points in view of some frame (stretch points: an earlier frame, as anchors are
+    seen)."""
     K, want = config.route_points, config.route_pairs_per_demo
     poses = np.asarray(poses, np.float64)
     s = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(poses[:, :2], axis=0), axis=1))])
@@ -411,30 +434,41 @@ def mine_routes(poses: np.ndarray, camera: Camera, spec: PatchSpec, config: Trip
     span = s[anchors[j]] - s[anchors[i]]
     keep = (span >= config.route_min_span_m) & (span <= config.route_max_span_m)
     candidates = rng.permutation(np.stack([anchors[i[keep]], anchors[j[keep]]], -1))[:20 * want]
-    # The obstacle check sees every shortcut with as many states (one compile), at most path_step_m apart.
+    # The obstacle check sees every alternative with as many states (one compile), at most path_step_m apart.
     dense = int(np.ceil(config.route_max_span_m / config.path_step_m)) + 1
-    along, shortcuts, lengths, far_shares = [], [], [], []
+    kinds = ("shortcut", "mirror") if config.route_mirrors else ("shortcut",)
+    found = {k: 0 for k in kinds}
+    along, alternatives, lengths, far_shares = [], [], [], []
     for a, b in candidates:
-        shortcut = _segment_states(poses[a, :2], poses[b, :2], K)
-        far = distance_to_path(shortcut[:, :2], poses[a:b + 1, :2]) > config.separation_m
-        if not far.any() or (is_free is not None and not is_free(_segment_states(poses[a, :2], poses[b, :2], dense))):
-            continue
-        along.append(a + np.searchsorted(s[a:b + 1] - s[a], np.linspace(0.0, s[b] - s[a], K)).clip(0, b - a))
-        shortcuts.append(shortcut)
-        lengths.append((s[b] - s[a], np.linalg.norm(poses[b, :2] - poses[a, :2])))
-        far_shares.append(far.mean())
-        if len(along) == want:
+        ends = poses[a, :2], poses[b, :2]
+        for kind in kinds:
+            if found[kind] == want:
+                continue
+            if kind == "shortcut":
+                points, checked_states = _segment_states(*ends, K), _segment_states(*ends, dense)
+            else:
+                points = mirrored(_along_stretch(poses, s, a, b, K), *ends)
+                checked_states = mirrored(_along_stretch(poses, s, a, b, dense), *ends)
+            far = distance_to_path(points[:, :2], poses[a:b + 1, :2]) > config.separation_m
+            if not far.any() or (is_free is not None and not is_free(checked_states)):
+                continue
+            along.append(a + np.searchsorted(s[a:b + 1] - s[a], np.linspace(0.0, s[b] - s[a], K)).clip(0, b - a))
+            alternatives.append(points)
+            lengths.append((s[b] - s[a], s[b] - s[a] if kind == "mirror" else np.linalg.norm(ends[1] - ends[0])))
+            far_shares.append(far.mean())
+            found[kind] += 1
+        if all(n == want for n in found.values()):
             break
     if not along:
         return no_route_pairs(K, config.route_views)
-    along, shortcuts = np.stack(along), np.stack(shortcuts)
+    along, alternatives = np.stack(along), np.stack(alternatives)
     T, R = len(poses), len(along)
     earlier = np.arange(T)[None, :] < along.reshape(-1, 1)
     frame_d = _seeing_frames(camera, poses, poses[along].reshape(-1, 3), earlier, spec, config, rng)
-    frame_c = _seeing_frames(camera, poses, shortcuts.reshape(-1, 3), np.ones_like(earlier), spec, config, rng)
+    frame_c = _seeing_frames(camera, poses, alternatives.reshape(-1, 3), np.ones_like(earlier), spec, config, rng)
     frame = np.stack([frame_d.reshape(R, K, -1), frame_c.reshape(R, K, -1)], 1)
     ok = np.all(np.mean(frame[..., 0] >= 0, axis=2) >= 0.5, axis=1)  # half of each side's points in view
-    return RoutePairs(np.stack([poses[along], shortcuts], 1)[ok].astype(np.float32), frame[ok],
+    return RoutePairs(np.stack([poses[along], alternatives], 1)[ok].astype(np.float32), frame[ok],
                       np.asarray(lengths, np.float32)[ok], np.asarray(far_shares, np.float32)[ok])
 
 

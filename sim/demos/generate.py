@@ -116,7 +116,8 @@ def world_options(sim: SimConfig) -> dict:
     names = world_class_names(sim.world)  # raises VrlpapError for an unknown world
     return dict(terrain_folders=parse_assignments(sim.terrain, "--terrain", str, names),
                 costs=parse_assignments(sim.costs, "--cost", float, names),
-                size_m=sim.world_size_m, max_obstacles=sim.max_obstacles, texture_px=sim.texture_px)
+                size_m=sim.world_size_m, max_obstacles=sim.max_obstacles, texture_px=sim.texture_px,
+                forks=sim.forks)
 
 
 def plan_demos(config, num_demos: int, seed: int | None = None,

@@ -295,7 +295,7 @@ def _base_name(name: str) -> str:
 def make_world(name: str, seed: int = 0, terrain_folders: Mapping[str, str] | None = None,
                costs: Mapping[str, float] | None = None, size_m: float | None = None, cell_m: float = 0.1,
                max_obstacles: int = 64, texture_px: int = 256, texture_m: float = 0.01,
-               texture_seed: int = 0) -> World:
+               texture_seed: int = 0, forks: int = 0) -> World:
     """Generates a world procedurally from its name and seed (deterministic).
 
     terrain_folders: {class name: folder of top-down photos} replacing that class's texture
@@ -304,7 +304,9 @@ def make_world(name: str, seed: int = 0, terrain_folders: Mapping[str, str] | No
     campus, 60 m park). cell_m: terrain cell size. max_obstacles: obstacle slots K (worlds
     batch only with equal K). texture_px (power of two) x texture_px texels of texture_m metres
     per class; textures depend on texture_seed and the folders only, not on `seed`, so worlds of
-    one kind can share them (`stack_worlds(..., share_textures=True)`).
+    one kind can share them (`stack_worlds(..., share_textures=True)`). forks (campus only): up to
+    this many sidewalks fork round a flower bed, one branch of another sidewalk material (drawn from
+    their own random stream, so that worlds without forks are as before).
     Raises VrlpapError for unknown names, classes, bad costs or texture folders.
     """
     base = _base_name(name)
@@ -322,6 +324,8 @@ def make_world(name: str, seed: int = 0, terrain_folders: Mapping[str, str] | No
                           "4096 cells a side")
     if max_obstacles < 1:
         raise VrlpapError(f"max_obstacles must be >= 1, got {max_obstacles}")
+    if forks < 0:
+        raise VrlpapError(f"forks must be >= 0, got {forks}")
     if texture_px < 4 or texture_px & (texture_px - 1):
         raise VrlpapError(f"texture_px must be a power of two >= 4, got {texture_px}")
 
@@ -329,7 +333,8 @@ def make_world(name: str, seed: int = 0, terrain_folders: Mapping[str, str] | No
     rng = np.random.default_rng([seed, WORLD_NAMES.index(base), 7919])
     grid = _Grid(n, cell_m)
     layout = _campus_layout if base == "campus" else _park_layout
-    terrain = layout(rng, grid, class_names, novel=name.endswith("-novel"))
+    extra = {"forks": (forks, np.random.default_rng([seed, 104729]))} if base == "campus" else {}
+    terrain = layout(rng, grid, class_names, novel=name.endswith("-novel"), **extra)
     obstacles = terrain.obstacles[:max_obstacles]
     sun = _sun_direction(rng)
     light = np.stack([_shadow_map(grid, obstacles, sun, rng), _albedo_map(rng, grid)], axis=-1)
@@ -495,9 +500,10 @@ def _ids(class_names, *names):
 # --------------------------------------------------------------------------- campus
 
 
-def _campus_layout(rng, grid, class_names, novel) -> _Terrain:  # noqa: C901, PLR0915  # one layout recipe read top to bottom: paths, beds, then obstacles
+def _campus_layout(rng, grid, class_names, novel, forks=(0, None)) -> _Terrain:  # noqa: C901, PLR0915  # one layout recipe read top to bottom: paths, beds, then obstacles
     """Sidewalks of pavers, concrete and brick in a grid through grass; mulch beds with shrubs,
-    flower beds, a dirt desire path cutting a corner, trees along the paths, benches, bollards."""
+    flower beds, a dirt desire path cutting a corner, trees along the paths, benches, bollards.
+    forks: (count, rng), sidewalks that fork round a flower bed (`_fork`)."""
     L = grid.size_m
     cid = {c: i for i, c in enumerate(class_names)}
     cls = np.full((grid.n, grid.n), cid["grass"], np.int32)
@@ -520,7 +526,11 @@ def _campus_layout(rng, grid, class_names, novel) -> _Terrain:  # noqa: C901, PL
         cls[_segment_distance(grid.X, grid.Y, p0, p1) < w / 2] = cid[m]
     # A plaza of pavers at one intersection.
     ix, iy = xs[rng.integers(2)], ys[rng.integers(2)]
-    cls[np.hypot(grid.X - ix, grid.Y - iy) < rng.uniform(2.5, 4.0)] = cid["pavers"]
+    plaza = (ix, iy, rng.uniform(2.5, 4.0))
+    cls[np.hypot(grid.X - ix, grid.Y - iy) < plaza[2]] = cid["pavers"]
+    count, fork_rng = forks
+    for path in (fork_rng.permutation(4)[:count] if count else ()):
+        _fork(fork_rng, grid, cls, cid, paths, paths[path], plaza, materials)
     sidewalk = np.isin(cls, _ids(class_names, *materials))
 
     # The natural shortcut: a worn dirt path across the grass, cutting the corner of an intersection.
@@ -589,6 +599,35 @@ def _campus_layout(rng, grid, class_names, novel) -> _Terrain:  # noqa: C901, PL
         blend = cls.copy()
         obstacles = [o for o in obstacles if _cell_class(grid, cls, o.xy) != cid["novel"]]
     return _Terrain(cls, blend, weight, obstacles)
+
+
+def _fork(rng, grid, cls, cid, paths, path, plaza, materials, tries=30):
+    """Where `path` (p0, p1, width, material) runs clear of the other paths and the plaza, it forks
+    round a round flower bed edged with mulch: two half rings as wide as the path, one of its own
+    material, one of another. Both branches are equally long, so a person who takes one prefers its
+    ground; nothing is drawn if no place is clear."""
+    p0, p1, width, material = np.asarray(path[0], float), np.asarray(path[1], float), path[2], path[3]
+    along = (p1 - p0) / np.linalg.norm(p1 - p0)
+    normal = np.array([-along[1], along[0]])
+    inner = rng.uniform(1.2, 1.8)
+    outer = inner + width
+    other = materials[rng.choice([i for i, m in enumerate(materials) if m != material])]
+    side = rng.choice([-1.0, 1.0])  # which side the other material takes
+    for _ in range(tries):
+        centre = p0 + rng.uniform(0.1, 0.9) * (p1 - p0)
+        clear = [_segment_distance(centre[0], centre[1], q[0], q[1]) - q[2] / 2 for q in paths if q is not path]
+        if min(clear, default=np.inf) > outer + 1.0 and np.hypot(*(centre - plaza[:2])) > plaza[2] + outer + 1.0 \
+                and np.all((centre > outer + 1.0) & (centre < grid.size_m - outer - 1.0)):
+            break
+    else:
+        return
+    dx, dy = grid.X - centre[0], grid.Y - centre[1]
+    d = np.hypot(dx, dy)
+    ring = (d >= inner) & (d < outer)
+    cls[ring] = cid[material]
+    cls[ring & (side * (dx * normal[0] + dy * normal[1]) > 0)] = cid[other]
+    cls[d < inner] = cid["mulch"]
+    cls[d < inner - 0.35] = cid["flowers"]
 
 
 def _cell_class(grid, cls, xy):
