@@ -16,7 +16,7 @@ from sim.demos.demonstrator import (
     resample_polyline,
 )
 from sim.demos.obstacle_checks import obstacle_check
-from sim.eval.diagnosis import class_role_means, distinct_locations, parse_variant, rigid_fit
+from sim.eval.diagnosis import class_role_means, distinct_locations, parse_variant, rigid_fit, route_lessons
 from sim.world.textures import photo_sample, photo_texture
 from sim.world.worlds import make_world, obstacle_distance, terrain_at
 from vrlpap_jax.errors import VrlpapError
@@ -167,6 +167,44 @@ def test_class_role_means_match_a_loop():
     got_driven, got_avoided = class_role_means(costs, driven, avoided, 5)
     np.testing.assert_allclose(got_driven, [loop_mean(0, driven, c) for c in range(5)], equal_nan=True)
     np.testing.assert_allclose(got_avoided, [loop_mean(2, avoided, c) for c in range(5)], equal_nan=True)
+
+
+def test_route_lessons_count_each_kind_and_check_it_against_the_hidden_costs(world):
+    from types import SimpleNamespace
+
+    from vrlpap_jax.triplets import RoutePairs
+
+    names = world.class_names
+    classes = np.asarray(world.class_map)
+    inner = np.ones_like(classes, bool)
+    for dr in (-3, 0, 3):  # cells whose neighbours 0.3 m away are of their class too
+        for dc in (-3, 0, 3):
+            inner &= np.roll(classes, (dr, dc), (0, 1)) == classes
+    def spot(name):
+        r, c = np.argwhere(inner & (classes == names.index(name)))[0]
+        return (np.array([c, r]) + 0.5) * world.cell_m
+    pavers, grass = spot("pavers"), spot("grass")
+    # A demo whose odometry is its true path turned by 0.5 rad and moved: mined poses live in that
+    # frame, shifted to its start.
+    true = np.stack([np.linspace(2, 10, 20), np.full(20, 5.0), np.zeros(20)], 1)
+    turn = np.array([[np.cos(0.5), -np.sin(0.5)], [np.sin(0.5), np.cos(0.5)]])
+    odom = true.copy()
+    odom[:, :2] = true[:, :2] @ turn.T + 7.0
+    demo = SimpleNamespace(odom_poses=odom, ground_truth=lambda: {"world_seed": 3, "true_poses": true})
+    def mined(xy):
+        return np.array([*((xy - true[0, :2]) @ turn.T), 0.0])
+    K = 4
+    sides = [[pavers, grass], [grass, pavers], [pavers, pavers]]
+    pose = np.stack([np.stack([np.tile(mined(xy), (K, 1)) for xy in pair]) for pair in sides]).astype(np.float32)
+    routes = RoutePairs(pose, np.zeros((3, 2, K, 1), np.int32), np.array([[5, 4], [5, 5], [3, 2]], np.float32),
+                        np.ones(3, np.float32))
+    dataset = SimpleNamespace(routes=routes, reports=[SimpleNamespace(kept=True)], frame_demo=np.zeros(1, np.int32))
+    out = route_lessons(dataset, [demo], {3: world}, names)
+    # pavers (0.1 x 5) < grass (1 x 4): a right shortcut; grass x 5 > pavers x 5: a wrong mirror; the
+    # third crosses one class, so no lesson, and its stretch is the dearer (3 m against 2 m of pavers).
+    assert out["pairs"] == {"shortcut": 2, "mirror": 1}
+    assert out["right_share"] == {"shortcut": 0.5, "mirror": 0.0}
+    assert out["lessons"] == {"pavers<grass": [1, 0], "grass<pavers": [0, 1]}
 
 
 def test_build_dataset_applies_each_demo_its_own_obstacle_check():

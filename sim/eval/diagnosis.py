@@ -103,10 +103,26 @@ class TripletClasses:
     fit_residual_m: float
 
 
-def triplet_classes(dataset, demos: Sequence, worlds: dict, class_names: Sequence[str]) -> TripletClasses:
-    """Looks up the terrain class under every triplet's ground and dissimilar pose (see module doc)."""
+def demo_in_world(demo, worlds: dict):
+    """(world, to_world, residual): the demo's world and the map from its start-shifted odometry
+    frame (where mined poses live) to world metres, fitted to the true poses."""
+    gt = demo.ground_truth()
+    odom = np.asarray(demo.odom_poses, np.float64)
+    rotation, translation, residual = rigid_fit(odom[:, :2] - odom[0, :2], gt["true_poses"][:, :2])
+    return worlds[int(gt["world_seed"])], lambda xy: np.asarray(xy) @ rotation.T + translation, residual
+
+
+def class_lookup(world, class_names: Sequence[str]):
+    """xy (..., 2) world metres -> class ids into `class_names`."""
     from sim.world.worlds import terrain_at
 
+    ids = np.asarray([class_names.index(n) for n in world.class_names])
+    lookup = jax.jit(lambda xy: terrain_at(world, xy))
+    return lambda xy: ids[np.asarray(lookup(jnp.asarray(xy, jnp.float32)))]
+
+
+def triplet_classes(dataset, demos: Sequence, worlds: dict, class_names: Sequence[str]) -> TripletClasses:
+    """Looks up the terrain class under every triplet's ground and dissimilar pose (see module doc)."""
     kept = [i for i, r in enumerate(dataset.reports) if r.kept]
     t = dataset.triplets
     demo_of = np.asarray(kept)[dataset.frame_demo[t.frame_a]]
@@ -116,21 +132,49 @@ def triplet_classes(dataset, demos: Sequence, worlds: dict, class_names: Sequenc
     avoided_xy = np.zeros((t.size, 2))
     worst = 0.0
     for d in np.unique(demo_of):
-        demo = demos[d]
-        gt = demo.ground_truth()
-        world = worlds[int(gt["world_seed"])]
-        odom = np.asarray(demo.odom_poses, np.float64)
-        rotation, translation, residual = rigid_fit(odom[:, :2] - odom[0, :2], gt["true_poses"][:, :2])
+        world, to_world, residual = demo_in_world(demos[d], worlds)
         worst = max(worst, residual)
         rows = np.flatnonzero(demo_of == d)
-        gxy = t.ground_pose[rows, :2] @ rotation.T + translation
-        axy = t.dissimilar_pose[rows, :2] @ rotation.T + translation
-        ids = np.asarray([class_names.index(n) for n in world.class_names])
-        lookup = jax.jit(lambda xy, w=world: terrain_at(w, xy))
-        driven[rows] = ids[np.asarray(lookup(jnp.asarray(gxy, jnp.float32)))]
-        avoided[rows] = ids[np.asarray(lookup(jnp.asarray(axy, jnp.float32)))]
+        gxy, axy = to_world(t.ground_pose[rows, :2]), to_world(t.dissimilar_pose[rows, :2])
+        classes = class_lookup(world, class_names)
+        driven[rows], avoided[rows] = classes(gxy), classes(axy)
         driven_xy[rows], avoided_xy[rows] = gxy, axy
     return TripletClasses(tuple(class_names), driven, avoided, driven_xy, avoided_xy, demo_of, worst)
+
+
+def route_lessons(dataset, demos: Sequence, worlds: dict, class_names: Sequence[str]) -> dict:
+    """What the mined route pairs teach, looked up in ground truth. A mirror is the alternative exactly
+    as long as its stretch (a shortcut is shorter: it leaves the stretch). Per kind: how many pairs,
+    and the share whose stretch is no dearer than its alternative under the hidden costs (the points'
+    mean cost x length); per pair the class most of each side's points lie on, counted where the two
+    differ: {"stretch<alternative": [shortcuts, mirrors]}."""
+    from sim.world.worlds import cost_at
+
+    r = dataset.routes
+    kinds = {"shortcut": 0, "mirror": 1}
+    count, right, lessons = np.zeros(2, int), np.zeros(2, int), {}
+    if r.size:
+        kept = np.asarray([i for i, rep in enumerate(dataset.reports) if rep.kept])
+        first_view = r.frame[:, 0, :, 0].max(axis=1)  # every kept pair has views of its stretch
+        demo_of = kept[dataset.frame_demo[first_view]]
+        mirror = np.isclose(r.length[:, 0], r.length[:, 1], rtol=1e-5).astype(int)
+        for d in np.unique(demo_of):
+            world, to_world, _ = demo_in_world(demos[d], worlds)
+            rows = np.flatnonzero(demo_of == d)
+            xy = to_world(r.pose[rows, :, :, :2])  # (n, 2, K, 2)
+            cost = np.asarray(jax.jit(lambda p, w=world: cost_at(w, p))(jnp.asarray(xy, jnp.float32)))
+            integrated = cost.mean(-1) * r.length[rows]
+            classes = class_lookup(world, class_names)(xy)
+            for k, (row, sides) in enumerate(zip(rows, classes, strict=True)):
+                kind = mirror[row]
+                count[kind] += 1
+                right[kind] += integrated[k, 0] <= integrated[k, 1] + 1e-6
+                a, b = (class_names[int(np.bincount(side).argmax())] for side in sides)
+                if a != b:
+                    lessons.setdefault(f"{a}<{b}", [0, 0])[kind] += 1
+    return {"pairs": {k: int(count[i]) for k, i in kinds.items()},
+            "right_share": {k: float(right[i] / max(count[i], 1)) for k, i in kinds.items()},
+            "lessons": dict(sorted(lessons.items(), key=lambda kv: -sum(kv[1])))}
 
 
 def undriven_view_classes(dataset, demos: Sequence, worlds: dict, class_names: Sequence[str]) -> dict[str, int]:
@@ -406,6 +450,7 @@ def diagnose_variant(config, demos, worlds, out: Path, settings: DiagnosisSettin
     teaching["demos"] = len(dataset.reports)
     teaching["discarded"] = {r.name: r.reason for r in dataset.reports if not r.kept}
     teaching["undriven_views"] = undriven_view_classes(dataset, demos, worlds, class_names)
+    teaching["route_lessons"] = route_lessons(dataset, demos, worlds, class_names)
     progress(f"{out.name}: {tc.driven.size:,} triplets from {teaching['demos_kept']}/{len(demos)} demos; training")
     t1 = time.time()
     run_dir = out / "run"
@@ -500,6 +545,13 @@ def summary_markdown(results: dict) -> str:
         if t.get("undriven_views"):
             lines += ["Never-driven views (label-free clusters) by class: "
                       + ", ".join(f"{k} {v}" for k, v in t["undriven_views"].items()), ""]
+        routes = t.get("route_lessons")
+        if routes and sum(routes["pairs"].values()):
+            lines += [f"Route pairs: {routes['pairs']['shortcut']:,} against a shortcut "
+                      f"({routes['right_share']['shortcut']:.1%} with the stretch no dearer under the hidden costs), "
+                      f"{routes['pairs']['mirror']:,} against a mirror ({routes['right_share']['mirror']:.1%}). "
+                      "Lessons (the class most of each side lies on, where they differ: shortcuts / mirrors): "
+                      + ", ".join(f"{k} {a} / {b}" for k, (a, b) in list(routes["lessons"].items())[:12]), ""]
         role = lr["training_costs"]
         lines += ["| class | driven patches | avoided patches | driven triplets | avoided triplets | demo driving s "
                   "| J_c of its driven training patches | J_c of its avoided training patches |",
