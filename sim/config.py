@@ -80,7 +80,9 @@ class SimConfig:
 
     world: str = "campus"  # world kind (sim.world.worlds.WORLD_NAMES: campus, park, campus-novel, park-novel)
     world_size_m: float | None = None  # side of the square world; None: the kind's default (40 m / 60 m)
-    forks: int = 0  # campus: sidewalks that fork round a flower bed, one branch of another material
+    # Campus demo worlds: sidewalks that fork round a flower bed, one branch of another material (a
+    # choice between sidewalks the plain campus never offers). Evaluation worlds never fork.
+    forks: int = 0
     max_obstacles: int = 64  # obstacle slots per world (sim.world.worlds.make_world)
     texture_px: int = 256  # texels a side of each class texture (power of two)
     # Texture samples of the demo worlds: world w of a run uses texture seed texture_seed + 2 (w %

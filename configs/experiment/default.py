@@ -9,6 +9,9 @@ What the demonstrations teach (issue 13, measured in docs/preferences.md with `v
 - training worlds use 4 texture samples (texture seeds 2-8, top halves of the photos), the
   evaluation worlds another (texture seed 1, bottom halves); the segmentation baseline's labelled
   site a third (eval.segmentation.labelled_texture_seed 10);
+- up to 4 sidewalks of each campus demo world fork round a flower bed, one branch of another
+  sidewalk material (sim.forks; never in the evaluation worlds): a choice between sidewalks the plain
+  campus never offers, which the route pairs against mirror images teach (robot config);
 - fine-tuning on the novel terrain replays the training demos (half of its triplets).
 """
 
@@ -19,7 +22,7 @@ from sim.config import DemonstratorConfig, EvalConfig, ExperimentConfig, SimConf
 def get_config() -> ExperimentConfig:
     return ExperimentConfig.extend(
         robot.get_config(),
-        sim=SimConfig(episode_s=40.0, num_worlds=4, texture_px=128, texture_seed=2, texture_variants=4,
+        sim=SimConfig(episode_s=40.0, num_worlds=4, texture_px=128, texture_seed=2, texture_variants=4, forks=4,
                       demonstrator=DemonstratorConfig(balance_classes=True, balance_candidates=12,
                                                       end_cost_quantile=0.5, straight_every=12, blocked_every=12)),
         eval=EvalConfig(train_demos=12, trajectories=4, trials=2, trajectory_s=60.0, park_trajectories=2,

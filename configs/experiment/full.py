@@ -1,5 +1,5 @@
 """Paper-sized experiment, for a GPU (configs/robot/full.py plus more demos and trials; the default's
-demonstrations: class-balanced pairs, 4 training texture samples, the evaluation's another, replayed
+demonstrations: class-balanced pairs, forked campus sidewalks, 4 training texture samples, the evaluation's another, replayed
 and anchored fine-tuning):
 
     vrlpap eval --out REPORT --config full
@@ -12,7 +12,7 @@ from sim.config import DemonstratorConfig, EvalConfig, ExperimentConfig, SimConf
 def get_config() -> ExperimentConfig:
     return ExperimentConfig.extend(
         robot.get_config(),
-        sim=SimConfig(episode_s=60.0, num_worlds=16, texture_seed=2, texture_variants=4,
+        sim=SimConfig(episode_s=60.0, num_worlds=16, texture_seed=2, texture_variants=4, forks=4,
                       demonstrator=DemonstratorConfig(balance_classes=True, balance_candidates=12,
                                                       end_cost_quantile=0.5, straight_every=12, blocked_every=12)),
         eval=EvalConfig(train_demos=32, trajectories=4, trials=5, trajectory_s=90.0, park_trajectories=4,

@@ -15,7 +15,9 @@ configs/robot/full.py, for a GPU. What is smaller here and why:
   off: it lowered Kendall tau on the validation world from 0.67 to 0.33 (docs/preferences.md);
 - the cost phase also ranks route pairs (200 per demo: a demo's stretch against its straight shortcut,
   route_weight 4) and J_c ends in a softplus: chosen on the validation world (Kendall tau 0.43 ->
-  0.79, docs/preferences.md); it also ranks never-driven ground above driven ground (L_u), the
+  0.79, docs/preferences.md), and each stretch also against its mirror image across its chord
+  (route_mirrors: with the forked campus demo worlds it ordered the frequent classes on the validation
+  world in 4 of 5 H100 draws, the plain default in 2 of the same 5 seeds); it also ranks never-driven ground above driven ground (L_u), the
   avoided patches whose neighbours in f_vis from other demos are at most 10 % driven;
 - planner.weight_preference 8 (with the evaluation's 6 m carrot), chosen on the validation worlds (campus
   and park seed 4242, texture seed 3, and their lap) among 8 and 16 x carrots 2, 4, 6 with a run of this
@@ -43,7 +45,7 @@ def get_config() -> RobotConfig:
         model=ModelConfig(conv_features=(8, 16), dense_features=(64, 64), cost_features=(16, 16, 8),
                           cost_output="softplus"),
         planner=PlannerConfig(samples_per_arc=40, weight_preference=8.0),
-        triplets=TripletConfig(route_pairs_per_demo=200),
+        triplets=TripletConfig(route_pairs_per_demo=200, route_mirrors=True),
         train=TrainConfig(batch_size=128, vis_steps=4000, cost_steps=4000, progress=False, route_weight=4.0,
                           undriven_weight=1.0, anchor_weight=1.0,
                           balance=BalanceConfig(clusters=8, power=0.5, undriven_rule="embedding",
