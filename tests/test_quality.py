@@ -22,6 +22,22 @@ def test_kendall_tau_matches_scipy_with_ties(seed):
     assert np.isnan(quality.kendall_tau([1, 1, 1], [1, 2, 3]))
 
 
+def test_class_order_ranks_every_class_and_the_frequent_ones_apart():
+    rng = np.random.default_rng(3)
+    names = [f"c{i}" for i in range(8)]
+    def table(values):
+        return dict(zip(names, values, strict=True))
+    learned, hidden = table(rng.normal(size=8)), table(rng.normal(size=8))
+    patches = table([500, 20, 100, 99, 4000, 150, 0, 101])
+    order = quality.class_order(learned, hidden, patches)
+    big = ["c0", "c2", "c4", "c5", "c7"]
+    assert order["frequent_classes"] == big
+    for key, subset in (("kendall_tau", names), ("kendall_tau_frequent", big)):
+        reference = kendalltau([learned[n] for n in subset], [hidden[n] for n in subset]).statistic
+        assert abs(order[key] - reference) < TAU_TOL
+    assert np.isnan(quality.class_order(learned, hidden, patches, min_patches=1000)["kendall_tau_frequent"])
+
+
 def test_knn_accuracy_matches_a_brute_force_vote():
     rng = np.random.default_rng(0)
     x = np.concatenate([rng.normal(c * 2.0, 1.0, (20, 3)) for c in range(3)])

@@ -1,6 +1,6 @@
 """Paper-sized experiment, for a GPU (configs/robot/full.py plus more demos and trials; the default's
-demonstrations: class-balanced pairs, forked campus sidewalks, 4 training texture samples, the evaluation's another, replayed
-and anchored fine-tuning):
+demonstrations: class-balanced pairs, forked campus sidewalks, 4 training texture samples, the
+evaluation's another, replayed and anchored fine-tuning):
 
     vrlpap eval --out REPORT --config full
 """

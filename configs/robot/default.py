@@ -17,8 +17,9 @@ configs/robot/full.py, for a GPU. What is smaller here and why:
   route_weight 4) and J_c ends in a softplus: chosen on the validation world (Kendall tau 0.43 ->
   0.79, docs/preferences.md), and each stretch also against its mirror image across its chord
   (route_mirrors: with the forked campus demo worlds it ordered the frequent classes on the validation
-  world in 4 of 5 H100 draws, the plain default in 2 of the same 5 seeds); it also ranks never-driven ground above driven ground (L_u), the
-  avoided patches whose neighbours in f_vis from other demos are at most 10 % driven;
+  world in 4 of 5 H100 draws, the plain default in 2 of the same 5 seeds); it also ranks
+  never-driven ground above driven ground (L_u), the avoided patches whose neighbours in f_vis from
+  other demos are at most 10 % driven;
 - planner.weight_preference 8 (with the evaluation's 6 m carrot), chosen on the validation worlds (campus
   and park seed 4242, texture seed 3, and their lap) among 8 and 16 x carrots 2, 4, 6 with a run of this
   config's training before 4000-step phases (not swept again since): the fewest interventions

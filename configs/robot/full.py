@@ -1,7 +1,8 @@
 """Paper-sized robot, for a GPU: the Azure-Kinect-like camera at 1280x720, 40 px patches at 1 cm, the
 reference f_vis (Conv 32/64, Dense 3136-256-256-6) and J_c, large training batches; the default's
-training method (configs/robot/default.py: route pairs with mirror images, softplus output, label-free triplet balancing,
-never-driven ground in f_vis, anchored fine-tuning) and phase lengths. Not run end to end here."""
+training method (configs/robot/default.py: route pairs with mirror images, softplus output,
+label-free triplet balancing, never-driven ground in f_vis, anchored fine-tuning) and phase lengths.
+Not run end to end here."""
 
 import dataclasses
 

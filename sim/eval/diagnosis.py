@@ -40,7 +40,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from sim.eval.quality import kendall_tau, knn_accuracy, plot_class_costs, plot_embedding
+from sim.eval.quality import FREQUENT_PATCHES, class_order, knn_accuracy, plot_class_costs, plot_embedding
 from vrlpap_jax.errors import VrlpapError
 from vrlpap_jax.io.atomic import atomic_write_text
 
@@ -51,7 +51,7 @@ LOOK_ALIKE_PAIRS = (("brick", "mulch"), ("flowers", "grass"), ("concrete", "pave
 class DiagnosisSettings:
     """How the embedding and costs are probed (not part of the project config: diagnosis only)."""
 
-    min_patches: int = 100  # classes with at least this many probe patches count for "tau (>= N)"
+    min_patches: int = FREQUENT_PATCHES  # classes with at least this many probe patches count for "tau (>= N)"
     role_sample: int = 20_000  # training triplets whose own patches J_c scores (per-class driven / avoided cost)
     knn_k: int = 5  # neighbours of the kNN accuracy
     knn_per_class: int = 300  # class-balanced kNN sample: at most this many patches per class
@@ -311,13 +311,9 @@ def learning_summary(run, patches: np.ndarray, labels: np.ndarray, world, driven
     dist, spread = class_mean_distances(phi, labels, present)
     out["class_mean_distance"] = dist.tolist()
     out["class_spread"] = spread.tolist()
-    learned, hidden = out["learned_cost"], out["hidden_cost"]
+    learned = out["learned_cost"]
+    out.update(class_order(learned, out["hidden_cost"], out["patches"], settings.min_patches))
     every = list(learned)
-    big = [n for n in every if out["patches"][n] >= settings.min_patches]
-    out["kendall_tau"] = kendall_tau([learned[n] for n in every], [hidden[n] for n in every])
-    out["kendall_tau_frequent"] = kendall_tau([learned[n] for n in big], [hidden[n] for n in big]) \
-        if len(big) > 1 else float("nan")
-    out["frequent_classes"] = big
     never = [n for n in every if n not in driven_classes]
     driven = [n for n in every if n in driven_classes]
     out["never_driven"] = never

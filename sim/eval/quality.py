@@ -65,6 +65,19 @@ def class_costs(costs: np.ndarray, labels: np.ndarray) -> dict[int, float]:
     return {int(c): float(costs[labels == c].mean()) for c in np.unique(labels)}
 
 
+FREQUENT_PATCHES = 100  # the issue's "classes with >= 100 patches in the evaluation world"
+
+
+def class_order(learned: dict, hidden: dict, patches: dict, min_patches: int = FREQUENT_PATCHES) -> dict:
+    """Kendall tau between learned and hidden per-class costs ({class: value}) over every class and
+    over the frequent ones (>= min_patches patches; nan below two)."""
+    every = list(learned)
+    big = [n for n in every if patches[n] >= min_patches]
+    def tau(names):
+        return kendall_tau([learned[n] for n in names], [hidden[n] for n in names]) if len(names) > 1 else float("nan")
+    return {"kendall_tau": tau(every), "kendall_tau_frequent": tau(big), "frequent_classes": big}
+
+
 def kendall_tau(x: Sequence[float], y: Sequence[float]) -> float:
     """Kendall's tau-b of two score lists (same length >= 2); nan when either is constant.
 

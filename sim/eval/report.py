@@ -14,7 +14,7 @@ from sim.demos.demonstrator import MIN_ACROSS_M
 from sim.eval.baselines import labelled_tiles
 from sim.eval.figures import pyplot, save_figure
 from sim.eval.protocol import choices, planner_setup, protocol_changes, sensor_line
-from sim.eval.quality import kendall_tau, plot_class_costs
+from sim.eval.quality import FREQUENT_PATCHES, class_order, plot_class_costs
 from sim.world.render import base_from_camera_of, camera_rays, render_rays
 from sim.world.worlds import World, cost_at, world_bounds, world_image
 from vrlpap_jax.geometry import base_to_world
@@ -189,12 +189,13 @@ def _class_costs(out: Path, config, ctx: dict, figs: dict) -> dict:
     class_cost, class_count = per_class_costs(campus, camera, T, tiles, run.cost, run.params, poses[::7])
     hidden = {n: float(np.asarray(campus.class_costs)[campus.class_names.index(n)]) for n in class_cost}
     names = list(class_cost)
-    tau = kendall_tau([class_cost[n] for n in names], [hidden[n] for n in names]) if len(names) > 1 else float("nan")
+    order = class_order(class_cost, hidden, class_count)
+    tau = order["kendall_tau"]
     ids = {n: i for i, n in enumerate(names)}  # sim.eval.quality's plot takes class ids
     plot_class_costs({ids[n]: class_cost[n] for n in names}, {ids[n]: hidden[n] for n in names},
                      out / "class_costs.png", names, f"per-class costs, Kendall tau = {tau:.2f}")
     figs["class_costs"] = "class_costs.png"
-    return {"learned": class_cost, "hidden": hidden, "patches": class_count, "kendall_tau": tau}
+    return {"learned": class_cost, "hidden": hidden, "patches": class_count, **order}
 
 
 def _trials_line(config) -> str:
@@ -218,7 +219,9 @@ def _table1_lines(results: dict, figs: dict, costs: dict) -> list[str]:
                      f"{_pm(row, 'interventions', '{:.1f}')} | {row['reached']:.2f} |")
     lines += ["", f"![campus trajectories]({figs['campus']})", "",
               f"![learned cost map]({figs['costmap']})", "",
-              f"Per-class learned cost vs hidden cost (Kendall τ = {costs['kendall_tau']:.2f}):", "",
+              f"Per-class learned cost vs hidden cost (Kendall τ = {costs['kendall_tau']:.2f}; over the classes "
+              f"with >= {FREQUENT_PATCHES} patches, {', '.join(costs['frequent_classes'])}: "
+              f"τ = {costs['kendall_tau_frequent']:.2f}):", "",
               "| class | learned J_c | hidden cost | patches |", "|---|---|---|---|"]
     for n in sorted(costs["learned"], key=lambda n: costs["hidden"][n]):
         lines.append(f"| {n} | {costs['learned'][n]:.3f} | {costs['hidden'][n]:.2f} | {costs['patches'][n]} |")
