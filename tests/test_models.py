@@ -98,6 +98,27 @@ def test_softplus_cost_output_matches_numpy_and_keeps_a_gradient_below_zero(smal
     assert abs(float(grads["layers"][last]["bias"][0])) > abs(float(relu_grads["cost"]["layers"][last]["bias"][0]))
 
 
+def test_a_zero_initialised_cost_head_starts_every_embedding_at_one_cost_with_a_gradient():
+    config = dataclasses.replace(SMALL, cost_output="softplus", cost_head_init="zero")
+    params = init_params(jax.random.key(3), SMALL_PX, config)
+    fns = model_functions(SMALL_PX, config)
+    phi = jnp.asarray(np.random.default_rng(2).normal(0, 20, (200, SMALL.embedding_dim)), jnp.float32)
+    start = np.logaddexp(config.cost_bias_init, 0.0)
+    np.testing.assert_allclose(np.asarray(fns.cost_of_embedding(params, phi)), start, rtol=1e-6)
+    last = len(SMALL.cost_features)
+    def bias_gradient(x):
+        return jax.grad(lambda p: fns.cost_of_embedding(p, x[None])[0])(params)["cost"]["layers"][last]["bias"][0]
+    # d cost / d bias = sigmoid(bias) for every embedding: none starts in the softplus's flat tail.
+    np.testing.assert_allclose(np.asarray(jax.vmap(bias_gradient)(phi)), 1 / (1 + np.exp(-config.cost_bias_init)),
+                               rtol=1e-6)
+    # Only the last kernel differs from the random head's: f_vis and J_c's hidden layers are the same draw.
+    random_head = init_params(jax.random.key(3), SMALL_PX, SMALL)
+    same = jax.tree.map(lambda a, b: bool(np.array_equal(a, b)), params, random_head)
+    assert same["cost"]["layers"][last]["kernel"] is False
+    same["cost"]["layers"][last]["kernel"] = True
+    assert all(jax.tree.leaves(same))
+
+
 def test_a_checkpoint_from_before_a_model_field_existed_has_that_field_s_default():
     from vrlpap_jax.checkpoint import ArchitectureError, check_architecture
 

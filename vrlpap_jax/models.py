@@ -31,7 +31,7 @@ Params = dict[str, Any]  # {"vis": nested dict of arrays, "cost": nested dict of
 
 @checked(each(at_least(1, "conv_features", "dense_features", "cost_features"), non_empty=True),
          at_least(1, "kernel_size", "embedding_dim"),
-         one_of(("relu", "softplus"), "cost_output"))
+         one_of(("relu", "softplus"), "cost_output"), one_of(("random", "zero"), "cost_head_init"))
 @dataclasses.dataclass(frozen=True)
 class ModelConfig:
     """Network dimensions (the reference values are the defaults)."""
@@ -46,6 +46,11 @@ class ModelConfig:
     # J_c's output non-linearity. "relu" (the reference): a cost pushed below 0 stays at 0 with no
     # gradient, so cheap classes collapse together; "softplus" keeps them ordered (docs/preferences.md).
     cost_output: str = "relu"
+    # J_c's last layer at the start: "random" (Flax's default) or "zero" weights, so that every
+    # embedding starts at the cost output(cost_bias_init). With unnormalised embeddings (|phi| ~ 15-30)
+    # a random head can start whole classes deep in the output's flat tail, where no loss moves
+    # them again (docs/preferences.md, "Why J_c collapses").
+    cost_head_init: str = "random"
 
 
 # Inputs in [0, 255] map to [-1, 1]: one constant pair shared by every caller.
@@ -104,6 +109,8 @@ class CostHead(nnx.Module):
         widths = (config.embedding_dim, *config.cost_features, 1)
         self.layers = nnx.List([nnx.Linear(a, b, rngs=rngs) for a, b in itertools.pairwise(widths)])
         self.layers[-1].bias[...] = jnp.full((1,), config.cost_bias_init, jnp.float32)
+        if config.cost_head_init == "zero":
+            self.layers[-1].kernel[...] = jnp.zeros_like(self.layers[-1].kernel[...])
         self.output = {"relu": jax.nn.relu, "softplus": jax.nn.softplus}[config.cost_output]
 
     def __call__(self, phi: jax.Array) -> jax.Array:
