@@ -1,6 +1,7 @@
 """The main job end to end at CI size: demos -> training -> four planners closed loop -> report."""
 
 import json
+import math
 
 import pytest
 
@@ -44,6 +45,10 @@ def test_results_follow_the_schema(report):
         assert ext["cdf"]["fraction"][-1] <= 1.0
     for park in on_disk["park"].values():
         assert park["trials"] >= 1 and 0 <= park["within_1m_fraction"] <= 1
+    costs = on_disk["class_costs"]
+    assert costs["frequent_classes"] == [n for n in costs["learned"] if costs["patches"][n] >= 100]
+    tau = costs["kendall_tau_frequent"]
+    assert math.isnan(tau) or -1 <= tau <= 1  # NaN below two frequent classes
     training = on_disk["training"]
     assert "shrubs" in training["segmentation_unknown"]  # it must call shrubs something it knows
 
@@ -51,7 +56,7 @@ def test_results_follow_the_schema(report):
 def test_report_and_figures_are_written(report):
     out, _ = report
     text = (out / "report.md").read_text()
-    assert "Table 1" in text and "Kendall" in text and "Extended deployment" in text
+    assert "Table 1" in text and "Kendall" in text and "with >= 100 patches (" in text and "Extended deployment" in text
     assert "What changed from the paper's protocol" in text and "How each planner was set up" in text
     for name in ("campus_trajectories.png", "campus_costmap.png", "park_cdf.png", "adaptability.png",
                  "extended.png", "extended_cdf.png", "class_costs.png"):

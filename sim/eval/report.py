@@ -220,7 +220,7 @@ def _table1_lines(results: dict, figs: dict, costs: dict) -> list[str]:
     lines += ["", f"![campus trajectories]({figs['campus']})", "",
               f"![learned cost map]({figs['costmap']})", "",
               f"Per-class learned cost vs hidden cost (Kendall τ = {costs['kendall_tau']:.2f}; over the classes "
-              f"with >= {FREQUENT_PATCHES} patches, {', '.join(costs['frequent_classes'])}: "
+              f"with >= {FREQUENT_PATCHES} patches ({', '.join(costs['frequent_classes']) or 'none'}): "
               f"τ = {costs['kendall_tau_frequent']:.2f}):", "",
               "| class | learned J_c | hidden cost | patches |", "|---|---|---|---|"]
     for n in sorted(costs["learned"], key=lambda n: costs["hidden"][n]):
