@@ -130,14 +130,13 @@ def test_forks_are_a_layout_of_the_demo_worlds_never_of_the_evaluated_site():
     from sim.config import load_experiment_config
     from sim.eval.evaluation import eval_world, labelled_worlds
 
-    def class_maps(forks, kind):
+    def class_maps(forks):
         config = load_experiment_config("tiny", [f"sim.forks={forks}", "sim.texture_px=16"])
-        worlds = [eval_world(config, kind, seed=5), *labelled_worlds(config)]
+        worlds = [eval_world(config, kind, seed=5) for kind in ("campus", "park")] + labelled_worlds(config)
         return [np.asarray(w.class_map) for w in worlds]
 
-    for kind in ("campus", "park"):
-        for plain, forked in zip(class_maps(0, kind), class_maps(4, kind), strict=True):
-            assert np.array_equal(plain, forked)
+    for plain, forked in zip(class_maps(0), class_maps(4), strict=True):
+        assert np.array_equal(plain, forked)
     # ... while the same config's demo worlds do fork.
     assert not np.array_equal(np.asarray(wl.make_world("campus", seed=5, texture_px=16, forks=4).class_map),
                               np.asarray(wl.make_world("campus", seed=5, texture_px=16).class_map))

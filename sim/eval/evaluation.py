@@ -357,8 +357,8 @@ def labelled_worlds(config) -> list[World]:
     if evaluation_seeds & set(seeds):
         raise VrlpapError(f"eval.segmentation.labelled_seed {seg.labelled_seed}: its worlds would share seeds "
                           f"with the evaluation worlds ({sorted(evaluation_seeds)}); expected another seed")
-    return [make_world(kind, seed, **(world_options(dataclasses.replace(config.sim, world=kind, costs=()))
-                                      | {"texture_seed": seg.labelled_texture_seed, "forks": 0}))
+    sim = dataclasses.replace(config.sim, costs=())
+    return [make_world(kind, seed, **(site_options(sim, kind) | {"texture_seed": seg.labelled_texture_seed}))
             for kind in seg.labelled_worlds for seed in seeds]
 
 
@@ -499,12 +499,17 @@ def train_contenders(bench: Bench, trained_run: Path | None = None) -> Trained:
     return Trained(demos, worlds, run_dir, vrlpap_run, segmentation, planners, tiles, summary)
 
 
+def site_options(sim, kind: str) -> dict:
+    """make_world options of a world of `kind` that is not a demo world (evaluated or labelled): the
+    demo worlds' options without forks, a layout of the demo worlds only."""
+    return world_options(dataclasses.replace(sim, world=kind)) | {"forks": 0}
+
+
 def eval_world_options(config, kind: str) -> dict:
-    """make_world options of an evaluation world of `kind`: the demo worlds' options with the texture
-    samples of eval.texture_seed (None: the training worlds' sim.texture_seed), and no forks (they
-    are a layout of the demo worlds: the evaluated site stays as it is)."""
+    """make_world options of an evaluation world of `kind`: `site_options` with the texture samples
+    of eval.texture_seed (None: the training worlds' sim.texture_seed)."""
     texture_seed = config.sim.texture_seed if config.eval.texture_seed is None else config.eval.texture_seed
-    return world_options(dataclasses.replace(config.sim, world=kind)) | {"texture_seed": texture_seed, "forks": 0}
+    return site_options(config.sim, kind) | {"texture_seed": texture_seed}
 
 
 def eval_world(config, kind: str, seed: int, **changes) -> World:
