@@ -20,6 +20,9 @@ configs/robot/full.py, for a GPU. What is smaller here and why:
   world in 4 of 5 H100 draws, the plain default in 2 of the same 5 seeds); it also ranks
   never-driven ground above driven ground (L_u), the avoided patches whose neighbours in f_vis from
   other demos are at most 10 % driven;
+- J_c's last layer starts at zero (model.cost_head_init): with a random start, whole classes can begin
+  in the softplus's flat tail and never move (seed 2 learned every class at 0); zero kept the frequent
+  classes' order on the validation world in 6 of 7 H100 draws against 5 of 7 (docs/preferences.md);
 - planner.weight_preference 8 (with the evaluation's 6 m carrot), chosen on the validation worlds (campus
   and park seed 4242, texture seed 3, and their lap) among 8 and 16 x carrots 2, 4, 6 with a run of this
   config's training before 4000-step phases (not swept again since): the fewest interventions
@@ -44,7 +47,7 @@ def get_config() -> RobotConfig:
         camera=CameraConfig(image_scale=0.25),
         tiles=TileSpec(x_range_m=(0.6, 4.2), y_range_m=(-2.0, 2.0), patch=PatchSpec(size_px=16, resolution_m=0.025)),
         model=ModelConfig(conv_features=(8, 16), dense_features=(64, 64), cost_features=(16, 16, 8),
-                          cost_output="softplus"),
+                          cost_output="softplus", cost_head_init="zero"),
         planner=PlannerConfig(samples_per_arc=40, weight_preference=8.0),
         triplets=TripletConfig(route_pairs_per_demo=200, route_mirrors=True),
         train=TrainConfig(batch_size=128, vis_steps=4000, cost_steps=4000, progress=False, route_weight=4.0,

@@ -18,7 +18,7 @@ def get_config() -> RobotConfig:
     return dataclasses.replace(
         RobotConfig(),
         planner=PlannerConfig(weight_preference=8.0),
-        model=ModelConfig(cost_output="softplus"),
+        model=ModelConfig(cost_output="softplus", cost_head_init="zero"),
         triplets=TripletConfig(route_pairs_per_demo=200, route_mirrors=True),
         train=TrainConfig(batch_size=4096, vis_steps=4000, cost_steps=4000, progress=False, route_weight=4.0,
                           undriven_weight=1.0, anchor_weight=1.0,
