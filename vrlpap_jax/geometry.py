@@ -97,36 +97,38 @@ def polyline_length(points: np.ndarray) -> float:
     return float(np.sum(np.linalg.norm(np.diff(points, axis=0), axis=1))) if len(points) > 1 else 0.0
 
 
-def _arc_length(points: np.ndarray) -> np.ndarray:
+def arc_length(points: np.ndarray) -> np.ndarray:
+    """(P,) cumulative arc length along a polyline (P, 2), from 0."""
     return np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(points, axis=0), axis=1))])
 
 
-def _interpolate(points: np.ndarray, s: np.ndarray, t: np.ndarray) -> np.ndarray:
+def interpolate_along(points: np.ndarray, s: np.ndarray, t: np.ndarray) -> np.ndarray:
+    """(N, 2) points of a polyline (P, 2) at arc lengths t, s its arc_length."""
     return np.stack([np.interp(t, s, points[:, 0]), np.interp(t, s, points[:, 1])], -1)
 
 
 def resample_polyline(points: np.ndarray, spacing_m: float) -> np.ndarray:
     """Points (P, 2) -> points evenly spaced along the polyline, at most `spacing_m` apart, ends kept
     (at least two points; a polyline of zero length gives its first point)."""
-    s = _arc_length(points)
+    s = arc_length(points)
     if s[-1] <= 0:
         return points[:1].copy()
     n = max(2, int(np.ceil(s[-1] / spacing_m)) + 1)
-    return _interpolate(points, s, np.linspace(0.0, s[-1], n))
+    return interpolate_along(points, s, np.linspace(0.0, s[-1], n))
 
 
 def points_every(points: np.ndarray, spacing_m: float) -> np.ndarray:
     """Points (P, 2) -> the points exactly `spacing_m` apart along the polyline from its start, and
     its end (so the last step may be shorter)."""
-    s = _arc_length(points)
-    return _interpolate(points, s, np.append(np.arange(0.0, s[-1], spacing_m), s[-1]))
+    s = arc_length(points)
+    return interpolate_along(points, s, np.append(np.arange(0.0, s[-1], spacing_m), s[-1]))
 
 
 def resample_poses(points: np.ndarray, spacing_m: float) -> np.ndarray:
     """Poses (M, 3) evenly spaced at most `spacing_m` apart along a polyline (K, 2), ends included,
     heading along the path."""
-    s = _arc_length(points)
+    s = arc_length(points)
     n = max(int(np.ceil(s[-1] / spacing_m)), 1) + 1
-    xy = _interpolate(points, s, np.linspace(0.0, s[-1], n))
+    xy = interpolate_along(points, s, np.linspace(0.0, s[-1], n))
     heading_xy = np.gradient(xy, axis=0) if n > 1 else np.array([[1.0, 0.0]])
     return np.concatenate([xy, np.arctan2(heading_xy[:, 1], heading_xy[:, 0])[:, None]], axis=-1)

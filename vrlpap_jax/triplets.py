@@ -51,7 +51,14 @@ import numpy as np
 
 from vrlpap_jax.camera import Calibration, Camera, project_ground
 from vrlpap_jax.errors import DemoFormatError, VrlpapError
-from vrlpap_jax.geometry import base_to_world, polyline_length, resample_poses, world_to_base
+from vrlpap_jax.geometry import (
+    arc_length,
+    base_to_world,
+    interpolate_along,
+    polyline_length,
+    resample_poses,
+    world_to_base,
+)
 from vrlpap_jax.io.demo import validate_poses
 from vrlpap_jax.projection import PatchSpec, patch_offsets
 from vrlpap_jax.validate import Relation, above, at_least, checked
@@ -414,7 +421,7 @@ def mirrored(states: np.ndarray, a_xy: np.ndarray, b_xy: np.ndarray) -> np.ndarr
 def _along_stretch(poses: np.ndarray, s: np.ndarray, a: int, b: int, num: int) -> np.ndarray:
     """(num, 3) states evenly spaced by arc length along poses[a..b] (s: their cumulative arc length)."""
     t = np.linspace(s[a], s[b], num)
-    xy = np.stack([np.interp(t, s[a:b + 1], poses[a:b + 1, k]) for k in (0, 1)], 1)
+    xy = interpolate_along(poses[a:b + 1, :2], s[a:b + 1], t)
     return np.concatenate([xy, poses[np.searchsorted(s[a:b + 1], t).clip(0, b - a) + a, 2:3]], 1)
 
 
@@ -428,7 +435,7 @@ def mine_routes(poses: np.ndarray, camera: Camera, spec: PatchSpec, config: Trip
     seen)."""
     K, want = config.route_points, config.route_pairs_per_demo
     poses = np.asarray(poses, np.float64)
-    s = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(poses[:, :2], axis=0), axis=1))])
+    s = arc_length(poses[:, :2])
     anchors = np.unique(np.searchsorted(s, np.arange(0.0, s[-1], 0.5)))
     i, j = np.triu_indices(len(anchors), 1)
     span = s[anchors[j]] - s[anchors[i]]
