@@ -22,7 +22,7 @@ configs/robot/full.py, for a GPU. What is smaller here and why:
   other demos are at most 10 % driven;
 - J_c's last layer starts at zero (model.cost_head_init): with a random start, whole classes can begin
   in the softplus's flat tail and never move (seed 2 learned every class at 0); zero kept the frequent
-  classes' order on the validation world in 6 of 7 H100 draws against 5 of 7 (docs/preferences.md);
+  classes' order on the validation world in 6 of 7 paired GPU draws against 5 of 7 (docs/preferences.md);
 - planner.weight_preference 8 (with the evaluation's 6 m carrot), chosen on the validation worlds (campus
   and park seed 4242, texture seed 3, and their lap) among 8 and 16 x carrots 2, 4, 6 with a run of this
   config's training before 4000-step phases (not swept again since): the fewest interventions
