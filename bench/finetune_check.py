@@ -6,13 +6,14 @@
         --variant "replay25: train.replay_share=0.25"
 
 It simulates the main job's training demos and its fine-tuning demos in `eval.adapt_world` (the
-same worlds and seeds as `vrlpap eval`), fine-tunes --run on them once per variant (overrides of
+same worlds and seeds as `vrlpap eval`; the latter per variant, as `eval.adapt_across` changes
+them), fine-tunes --run on them once per variant (overrides of
 the experiment config; f_vis for `eval.adapt_steps`, J_c for `eval.adapt_cost_steps`, the training
 demos replayed when `eval.adapt_replay`), and scores pure-class patches of two campus-novel
 worlds the training never saw: a **validation** world (seed 4242, held-out texture seed; choose
 settings here) and the evaluation world (`eval.world_seed`; report only). Per variant and world:
 the mean learned cost per class, Kendall tau of the known classes against --run, and how much more
-the novel terrain costs than the dearest sidewalk class (the way round it). Terrain labels are
+the novel terrain costs than the dearest sidewalk class and than grass (the ways round it). Terrain labels are
 read only to group the scores. Writes OUT/finetune.json and prints a table.
 """
 
@@ -61,7 +62,8 @@ def compare(costs: dict, before: dict) -> dict:
         out[world] = {"costs": c, "tau_known_vs_before": kendall_tau([c[k] for k in known],
                                                                      [before[world][k] for k in known]),
                       "novel_above_sidewalks": bool(c[NOVEL_CLASS] > dearest_sidewalk),
-                      "novel_over_dearest_sidewalk": c[NOVEL_CLASS] - dearest_sidewalk}
+                      "novel_over_dearest_sidewalk": c[NOVEL_CLASS] - dearest_sidewalk,
+                      "novel_over_grass": c[NOVEL_CLASS] - c["grass"]}
     return out
 
 
@@ -77,7 +79,7 @@ def main(argv=None) -> int:
     from sim.config import load_experiment_config
     from sim.demos.obstacle_checks import demo_obstacle_checks
     from sim.eval.diagnosis import DiagnosisSettings, parse_variant, probe_patches, training_demos, validation_world
-    from sim.eval.evaluation import eval_world, simulate_demos
+    from sim.eval.evaluation import adaptation_demos, eval_world
     from vrlpap_jax.config import apply_overrides
     from vrlpap_jax.training import train
 
@@ -86,8 +88,6 @@ def main(argv=None) -> int:
     variants = [parse_variant(v) for v in args.variant] or [("default", [])]
     args.out.mkdir(parents=True, exist_ok=True)
     demos, worlds = training_demos(config)
-    adapt, adapt_worlds = simulate_demos(config, ev.adapt_world, ev.adapt_demos, config.seed * 10 + 7, ev.adapt_demo_s)
-    checks = demo_obstacle_checks([*adapt, *demos], {**adapt_worlds, **worlds})
     settings = DiagnosisSettings(survey_stride=3)
     probe_worlds = {"validation": validation_world(config, ev.adapt_world, settings.validation_world_seed),
                     "evaluation": eval_world(config, ev.adapt_world, ev.world_seed)}
@@ -96,19 +96,23 @@ def main(argv=None) -> int:
     result = {"before": compare(before, before)}
     for name, overrides in variants:
         cfg = apply_overrides(config, overrides)
+        adapt, adapt_worlds, across = adaptation_demos(cfg)  # per variant: eval.adapt_across changes them
+        checks = demo_obstacle_checks([*adapt, *demos], {**adapt_worlds, **worlds})
         tune = dataclasses.replace(cfg.train, vis_steps=cfg.eval.adapt_steps, cost_steps=cfg.eval.adapt_cost_steps)
         t = time.time()
         train(dataclasses.replace(cfg, train=tune), adapt, args.out / name, init_run=args.run,
               replay_demos=demos if cfg.eval.adapt_replay else (), is_free=checks)
         result[name] = compare(class_costs(args.out / name, probes), before) | {"overrides": overrides,
+                                                                                "demos_across_novel": across,
                                                                                 "wall_s": time.time() - t}
     print(f"{'variant':14s} {'world':10s} {'novel':>6s} {'brick':>6s} {'grass':>6s} {'tau':>5s} "
-          f"{'over sidewalks':>14s}")
+          f"{'over sidewalks':>14s} {'over grass':>10s}")
     for name, r in result.items():
         for world in probes:
             w, c = r[world], r[world]["costs"]
             print(f"{name:14s} {world:10s} {c['novel']:6.2f} {c['brick']:6.2f} {c['grass']:6.2f} "
-                  f"{w['tau_known_vs_before']:5.2f} {w['novel_over_dearest_sidewalk']:14.2f}")
+                  f"{w['tau_known_vs_before']:5.2f} {w['novel_over_dearest_sidewalk']:14.2f} "
+                  f"{w['novel_over_grass']:10.2f}")
     (args.out / "finetune.json").write_text(json.dumps(result, indent=2))
     return 0
 

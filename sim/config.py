@@ -63,6 +63,9 @@ class DemonstratorConfig:
     end_cost_quantile: float = 0.25  # ends on allowed cells at most this quantile of cost (balanced: wider)
     straight_every: int = 0  # every n-th balanced demo is one whose straight line IS the route (0: none)
     blocked_every: int = 0  # every n-th balanced demo detours an obstacle on its straight line (0: none)
+    # A terrain class to put in every demo's way ("": none): each straight line crosses it and each
+    # route goes round it (choose_episodes' `across`), as a person shows a robot one new terrain.
+    across_class: str = ""
 
 
 @checked(above(0, "world_size_m"),  # world: checked by sim.worlds.world_class_names before any work
@@ -138,6 +141,9 @@ class EvalConfig:
     adapt_steps: int = 300  # fine-tuning steps of f_vis (phase 1; 0: f_vis frozen)
     adapt_cost_steps: int = 300  # fine-tuning steps of J_c, f_vis frozen (phase 2)
     adapt_replay: bool = False  # replay the training demos while fine-tuning (train.replay_share of the triplets)
+    # The fine-tuning demos put the novel terrain in the way (sim.demonstrator.across_class), as a
+    # person shows a robot a new terrain; off: the class-balanced demos of any training world.
+    adapt_across: bool = False
     adapt_trajectories: int = 2  # evaluation trajectories across the novel terrain
     extended_world_size_m: float = 140.0  # side of the park of the extended run (one lap around it)
     extended_goals: int = 4  # sequential goals of the extended run (4: the corners, back to the start)

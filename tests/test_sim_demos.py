@@ -26,6 +26,7 @@ from sim.demos.demonstrator import (
     AROUND_SHARE,
     LENGTH_COST_PER_M,
     MIN_ACROSS_M,
+    ClassCoverage,
     CostGrid,
     choose_episodes,
     driver_command,
@@ -39,7 +40,7 @@ from sim.demos.demonstrator import (
 from sim.world.jackal import constants
 from sim.world.worlds import cost_at, is_unsafe_at, make_world, obstacle_distance, terrain_at
 from vrlpap_jax.cli import main
-from vrlpap_jax.errors import VrlpapError
+from vrlpap_jax.errors import ConfigError, VrlpapError
 
 REPO = Path(__file__).resolve().parents[1]
 PATCHES = REPO.parent / "shared" / "data" / "terrain_patches"
@@ -89,14 +90,19 @@ def _dense_metres_on(world, class_id, points, step_m=0.01):
     return float(np.sum((np.asarray(terrain_at(world, jnp.asarray(mid, jnp.float32))) == class_id) * seg))
 
 
-def test_trajectories_across_a_terrain_cross_it_and_go_round():
-    """The adaptability experiment's trajectories: the straight line runs across the novel terrain,
-    the ends keep clear of it, the demonstrator's route goes round it, and no two share an end."""
+@pytest.mark.parametrize("balanced", [False, True], ids=["trajectories", "balanced_demos"])
+def test_episodes_across_a_terrain_cross_it_and_go_round(balanced):
+    """The adaptability experiment's trajectories, and the fine-tune's class-balanced demos that put
+    the novel terrain in the way: the straight line runs across it, the ends keep clear of it, the
+    demonstrator's route goes round it, and no two share an end."""
     world = make_world("campus-novel", 0, size_m=20.0, max_obstacles=16, texture_px=16)
     novel = world.class_names.index("novel")
     cells = np.asarray(world.class_map) == novel
-    chosen = choose_episodes(world, 3, 2, DEMO_CONFIG, EPISODE_S, across=cells)
+    coverage = ClassCoverage() if balanced else None
+    chosen = choose_episodes(world, 3, 2, DEMO_CONFIG, EPISODE_S, coverage=coverage, across=cells)
     assert len(chosen) == 2
+    if balanced:  # what the chooser counted: the novel terrain avoided, hardly driven
+        assert coverage.chosen == 2 and coverage.avoided_m["novel"] > coverage.driven_m.get("novel", 0.0)
     r, c = np.nonzero(cells)
     centres = np.asarray(world.origin_m) + (np.stack([c, r], -1) + 0.5) * float(world.cell_m)
     tree, cell = scipy.spatial.cKDTree(centres), float(world.cell_m)
@@ -108,7 +114,16 @@ def test_trajectories_across_a_terrain_cross_it_and_go_round():
     ends = [np.stack([e.start_xy, e.goal_xy]) for e in chosen]
     assert scipy.spatial.distance.cdist(*ends).min() >= ACROSS_DISTINCT_END_M  # two crossings, not one twice
     with pytest.raises(VrlpapError, match="across the given cells"):
-        choose_episodes(world, 3, 2, DEMO_CONFIG, EPISODE_S, across=np.zeros_like(cells))
+        choose_episodes(world, 3, 2, DEMO_CONFIG, EPISODE_S, coverage=coverage, across=np.zeros_like(cells))
+
+
+def test_demos_across_a_terrain_the_world_lacks_are_refused():
+    from sim.config import load_experiment_config
+    from sim.demos.generate import plan_demos
+
+    config = load_experiment_config("tiny", ["sim.demonstrator.across_class=novel"])
+    with pytest.raises(ConfigError, match=r"sim.demonstrator.across_class: 'novel' is not a terrain of world 'campus'"):
+        plan_demos(config, 1, seed=7)
 
 
 def test_route_avoids_unsafe_terrain_and_obstacles(world, episodes):

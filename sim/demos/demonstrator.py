@@ -302,7 +302,7 @@ def choose_episodes(world: World, seed: int, num: int, config: DemonstratorConfi
     if the straight line costs >= min_cost_ratio x the route, the route leaves it by
     >= min_detour_m and fits in max_route_fraction of the episode at cruise speed. Raises
     VrlpapError when too few pass. With `coverage` (plan_demos, when config.balance_classes) the
-    choice is class-balanced instead (`choose_balanced`) and `coverage` is updated. With `across`
+    choice is class-balanced instead (`choose_balanced`, `across` too) and `coverage` is updated. With `across`
     (rows, cols) bool, only pairs whose straight line crosses those cells for >= MIN_ACROSS_M, whose
     ends are ACROSS_END_CLEARANCE_M from them and whose route goes round them (on them for at most
     AROUND_SHARE of that) are kept, no two within ACROSS_DISTINCT_END_M at any end: trajectories that
@@ -316,15 +316,14 @@ def choose_episodes(world: World, seed: int, num: int, config: DemonstratorConfi
     min_straight = min(config.min_straight_m, 0.6 * max_straight)
     rng = np.random.default_rng([seed, 5393])
     if coverage is not None:
-        return choose_balanced(world, grid, graph, rng, num, config, coverage, max_route_m, min_straight, max_straight)
+        return choose_balanced(world, grid, graph, rng, num, config, coverage, max_route_m, min_straight, max_straight,
+                               across)
     found: list[Episode] = []
     planned = 0
     pairs = candidate_pairs(grid, rng, max(20_000, 50 * config.pair_attempts), min_straight, max_straight,
                             constants.FOOTPRINT_RADIUS_M + config.obstacle_margin_m, through=across)
     if across is not None:
-        clear_m = ndimage.distance_transform_edt(~across) * grid.cell_m
-        pairs = [p for p in pairs if metres_on(grid, across, p) >= MIN_ACROSS_M
-                 and clear_m[grid.cell_of(p)].min() >= ACROSS_END_CLEARANCE_M]
+        pairs = lines_across(grid, pairs, across)
     for start, goal in pairs:
         if any(_same_task(e, start, goal, across is not None) for e in found):
             continue
@@ -342,6 +341,15 @@ def choose_episodes(world: World, seed: int, num: int, config: DemonstratorConfi
             f"episode{', across the given cells' if across is not None else ''}); try a longer episode, a larger "
             "world or another seed")
     return found
+
+
+def lines_across(grid: CostGrid, pairs: np.ndarray, cells: np.ndarray) -> np.ndarray:
+    """The (start, goal) pairs (N, 2, 2) whose straight line crosses `cells` (rows, cols) bool for at
+    least MIN_ACROSS_M and whose ends are both ACROSS_END_CLEARANCE_M from them."""
+    clear_m = ndimage.distance_transform_edt(~cells) * grid.cell_m
+    keep = [metres_on(grid, cells, p) >= MIN_ACROSS_M and clear_m[grid.cell_of(p)].min() >= ACROSS_END_CLEARANCE_M
+            for p in pairs]
+    return np.asarray(pairs)[np.asarray(keep, bool)] if len(pairs) else np.asarray(pairs)
 
 
 def _same_task(kept: Episode, start: np.ndarray, goal: np.ndarray, across: bool) -> bool:
@@ -500,40 +508,30 @@ def _evaluate_kind(grid, graph, start, goal, config: DemonstratorConfig, max_rou
 
 def choose_balanced(world: World, grid: CostGrid, graph, rng: np.random.Generator, num: int,
                     config: DemonstratorConfig, coverage: ClassCoverage, max_route_m: float, min_straight: float,
-                    max_straight: float) -> list[Episode]:
+                    max_straight: float, across: np.ndarray | None = None) -> list[Episode]:
     """`num` episodes, each the best of up to balance_candidates planned pairs by coverage gain.
 
     The demonstrator knows the world's terrain (it is the person whose preferences are learned),
     so it may aim its demos at the classes taught least so far. Every `straight_every`-th episode
     is a straight-line route and every `blocked_every`-th one detours an obstacle (mining discards
     both: no shorter path, no obstacle-free one); a world without such a pair gives a detour instead.
+    With `across` (rows, cols) bool, every episode is a detour across those cells as in
+    `choose_episodes` (its line crosses them, its route goes round, no shared end): a person showing
+    the robot one terrain, choosing among such demos by the same coverage gain.
     """
     found: list[Episode] = []
-    clearance = constants.FOOTPRINT_RADIUS_M + config.obstacle_margin_m
     for _ in range(num):
-        kind = coverage.next_kind(config)
+        kind = coverage.next_kind(config) if across is None else "detour"
         pool = []
         for k in dict.fromkeys((kind, "detour")):
-            candidates = candidate_pairs(grid, rng, max(20_000, 50 * config.pair_attempts), min_straight, max_straight,
-                                         clearance, kind=k, end_cost_quantile=config.end_cost_quantile, shuffle=True)
-            planned = 0
-            for start, goal in candidates:
-                # At least balance_candidates planned, more (up to pair_attempts) until one is valid.
-                if (pool and (planned >= config.balance_candidates or k != "detour")) or planned >= max(
-                        config.pair_attempts, config.balance_candidates):
-                    break
-                if any(np.linalg.norm(e.start_xy - start) < 1.0 and np.linalg.norm(e.goal_xy - goal) < 1.0
-                       for e in found):
-                    continue
-                planned += 1
-                episode = _evaluate_kind(grid, graph, start, goal, config, max_route_m, k)
-                if episode is not None:
-                    pool.append((episode, episode_class_metres(world, grid, episode, config.min_detour_m), k))
+            pool = _balanced_pool(world, grid, graph, rng, config, k, found, max_route_m, min_straight, max_straight,
+                                  across)
             if pool:
                 break
         if not pool:
             raise VrlpapError(f"world {world.name!r} (seed {int(world.seed)}): no {kind} or detour start/goal pair "
-                              f"among {max(config.pair_attempts, config.balance_candidates)} planned candidates; try "
+                              f"{'across the given cells ' if across is not None else ''}among "
+                              f"{max(config.pair_attempts, config.balance_candidates)} planned candidates; try "
                               "a longer episode, a larger world or another seed")
         if pool[0][2] == "detour":
             episode, (driven, avoided), _ = max(pool, key=lambda p: coverage.gain(*p[1], config.balance_scale_m))
@@ -543,6 +541,32 @@ def choose_balanced(world: World, grid: CostGrid, graph, rng: np.random.Generato
             coverage.add({}, {})  # mining discards it: it teaches no class
         found.append(episode)
     return found
+
+
+def _balanced_pool(world: World, grid: CostGrid, graph, rng: np.random.Generator, config: DemonstratorConfig,
+                   kind: str, found: list[Episode], max_route_m: float, min_straight: float, max_straight: float,
+                   across: np.ndarray | None) -> list[tuple[Episode, tuple[dict, dict], str]]:
+    """The valid episodes of `kind` among one draw of candidates, with their (driven, avoided) class
+    metres: at least balance_candidates planned for detours, more (up to pair_attempts) until one is
+    valid; the first valid one for the other kinds."""
+    clearance = constants.FOOTPRINT_RADIUS_M + config.obstacle_margin_m
+    candidates = candidate_pairs(grid, rng, max(20_000, 50 * config.pair_attempts), min_straight, max_straight,
+                                 clearance, kind=kind, end_cost_quantile=config.end_cost_quantile, shuffle=True,
+                                 through=across)
+    if across is not None:
+        candidates = lines_across(grid, candidates, across)
+    pool, planned = [], 0
+    for start, goal in candidates:
+        if (pool and (planned >= config.balance_candidates or kind != "detour")) or planned >= max(
+                config.pair_attempts, config.balance_candidates):
+            break
+        if any(_same_task(e, start, goal, across is not None) for e in found):
+            continue
+        planned += 1
+        episode = _evaluate_kind(grid, graph, start, goal, config, max_route_m, kind)
+        if episode is not None and (across is None or _goes_round(grid, across, episode)):
+            pool.append((episode, episode_class_metres(world, grid, episode, config.min_detour_m), kind))
+    return pool
 
 
 # --------------------------------------------------------------------------- driver (JAX)

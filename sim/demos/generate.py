@@ -125,7 +125,8 @@ def plan_demos(config, num_demos: int, seed: int | None = None,
     """Host: makes the worlds and chooses each demo's start, goal and route (deterministic).
 
     config: the top-level Config (uses config.sim and config.camera). num_demos: total demos;
-    worlds = ceil(num_demos / episodes_per_world), in batches of sim.num_worlds.
+    worlds = ceil(num_demos / episodes_per_world), in batches of sim.num_worlds. With
+    sim.demonstrator.across_class, every demo puts that terrain in the way (`choose_episodes`' across).
     """
     sim = config.sim
     validate_sim_config(sim)
@@ -133,6 +134,10 @@ def plan_demos(config, num_demos: int, seed: int | None = None,
         raise ConfigError(f"number of demos must be >= 1, got {num_demos}")
     seed = config.seed if seed is None else int(seed)
     options = world_options(sim)
+    across_class = sim.demonstrator.across_class
+    if across_class and across_class not in world_class_names(sim.world):
+        raise ConfigError(f"sim.demonstrator.across_class: {across_class!r} is not a terrain of world {sim.world!r}; "
+                          f"expected one of {', '.join(world_class_names(sim.world))} or '' (none)")
     calibration = calibration_from_config(config.camera)
     per_world = sim.episodes_per_world
     num_worlds = math.ceil(num_demos / per_world)
@@ -148,8 +153,9 @@ def plan_demos(config, num_demos: int, seed: int | None = None,
             world = make_world(sim.world, world_seed, **options,
                                texture_seed=sim.texture_seed + 2 * (w % max(sim.texture_variants, 1)))
             count = min(per_world, num_demos - index)
+            across = np.asarray(world.class_map) == world.class_names.index(across_class) if across_class else None
             episodes = choose_episodes(world, world_seed, count, sim.demonstrator, sim.episode_s,
-                                       cost_grid(world, sim.demonstrator), coverage)
+                                       cost_grid(world, sim.demonstrator), coverage, across)
             for e, episode in enumerate(episodes):
                 tasks.append(DemoTask(index=index, world_index=len(worlds), world_seed=world_seed, episode_index=e,
                                       episode=episode))

@@ -347,6 +347,23 @@ def simulate_demos(config, kind: str, num: int, seed: int, episode_s: float | No
     return generate_in_memory(plan), worlds
 
 
+def adaptation_demos(config) -> tuple[list, dict, bool]:
+    """(demos, {world seed: world}, across): the fine-tune's `eval.adapt_demos` demos of
+    `eval.adapt_world`, each <= adapt_demo_s. With `eval.adapt_across` each puts the novel terrain in
+    the way (`sim.demonstrator.across_class`: its straight line crosses it, its route goes round);
+    where a demo world has no such pair, the class-balanced demos instead, said so in the log."""
+    ev = config.eval
+    seed = config.seed * 10 + 7
+    if ev.adapt_across:
+        demonstrator = dataclasses.replace(config.sim.demonstrator, across_class=NOVEL_CLASS)
+        try:
+            return (*simulate_demos(dataclasses.replace(config, sim=dataclasses.replace(
+                config.sim, demonstrator=demonstrator)), ev.adapt_world, ev.adapt_demos, seed, ev.adapt_demo_s), True)
+        except VrlpapError as e:
+            log(f"adaptability: no fine-tuning demo across the novel terrain ({e}); class-balanced demos instead")
+    return (*simulate_demos(config, ev.adapt_world, ev.adapt_demos, seed, ev.adapt_demo_s), False)
+
+
 def labelled_worlds(config) -> list[World]:
     """The segmentation baseline's labelled site: `worlds_per_kind` worlds of each kind in
     `eval.segmentation.labelled_worlds`, with their own seeds and texture samples. Raises VrlpapError
@@ -600,8 +617,7 @@ def adaptability(bench: Bench, trained: Trained) -> dict:
     config, ev = bench.config, bench.config.eval
     log(f"adaptability: {ev.adapt_demos} demos of <= {ev.adapt_demo_s:g} s in {ev.adapt_world}, fine-tuning")
     novel_world = eval_world(config, ev.adapt_world, ev.world_seed)
-    adapt_demos, adapt_worlds = simulate_demos(config, ev.adapt_world, ev.adapt_demos, config.seed * 10 + 7,
-                                               ev.adapt_demo_s)
+    adapt_demos, adapt_worlds, demos_across = adaptation_demos(config)
     t = time.time()
     tune = dataclasses.replace(config, train=dataclasses.replace(config.train, vis_steps=ev.adapt_steps,
                                                                  cost_steps=ev.adapt_cost_steps))
@@ -624,7 +640,8 @@ def adaptability(bench: Bench, trained: Trained) -> dict:
         runs[name] = res
         rows = [trial_metrics(r[0], t, novel_world, ev.within_m) for r, t in zip(res, tasks, strict=True)]
         metrics[name] = mean_std(rows, (*TABLE_METRICS, "novel_s", "reached"))
-    metrics["fine_tune"] = {"demos": len(adapt_demos), "driving_s": float(sum(d.duration_s for d in adapt_demos)),
+    metrics["fine_tune"] = {"demos": len(adapt_demos), "demos_across_novel": demos_across,
+                            "driving_s": float(sum(d.duration_s for d in adapt_demos)),
                             "wall_s": bench.timings["fine_tune_s"], "vis_steps": ev.adapt_steps,
                             "cost_steps": ev.adapt_cost_steps, "replayed_demos": len(replay),
                             "replay_share": config.train.replay_share if replay else 0.0,
