@@ -2,19 +2,25 @@
 
     vrlpap eval --out out/main
     python -m bench.adaptability_check --main out/main --out /tmp/adapt_off --set train.anchor_weight=0
+    python -m bench.adaptability_check --main out/main --out /tmp/adapt_val --set eval.texture_seed=3 \
+        --world-seeds 4242,5242 --variant "off:" --variant "across: eval.adapt_across=true"
 
 Simulates the main job's training demos again (the same worlds and seeds; the fine-tune replays
 them), copies OUT/run_vrlpap instead of training it, trains the segmentation baseline, then runs
 `sim.eval.evaluation.adaptability` as `vrlpap eval` does: the fine-tune on the campus-novel
 demos and the initial, fine-tuned and segmentation planners across the novel terrain, with the
 main job's trajectories and keys. Without overrides it repeats the main job's adaptability table;
-with them (the fine-tune's settings, say) it is an ablation against it. Writes
-OUT/adaptability.json and prints the table.
+with them (the fine-tune's settings, say) it is an ablation against it. `--world-seeds` runs it in
+other campus-novel worlds (eval.world_seed; with `--set eval.texture_seed=3`, the validation
+worlds' texture sample) and `--variant` once per set of overrides, all on one simulation of the
+training demos and one segmentation baseline. Writes OUT/adaptability.json ({variant: {world seed:
+metrics}}, rewritten after each run) and prints the table.
 """
 
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import sys
 from pathlib import Path
@@ -31,10 +37,15 @@ def main(argv=None) -> int:
     p.add_argument("--out", type=Path, required=True)
     p.add_argument("--config", default="default", help="the main job's config")
     p.add_argument("--set", dest="overrides", action="append", default=[], metavar="FIELD=VALUE")
+    p.add_argument("--world-seeds", default="", help="comma-separated eval.world_seed values (default: the config's)")
+    p.add_argument("--variant", action="append", default=[], metavar="'NAME: FIELD=VALUE ...'",
+                   help="overrides of one run (repeatable; default: one run, 'main:')")
     args = p.parse_args(argv)
 
     from sim.config import load_experiment_config
     from sim.eval import evaluation as ev
+    from sim.eval.diagnosis import parse_variant
+    from vrlpap_jax.config import apply_overrides
     from vrlpap_jax.errors import VrlpapError
     from vrlpap_jax.inference import read_run_info
 
@@ -44,15 +55,24 @@ def main(argv=None) -> int:
         print(f"adaptability_check: error: {e} (expected OUT/run_vrlpap of `vrlpap eval --out OUT`)", file=sys.stderr)
         return 2
     config = load_experiment_config(args.config, args.overrides)
+    seeds = [int(s) for s in args.world_seeds.split(",") if s.strip()] or [config.eval.world_seed]
+    variants = [parse_variant(v) for v in args.variant] or [("main", [])]
     bench = ev.make_bench(ev.closed_loop_config(config), args.out)
     trained = ev.train_contenders(bench, trained_run=args.main / "run_vrlpap")
-    metrics = ev.adaptability(bench, trained)["metrics"]
-    print(f"{'planner':14s} " + " ".join(f"{m:>20s}" for m in METRICS))
-    for name in ("initial", "augmented", "segmentation"):
-        r = metrics[name]
-        print(f"{name:14s} " + " ".join(f"{r[m]:11.2f} ± {r[m + '_std']:6.2f}" for m in METRICS))
-    (args.out / "adaptability.json").write_text(json.dumps(metrics | {"overrides": args.overrides}, indent=2,
-                                                           default=float))
+    results = {}
+    print(f"{'variant':12s} {'world':>6s} {'planner':14s} " + " ".join(f"{m:>20s}" for m in METRICS))
+    for name, overrides in variants:
+        for seed in seeds:
+            cfg = ev.closed_loop_config(apply_overrides(config, [*overrides, f"eval.world_seed={seed}"]))
+            (args.out / f"{name}_{seed}").mkdir(parents=True, exist_ok=True)
+            metrics = ev.adaptability(dataclasses.replace(bench, config=cfg, out=args.out / f"{name}_{seed}"),
+                                      trained)["metrics"]
+            results.setdefault(name, {})[seed] = metrics | {"overrides": [*args.overrides, *overrides]}
+            for planner in ("initial", "augmented", "segmentation"):
+                r = metrics[planner]
+                print(f"{name:12s} {seed:6d} {planner:14s} "
+                      + " ".join(f"{r[m]:11.2f} ± {r[m + '_std']:6.2f}" for m in METRICS), flush=True)
+            (args.out / "adaptability.json").write_text(json.dumps(results, indent=2, default=float))
     return 0
 
 

@@ -3,6 +3,7 @@ the sharded generation (4 host devices, in a subprocess), determinism, the disk 
 `vrlpap demos` command's errors."""
 
 import heapq
+import itertools
 import json
 import os
 import subprocess
@@ -103,18 +104,40 @@ def test_episodes_across_a_terrain_cross_it_and_go_round(balanced):
     assert len(chosen) == 2
     if balanced:  # what the chooser counted: the novel terrain avoided, hardly driven
         assert coverage.chosen == 2 and coverage.avoided_m["novel"] > coverage.driven_m.get("novel", 0.0)
-    r, c = np.nonzero(cells)
+    _assert_across(world, "novel", chosen)
+    with pytest.raises(VrlpapError, match="across the given cells"):
+        choose_episodes(world, 3, 2, DEMO_CONFIG, EPISODE_S, coverage=coverage, across=np.zeros_like(cells))
+
+
+def _assert_across(world, class_name, chosen):
+    """Each episode's straight line crosses the class, its ends keep clear of it, its route goes round
+    it (by the world's own smooth terrain lookup), and no two episodes share an end."""
+    class_id = world.class_names.index(class_name)
+    r, c = np.nonzero(np.asarray(world.class_map) == class_id)
     centres = np.asarray(world.origin_m) + (np.stack([c, r], -1) + 0.5) * float(world.cell_m)
     tree, cell = scipy.spatial.cKDTree(centres), float(world.cell_m)
     for e in chosen:
-        straight = _dense_metres_on(world, novel, np.stack([e.start_xy, e.goal_xy]))
+        straight = _dense_metres_on(world, class_id, np.stack([e.start_xy, e.goal_xy]))
         assert straight >= MIN_ACROSS_M - 2 * cell  # the smooth boundary moves by less than a cell
         assert tree.query(np.stack([e.start_xy, e.goal_xy]))[0].min() >= ACROSS_END_CLEARANCE_M - cell
-        assert _dense_metres_on(world, novel, e.route.points) <= AROUND_SHARE * straight + 2 * cell
-    ends = [np.stack([e.start_xy, e.goal_xy]) for e in chosen]
-    assert scipy.spatial.distance.cdist(*ends).min() >= ACROSS_DISTINCT_END_M  # two crossings, not one twice
-    with pytest.raises(VrlpapError, match="across the given cells"):
-        choose_episodes(world, 3, 2, DEMO_CONFIG, EPISODE_S, coverage=coverage, across=np.zeros_like(cells))
+        assert _dense_metres_on(world, class_id, e.route.points) <= AROUND_SHARE * straight + 2 * cell
+    for a, b in itertools.combinations(chosen, 2):  # crossings, not one crossing twice
+        ends_a, ends_b = np.stack([a.start_xy, a.goal_xy]), np.stack([b.start_xy, b.goal_xy])
+        assert scipy.spatial.distance.cdist(ends_a, ends_b).min() >= ACROSS_DISTINCT_END_M
+
+
+def test_planned_demos_put_the_across_class_in_the_way():
+    """`sim.demonstrator.across_class` (the fine-tune's demos with eval.adapt_across): every planned
+    demo of the main job's campus-novel world, class-balanced, crosses the novel terrain and goes round."""
+    from sim.config import load_experiment_config
+    from sim.demos.generate import plan_demos
+
+    config = load_experiment_config("default", ["sim.world=campus-novel", "sim.episode_s=20",
+                                                "sim.demonstrator.across_class=novel"])
+    (worlds, tasks), = plan_demos(config, 3, seed=7).batches
+    assert len(tasks) == 3 and config.sim.demonstrator.balance_classes
+    for w, world in enumerate(worlds):
+        _assert_across(world, "novel", [t.episode for t in tasks if t.world_index == w])
 
 
 def test_demos_across_a_terrain_the_world_lacks_are_refused():
