@@ -142,7 +142,7 @@ class EvalConfig:
     adapt_cost_steps: int = 300  # fine-tuning steps of J_c, f_vis frozen (phase 2)
     adapt_replay: bool = False  # replay the training demos while fine-tuning (train.replay_share of the triplets)
     # The fine-tuning demos put the novel terrain in the way (sim.demonstrator.across_class), as a
-    # person shows a robot a new terrain; off: the class-balanced demos of any training world.
+    # person shows a robot a new terrain; off: chosen as the training demos are.
     adapt_across: bool = False
     adapt_trajectories: int = 2  # evaluation trajectories across the novel terrain
     extended_world_size_m: float = 140.0  # side of the park of the extended run (one lap around it)

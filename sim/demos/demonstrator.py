@@ -349,7 +349,7 @@ def lines_across(grid: CostGrid, pairs: np.ndarray, cells: np.ndarray) -> np.nda
     clear_m = ndimage.distance_transform_edt(~cells) * grid.cell_m
     keep = [metres_on(grid, cells, p) >= MIN_ACROSS_M and clear_m[grid.cell_of(p)].min() >= ACROSS_END_CLEARANCE_M
             for p in pairs]
-    return np.asarray(pairs)[np.asarray(keep, bool)] if len(pairs) else np.asarray(pairs)
+    return np.asarray(pairs)[np.asarray(keep, bool)]
 
 
 def _same_task(kept: Episode, start: np.ndarray, goal: np.ndarray, across: bool) -> bool:

@@ -351,16 +351,17 @@ def adaptation_demos(config) -> tuple[list, dict, bool]:
     """(demos, {world seed: world}, across): the fine-tune's `eval.adapt_demos` demos of
     `eval.adapt_world`, each <= adapt_demo_s. With `eval.adapt_across` each puts the novel terrain in
     the way (`sim.demonstrator.across_class`: its straight line crosses it, its route goes round);
-    where a demo world has no such pair, the class-balanced demos instead, said so in the log."""
+    where a demo world has no such pair, demos chosen as the training demos are, said so in the log."""
     ev = config.eval
     seed = config.seed * 10 + 7
     if ev.adapt_across:
-        demonstrator = dataclasses.replace(config.sim.demonstrator, across_class=NOVEL_CLASS)
+        across = dataclasses.replace(config, sim=dataclasses.replace(
+            config.sim, demonstrator=dataclasses.replace(config.sim.demonstrator, across_class=NOVEL_CLASS)))
         try:
-            return (*simulate_demos(dataclasses.replace(config, sim=dataclasses.replace(
-                config.sim, demonstrator=demonstrator)), ev.adapt_world, ev.adapt_demos, seed, ev.adapt_demo_s), True)
+            return (*simulate_demos(across, ev.adapt_world, ev.adapt_demos, seed, ev.adapt_demo_s), True)
         except VrlpapError as e:
-            log(f"adaptability: no fine-tuning demo across the novel terrain ({e}); class-balanced demos instead")
+            log(f"adaptability: no fine-tuning demo across the novel terrain ({e}); "
+                "demos chosen as the training demos are")
     return (*simulate_demos(config, ev.adapt_world, ev.adapt_demos, seed, ev.adapt_demo_s), False)
 
 
