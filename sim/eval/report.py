@@ -260,7 +260,7 @@ def _fine_tune_line(f: dict) -> str:
         how += (f"; the {f['replayed_demos']} training demos replayed ({f['replay_share']:.0%} of the triplets)"
                 + (f", their ground anchored to the initial costs (weight {f['anchor_weight']:g})"
                    if f["anchor_weight"] else ""))
-    demos = f"{f['demos']} demos of other campus-novel worlds, " + (
+    demos = f"{f['demos']} demos in worlds other than the evaluation's, " + (
         "each across the novel terrain with the demonstrator going round it" if f["demos_across_novel"]
         else "chosen as the training demos are")
     return (f"Fine-tuned on {demos}, {f['driving_s']:.0f} s of driving, {f['wall_s']:.0f} s wall time: "
