@@ -8,7 +8,8 @@
 It simulates the main job's training demos and its fine-tuning demos in `eval.adapt_world` (the
 same worlds and seeds as `vrlpap eval`; the latter per variant, as `eval.adapt_across` changes
 them), fine-tunes --run on them once per variant (overrides of
-the experiment config; f_vis for `eval.adapt_steps`, J_c for `eval.adapt_cost_steps`, the training
+the experiment config; f_vis for `eval.adapt_steps`, J_c for `eval.adapt_cost_steps`, both for
+`eval.adapt_joint_steps`, the training
 demos replayed when `eval.adapt_replay`), and scores pure-class patches of two campus-novel
 worlds the training never saw: a **validation** world (seed 4242, held-out texture seed; choose
 settings here) and the evaluation world (`eval.world_seed`; report only). Per variant and world:
@@ -20,7 +21,6 @@ read only to group the scores. Writes OUT/finetune.json and prints a table.
 from __future__ import annotations
 
 import argparse
-import dataclasses
 import json
 import sys
 import time
@@ -79,7 +79,7 @@ def main(argv=None) -> int:
     from sim.config import load_experiment_config
     from sim.demos.obstacle_checks import demo_obstacle_checks
     from sim.eval.diagnosis import DiagnosisSettings, parse_variant, probe_patches, training_demos, validation_world
-    from sim.eval.evaluation import adaptation_demos, eval_world
+    from sim.eval.evaluation import adaptation_demos, eval_world, fine_tune_config
     from vrlpap_jax.config import apply_overrides
     from vrlpap_jax.training import train
 
@@ -98,9 +98,8 @@ def main(argv=None) -> int:
         cfg = apply_overrides(config, overrides)
         adapt, adapt_worlds, across = adaptation_demos(cfg)  # per variant: eval.adapt_across changes them
         checks = demo_obstacle_checks([*adapt, *demos], {**adapt_worlds, **worlds})
-        tune = dataclasses.replace(cfg.train, vis_steps=cfg.eval.adapt_steps, cost_steps=cfg.eval.adapt_cost_steps)
         t = time.time()
-        train(dataclasses.replace(cfg, train=tune), adapt, args.out / name, init_run=args.run,
+        train(fine_tune_config(cfg), adapt, args.out / name, init_run=args.run,
               replay_demos=demos if cfg.eval.adapt_replay else (), is_free=checks)
         result[name] = compare(class_costs(args.out / name, probes), before) | {"overrides": overrides,
                                                                                 "demos_across_novel": across,

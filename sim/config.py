@@ -117,7 +117,7 @@ class SimConfig:
          one_of(WORLD_NAMES, "adapt_world"),
          at_least(1, "train_demos", "trajectories", "trials", "park_trajectories", "adapt_demos", "adapt_cost_steps",
                   "adapt_trajectories", "extended_goals"),
-         at_least(0, "adapt_steps"),
+         at_least(0, "adapt_steps", "adapt_joint_steps"),
          above(0, "trajectory_s", "carrot_m", "adapt_demo_s", "extended_world_size_m", "extended_s", "within_m",
                "goal_tolerance_m"))
 @dataclasses.dataclass(frozen=True)
@@ -140,6 +140,9 @@ class EvalConfig:
     adapt_demo_s: float = 20.0  # length limit of each, so the total stays <= 60 s
     adapt_steps: int = 300  # fine-tuning steps of f_vis (phase 1; 0: f_vis frozen)
     adapt_cost_steps: int = 300  # fine-tuning steps of J_c, f_vis frozen (phase 2)
+    # Then steps of both networks (phase 3: L_vis + L_c, and L_a with replay): the cost loss moves the
+    # new ground's embedding away from old ground that looks like it but is anchored cheap.
+    adapt_joint_steps: int = 0
     adapt_replay: bool = False  # replay the training demos while fine-tuning (train.replay_share of the triplets)
     # The fine-tuning demos put the novel terrain in the way (sim.demonstrator.across_class), as a
     # person shows a robot a new terrain; off: chosen as the training demos are.

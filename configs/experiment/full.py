@@ -16,6 +16,7 @@ def get_config() -> ExperimentConfig:
                       demonstrator=DemonstratorConfig(balance_classes=True, balance_candidates=12,
                                                       end_cost_quantile=0.5, straight_every=12, blocked_every=12)),
         eval=EvalConfig(train_demos=32, trajectories=4, trials=5, trajectory_s=90.0, park_trajectories=4,
-                        adapt_demos=3, adapt_demo_s=20.0, adapt_steps=300, adapt_cost_steps=1000, adapt_trajectories=4,
-                        adapt_replay=True, extended_world_size_m=140.0, extended_s=900.0, texture_seed=1),
+                        adapt_demos=3, adapt_demo_s=20.0, adapt_steps=300, adapt_cost_steps=300, adapt_joint_steps=1000,
+                        adapt_trajectories=4, adapt_replay=True, adapt_across=True, extended_world_size_m=140.0,
+                        extended_s=900.0, texture_seed=1),
     )

@@ -365,6 +365,14 @@ def adaptation_demos(config) -> tuple[list, dict, bool]:
     return (*simulate_demos(config, ev.adapt_world, ev.adapt_demos, seed, ev.adapt_demo_s), False)
 
 
+def fine_tune_config(config):
+    """The experiment config a fine-tune trains with: `eval.adapt_steps` of f_vis, `eval.adapt_cost_steps`
+    of J_c, then `eval.adapt_joint_steps` of both."""
+    ev = config.eval
+    return dataclasses.replace(config, train=dataclasses.replace(
+        config.train, vis_steps=ev.adapt_steps, cost_steps=ev.adapt_cost_steps, joint_steps=ev.adapt_joint_steps))
+
+
 def labelled_worlds(config) -> list[World]:
     """The segmentation baseline's labelled site: `worlds_per_kind` worlds of each kind in
     `eval.segmentation.labelled_worlds`, with their own seeds and texture samples. Raises VrlpapError
@@ -620,8 +628,7 @@ def adaptability(bench: Bench, trained: Trained) -> dict:
     novel_world = eval_world(config, ev.adapt_world, ev.world_seed)
     adapt_demos, adapt_worlds, demos_across = adaptation_demos(config)
     t = time.time()
-    tune = dataclasses.replace(config, train=dataclasses.replace(config.train, vis_steps=ev.adapt_steps,
-                                                                 cost_steps=ev.adapt_cost_steps))
+    tune = fine_tune_config(config)
     replay = trained.demos if ev.adapt_replay else ()
     train(tune, adapt_demos, bench.out / "run_vrlpap_augmented", init_run=trained.run_dir, replay_demos=replay,
           is_free=demo_obstacle_checks([*adapt_demos, *replay], {**adapt_worlds, **trained.worlds}))
@@ -644,7 +651,8 @@ def adaptability(bench: Bench, trained: Trained) -> dict:
     metrics["fine_tune"] = {"demos": len(adapt_demos), "demos_across_novel": demos_across,
                             "driving_s": float(sum(d.duration_s for d in adapt_demos)),
                             "wall_s": bench.timings["fine_tune_s"], "vis_steps": ev.adapt_steps,
-                            "cost_steps": ev.adapt_cost_steps, "replayed_demos": len(replay),
+                            "cost_steps": ev.adapt_cost_steps, "joint_steps": ev.adapt_joint_steps,
+                            "replayed_demos": len(replay),
                             "replay_share": config.train.replay_share if replay else 0.0,
                             "anchor_weight": config.train.anchor_weight if replay else 0.0}
     metrics["trajectories"] = {"count": len(tasks), "across_novel": across}

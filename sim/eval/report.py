@@ -256,6 +256,8 @@ def _adapt_trajectories_line(t: dict) -> str:
 
 def _fine_tune_line(f: dict) -> str:
     how = f"{f['vis_steps']} steps of f_vis, then {f['cost_steps']} of J_c"
+    if f["joint_steps"]:
+        how += f", then {f['joint_steps']} of both (L_vis + L_c)"
     if f["replayed_demos"]:
         how += (f"; the {f['replayed_demos']} training demos replayed ({f['replay_share']:.0%} of the triplets)"
                 + (f", their ground anchored to the initial costs (weight {f['anchor_weight']:g})"
