@@ -205,12 +205,12 @@ def test_load_run_and_fine_tune_init(run, setup, tmp_path):
         np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
 
 
-def _fine_tune(old_demos, run, tmp_path, name, anchor_weight, **kw):
+def _fine_tune(old_demos, run, tmp_path, name, anchor_weight, phases=("train.vis_steps=50", "train.cost_steps=100"),
+               **kw):
     """Fine-tunes `run` on a demo that contradicts it (class 1 driven, class 0 avoided), old demos replayed."""
     new_demos, _ = preference_demos(CAL, procedural_class_tiles(3), [1.0, 0.0, 2.0], pairs=[(1, 0)], step_m=0.2,
                                     seed=7)
-    tune = load_config("tiny", [*OVERRIDES, "train.vis_steps=50", "train.cost_steps=100",
-                                f"train.anchor_weight={anchor_weight}", "train.progress=false"])
+    tune = load_config("tiny", [*OVERRIDES, *phases, f"train.anchor_weight={anchor_weight}", "train.progress=false"])
     return train(tune, new_demos, tmp_path / name, init_run=kw.pop("init_run", run.run_dir),
                  replay_demos=old_demos, **kw)
 
@@ -228,6 +228,19 @@ def test_an_anchored_fine_tune_keeps_the_costs_the_replayed_ground_had(run, setu
         assert ("loss_anchor" in result.metrics[0]) == (w > 0)
     assert np.all(moved[10.0] < moved[0.0]), moved
     assert np.mean(moved[10.0]) < 0.5 * np.mean(moved[0.0]), moved
+
+
+def test_an_anchored_joint_phase_moves_f_vis_under_the_anchor(run, setup, tmp_path):
+    """The main job's fine-tune ends with a joint phase (eval.adapt_joint_steps). With no f_vis phase
+    before it, only the joint phase can move f_vis: it does, and L_a is in that phase's loss."""
+    result = _fine_tune(setup[1], run, tmp_path, "joint", 10.0,
+                        phases=("train.vis_steps=0", "train.cost_steps=50", "train.joint_steps=50"))
+    phases = [m["phase"] for m in result.metrics]
+    assert phases == ["cost", "joint"], phases
+    assert all("loss_anchor" in m for m in result.metrics)
+    moved = [float(np.max(np.abs(np.asarray(a) - np.asarray(b))))
+             for a, b in zip(jax.tree.leaves(result.params["vis"]), jax.tree.leaves(run.params["vis"]), strict=True)]
+    assert max(moved) > 1e-4, moved
 
 
 def test_a_resumed_anchored_fine_tune_anchors_to_the_run_it_started_from(run, setup, tmp_path):
