@@ -9,7 +9,8 @@ from sim.config import load_experiment_config
 from sim.eval.evaluation import PLANNERS, run_evaluation
 
 OVERRIDES = ["eval.trajectories=2", "eval.trials=1", "eval.trajectory_s=15.0", "eval.extended_s=30.0",
-             "eval.adapt_steps=20", "eval.adapt_cost_steps=20", "train.vis_steps=150", "train.cost_steps=100"]
+             "eval.adapt_steps=20", "eval.adapt_cost_steps=20", "eval.adapt_joint_steps=20", "train.vis_steps=150",
+             "train.cost_steps=100"]
 
 
 # Every planner now drives the park and the extended lap too: ~11 closed-loop compiles (3 planner
@@ -38,6 +39,7 @@ def test_results_follow_the_schema(report):
         assert {"hausdorff_m", "hausdorff_max_m", "off_path_s", "interventions", "novel_s"} <= set(
             on_disk["adaptability"][name])
     assert on_disk["adaptability"]["fine_tune"]["driving_s"] <= 60.0
+    assert on_disk["adaptability"]["fine_tune"]["joint_steps"] == 20
     assert on_disk["adaptability"]["trajectories"]["count"] >= 1
     assert set(on_disk["extended"]) == set(PLANNERS) == set(on_disk["park"])  # every planner, both CDFs
     for ext in on_disk["extended"].values():

@@ -12,9 +12,9 @@ What the demonstrations teach (issue 13, measured in docs/preferences.md with `v
 - up to 4 sidewalks of each campus demo world fork round a flower bed, one branch of another
   sidewalk material (sim.forks; never in the evaluation worlds): a choice between sidewalks the plain
   campus never offers, which the route pairs against mirror images teach (robot config);
-- fine-tuning on the novel terrain: 3 demos that cross it (the demonstrator goes round), the training
-  demos replayed (half of its triplets), and a joint phase of f_vis and J_c that moves the new ground
-  away from the cheap sidewalks it looks like (chosen on validation worlds, docs/preferences.md).
+- fine-tuning on the novel terrain replays the training demos (half of its triplets). The fine-tune
+  the validation worlds chose (demos across the novel terrain and 1000 joint steps, configs/full.py)
+  makes this job 33 min, over its 30 min budget, so it is not on here (docs/preferences.md).
 """
 
 from configs.robot import default as robot
@@ -28,7 +28,7 @@ def get_config() -> ExperimentConfig:
                       demonstrator=DemonstratorConfig(balance_classes=True, balance_candidates=12,
                                                       end_cost_quantile=0.5, straight_every=12, blocked_every=12)),
         eval=EvalConfig(train_demos=12, trajectories=4, trials=2, trajectory_s=60.0, park_trajectories=2,
-                        adapt_demos=3, adapt_demo_s=20.0, adapt_steps=300, adapt_cost_steps=300, adapt_joint_steps=1000,
-                        adapt_trajectories=2, adapt_replay=True, adapt_across=True,
+                        adapt_demos=3, adapt_demo_s=20.0, adapt_steps=300, adapt_cost_steps=1000, adapt_trajectories=2,
+                        adapt_replay=True,
                         extended_world_size_m=140.0, extended_s=900.0, texture_seed=1),
     )
