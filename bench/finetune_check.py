@@ -7,10 +7,9 @@
 
 It simulates the main job's training demos and its fine-tuning demos in `eval.adapt_world` (the
 same worlds and seeds as `vrlpap eval`; the latter per variant, as `eval.adapt_across` changes
-them), fine-tunes --run on them once per variant (overrides of
-the experiment config; f_vis for `eval.adapt_steps`, J_c for `eval.adapt_cost_steps`, both for
-`eval.adapt_joint_steps`, the training
-demos replayed when `eval.adapt_replay`), and scores pure-class patches of two campus-novel
+them), fine-tunes --run on them once per variant (overrides of the experiment config; f_vis for
+`eval.adapt_steps`, J_c for `eval.adapt_cost_steps`, both for `eval.adapt_joint_steps`, the
+training demos replayed when `eval.adapt_replay`), and scores pure-class patches of two campus-novel
 worlds the training never saw: a **validation** world (seed 4242, held-out texture seed; choose
 settings here) and the evaluation world (`eval.world_seed`; report only). Per variant and world:
 the mean learned cost per class, Kendall tau of the known classes against --run, and how much more
