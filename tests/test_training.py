@@ -117,6 +117,28 @@ def test_the_cost_loss_ranks_only_separated_triplets(setup):
     np.testing.assert_allclose(metrics["cost_ranked_fraction"], keep.mean(), atol=LOSS_TOL)
 
 
+@pytest.mark.parametrize("route_gradients", [True, False])
+def test_the_joint_phase_sends_route_gradients_to_f_vis_only_when_asked(setup, route_gradients):
+    config = dataclasses.replace(setup[3].train, route_weight=1.0, joint_route_gradients=route_gradients)
+    fns, params, patches, validity = random_batch(setup[3])
+    rng = np.random.default_rng(3)
+    routes = (jnp.asarray(rng.integers(0, 256, (4, 2, 3, 16, 16, 3), dtype=np.uint8)), jnp.ones((4, 2, 3), bool),
+              jnp.full((4, 2), 5.0), jnp.ones(4))
+
+    def grads(route_batch):
+        return jax.grad(lambda p: batch_losses(fns, p, patches, validity, "joint", config, 0.85, route_batch)[0])(params)
+
+    def largest_change(a, b):
+        return max(float(jnp.max(jnp.abs(x - y))) for x, y in zip(jax.tree.leaves(a), jax.tree.leaves(b), strict=True))
+
+    alone, with_routes = grads(None), grads(routes)
+    assert largest_change(alone["cost"], with_routes["cost"]) > 1e-4  # L_r trains J_c either way
+    if route_gradients:
+        assert largest_change(alone["vis"], with_routes["vis"]) > 1e-4
+    else:  # the route views' embeddings are held fixed: f_vis learns from the triplets alone
+        assert largest_change(alone["vis"], with_routes["vis"]) == 0.0
+
+
 def test_l2_gradient_is_finite_at_zero_distance():
     g = jax.grad(lambda x: jnp.sum(triplet_loss(x, x, x + 1.0, 2.0)))(jnp.zeros((3, 6)))
     assert np.all(np.isfinite(np.asarray(g)))

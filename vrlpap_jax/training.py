@@ -95,6 +95,10 @@ class TrainConfig:
     margin_vis: float = 1.0  # delta of L_vis (embedding units)
     margin_cost: float = 1.0  # delta_c of L_c (cost units)
     cost_weight: float = 1.0  # weight of L_c in the joint phase
+    # Joint phase: f_vis also learns through the views of L_r's route pairs and L_u's never-driven
+    # ground. False: their embeddings are held fixed, as in the J_c phase, and a step back-propagates
+    # f_vis through the 3 x batch_size triplet patches only (not route_batch x 2 x K + undriven_batch more).
+    joint_route_gradients: bool = True
     local_cost_weight: float = 1.0  # weight of the paper's per-triplet L_c within the cost loss
     # L_c ranks only triplets whose avoided patch lies more than this many times the batch's median
     # d(anchor, similar) from the anchor in f_vis (0: every triplet). Closer ones look like the
@@ -329,12 +333,17 @@ def _dtype(config: TrainConfig):
     return jnp.dtype(config.compute_dtype)
 
 
+def embedding_frozen_for_views(phase: str, config: TrainConfig) -> bool:
+    """Whether the route pairs' and never-driven views reach J_c only (their embeddings held fixed)."""
+    return phase == "cost" or (phase == "joint" and not config.joint_route_gradients)
+
+
 def route_losses(fns: ModelFunctions, compute: Params, route_batch: tuple, phase: str, config: TrainConfig
                  ) -> tuple[jax.Array, dict]:
     """Mean L_r over a route batch (`cut_route_batch`) and its metrics."""
     patches, seen, length, far_share = route_batch
     phi = fns.embed(compute, patches.reshape(-1, *patches.shape[3:]))
-    phi = jax.lax.stop_gradient(phi) if phase == "cost" else phi
+    phi = jax.lax.stop_gradient(phi) if embedding_frozen_for_views(phase, config) else phi
     costs = fns.cost_of_embedding(compute, phi).reshape(seen.shape)
     integrated, ok = route_costs(costs, seen, length)
     ok = ok.astype(jnp.float32)
@@ -374,7 +383,8 @@ def batch_losses(fns: ModelFunctions, params: Params, patches: jax.Array, validi
     if undriven_batch is not None:
         u_patches, u_validity = undriven_batch
         phi_u = fns.embed(compute, u_patches)
-        c_u = fns.cost_of_embedding(compute, jax.lax.stop_gradient(phi_u) if phase == "cost" else phi_u)
+        c_u = fns.cost_of_embedding(compute, jax.lax.stop_gradient(phi_u) if embedding_frozen_for_views(phase, config)
+                                    else phi_u)
         mean_u = undriven_loss(costs[:, 0], mask, c_u, (u_validity >= min_validity).astype(jnp.float32),
                                config.margin_cost)
         cost_term = cost_term + config.undriven_weight * mean_u
