@@ -126,7 +126,8 @@ def test_the_joint_phase_sends_route_gradients_to_f_vis_only_when_asked(setup, r
               jnp.full((4, 2), 5.0), jnp.ones(4))
 
     def grads(route_batch):
-        return jax.grad(lambda p: batch_losses(fns, p, patches, validity, "joint", config, 0.85, route_batch)[0])(params)
+        loss = lambda p: batch_losses(fns, p, patches, validity, "joint", config, 0.85, route_batch)[0]  # noqa: E731
+        return jax.grad(loss)(params)
 
     def largest_change(a, b):
         return max(float(jnp.max(jnp.abs(x - y))) for x, y in zip(jax.tree.leaves(a), jax.tree.leaves(b), strict=True))
