@@ -6,8 +6,10 @@
 
 Demos are synthetic detours (vrlpap_jax.testing), rendered in memory. Throughput counts
 triplets per second of the jitted train call (batch sampling + 3 patch cuts per triplet +
-forward/backward + AdamW), after compilation, for the f_vis phase (L_vis) and the J_c phase
-(L_c on the frozen embedding). The fine-tune time is the wall time of `training.train` with
+forward/backward + AdamW), after compilation, for the f_vis phase (L_vis), the J_c phase
+(L_c + L_r on the frozen embedding) and the joint phase (both networks), the latter with the route
+pairs' views back-propagated through f_vis and with them held fixed
+(`train.joint_route_gradients`). The fine-tune time is the wall time of `training.train` with
 --init on 3 new demos: mining, upload, compilation and the steps.
 """
 
@@ -51,7 +53,7 @@ def short_demos(calibration, count: int, seed: int, step_m: float) -> list:
     return demos
 
 
-def throughput(config, dataset, phase: str, calls: int, steps_per_call: int) -> dict:
+def throughput(config, dataset, phase: str, calls: int, steps_per_call: int, name: str | None = None) -> dict:
     """Triplets/s of the jitted call for one phase, timed after a warm-up (compile) call."""
     from vrlpap_jax.models import model_functions
 
@@ -74,7 +76,7 @@ def throughput(config, dataset, phase: str, calls: int, steps_per_call: int) -> 
     jax.block_until_ready(metrics)
     elapsed = time.perf_counter() - t0
     steps = calls * steps_per_call
-    return {"phase": phase, "triplets_per_s": steps * config.train.batch_size / elapsed,
+    return {"phase": name or phase, "triplets_per_s": steps * config.train.batch_size / elapsed,
             "step_ms": 1e3 * elapsed / steps, "first_call_s": compile_s, "loss": float(metrics["loss"])}
 
 
@@ -84,6 +86,7 @@ def main(argv=None) -> int:
     p.add_argument("--image-scale", type=float, default=0.125, help="of the 1280x720 Jackal camera (default 0.125)")
     p.add_argument("--patch-px", type=int, default=16, help="patch side in pixels (default 16; paper 40)")
     p.add_argument("--batch-size", type=int, default=256)
+    p.add_argument("--route-batch", type=int, default=32, help="route pairs per step (32: the default config's)")
     p.add_argument("--steps-per-call", type=int, default=10)
     p.add_argument("--calls", type=int, default=3, help="timed calls per phase")
     p.add_argument("--dtype", choices=("float32", "bfloat16"), default="float32")
@@ -96,8 +99,9 @@ def main(argv=None) -> int:
     patch = PatchSpec(size_px=args.patch_px, resolution_m=0.4 / args.patch_px)
     model = ModelConfig() if args.model == "reference" else config.model
     train_cfg = dataclasses.replace(config.train, batch_size=args.batch_size, steps_per_call=args.steps_per_call,
-                                    compute_dtype=args.dtype, vis_steps=args.finetune_steps,
-                                    cost_steps=args.finetune_steps, checkpoint_every_steps=10**9, progress=False)
+                                    route_batch=args.route_batch, compute_dtype=args.dtype,
+                                    vis_steps=args.finetune_steps, cost_steps=args.finetune_steps,
+                                    checkpoint_every_steps=10**9, progress=False)
     config = dataclasses.replace(config, tiles=dataclasses.replace(config.tiles, patch=patch), model=model,
                                  train=train_cfg)
     calibration = scaled_calibration(jackal_calibration(), args.image_scale)
@@ -106,7 +110,9 @@ def main(argv=None) -> int:
     t0 = time.perf_counter()
     dataset = build_dataset(base_demos, patch, config.triplets)
     mine_s = time.perf_counter() - t0
-    rows = [throughput(config, dataset, phase, args.calls, args.steps_per_call) for phase in ("vis", "cost")]
+    rows = [throughput(config, dataset, phase, args.calls, args.steps_per_call) for phase in ("vis", "cost", "joint")]
+    fixed_views = dataclasses.replace(config, train=dataclasses.replace(train_cfg, joint_route_gradients=False))
+    rows.append(throughput(fixed_views, dataset, "joint", args.calls, args.steps_per_call, "joint, route views fixed"))
 
     new_demos = short_demos(calibration, 3, seed=10, step_m=args.step_m)
     driving_s = sum(d.duration_s for d in new_demos)
@@ -127,9 +133,9 @@ def main(argv=None) -> int:
                            "final_cost_order": result.metrics[-1]["cost_order"]}}
     print(f"device {report['device']} x{report['devices']}, model {args.model}, {calibration.width}x"
           f"{calibration.height} images, {args.patch_px} px patches, batch {args.batch_size}, {args.dtype}")
-    print(f"{'phase':8s} {'triplets/s':>12s} {'step ms':>9s} {'1st call s':>11s}")
+    print(f"{'phase':25s} {'triplets/s':>12s} {'step ms':>9s} {'1st call s':>11s}")
     for r in rows:
-        print(f"{r['phase']:8s} {r['triplets_per_s']:12,.0f} {r['step_ms']:9.2f} {r['first_call_s']:11.1f}")
+        print(f"{r['phase']:25s} {r['triplets_per_s']:12,.0f} {r['step_ms']:9.2f} {r['first_call_s']:11.1f}")
     print(f"mining 3 demos ({dataset.triplets.size:,} triplets): {mine_s:.2f} s")
     print(f"fine-tune on 3 demos ({driving_s:.0f} s of driving, {result.step} steps): {finetune_s:.1f} s wall")
     if args.out:

@@ -126,7 +126,8 @@ def test_the_joint_phase_sends_route_gradients_to_f_vis_only_when_asked(setup, r
               jnp.full((4, 2), 5.0), jnp.ones(4))
 
     def grads(route_batch):
-        loss = lambda p: batch_losses(fns, p, patches, validity, "joint", config, 0.85, route_batch)[0]  # noqa: E731
+        def loss(p):
+            return batch_losses(fns, p, patches, validity, "joint", config, 0.85, route_batch)[0]
         return jax.grad(loss)(params)
 
     def largest_change(a, b):

@@ -12,23 +12,29 @@ What the demonstrations teach (issue 13, measured in docs/preferences.md with `v
 - up to 4 sidewalks of each campus demo world fork round a flower bed, one branch of another
   sidewalk material (sim.forks; never in the evaluation worlds): a choice between sidewalks the plain
   campus never offers, which the route pairs against mirror images teach (robot config);
-- fine-tuning on the novel terrain replays the training demos (half of its triplets). The fine-tune
-  the validation worlds chose (demos across the novel terrain and 1000 joint steps, configs/full.py)
-  makes this job 33 min, over its 30 min budget, so it is not on here (docs/preferences.md).
+- fine-tuning on the novel terrain replays the training demos (half of its triplets): demos across
+  the novel terrain, 300 f_vis steps, 300 J_c steps, then 1000 joint steps of both, anchored with
+  weight 2, the route pairs' views held fixed in f_vis there (a joint step 2.4x cheaper, so the job
+  fits its 30 min; configs/full.py keeps them). Chosen on the validation worlds (docs/preferences.md,
+  "A cheaper joint phase").
 """
+
+import dataclasses
 
 from configs.robot import default as robot
 from sim.config import DemonstratorConfig, EvalConfig, ExperimentConfig, SimConfig
 
 
 def get_config() -> ExperimentConfig:
+    base = robot.get_config()
+    fine_tune = dataclasses.replace(base.train, anchor_weight=2.0, joint_route_gradients=False)
     return ExperimentConfig.extend(
-        robot.get_config(),
+        dataclasses.replace(base, train=fine_tune),
         sim=SimConfig(episode_s=40.0, num_worlds=4, texture_px=128, texture_seed=2, texture_variants=4, forks=4,
                       demonstrator=DemonstratorConfig(balance_classes=True, balance_candidates=12,
                                                       end_cost_quantile=0.5, straight_every=12, blocked_every=12)),
         eval=EvalConfig(train_demos=12, trajectories=4, trials=2, trajectory_s=60.0, park_trajectories=2,
-                        adapt_demos=3, adapt_demo_s=20.0, adapt_steps=300, adapt_cost_steps=1000, adapt_trajectories=2,
-                        adapt_replay=True,
+                        adapt_demos=3, adapt_demo_s=20.0, adapt_steps=300, adapt_cost_steps=300, adapt_joint_steps=1000,
+                        adapt_trajectories=2, adapt_replay=True, adapt_across=True,
                         extended_world_size_m=140.0, extended_s=900.0, texture_seed=1),
     )
