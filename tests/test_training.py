@@ -255,7 +255,7 @@ def test_an_anchored_fine_tune_keeps_the_costs_the_replayed_ground_had(run, setu
 
 
 def test_an_anchored_joint_phase_moves_f_vis_under_the_anchor(run, setup, tmp_path):
-    """The full config's fine-tune ends with a joint phase (eval.adapt_joint_steps). With no f_vis phase
+    """The main job's fine-tune ends with a joint phase (eval.adapt_joint_steps). With no f_vis phase
     before it, only the joint phase can move f_vis: it does, and L_a is in that phase's loss."""
     result = _fine_tune(setup[1], run, tmp_path, "joint", 10.0,
                         phases=("train.vis_steps=0", "train.cost_steps=50", "train.joint_steps=50"))

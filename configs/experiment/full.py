@@ -1,8 +1,9 @@
 """Paper-sized experiment, for a GPU (configs/robot/full.py plus more demos and trials; the default's
 demonstrations: class-balanced pairs, forked campus sidewalks, 4 training texture samples, the
 evaluation's another, replayed and anchored fine-tuning) and the fine-tune the validation worlds chose
-(demos across the novel terrain, then 1000 joint steps of f_vis and J_c: docs/preferences.md), which
-the default leaves off for its 30 min budget:
+(demos across the novel terrain, then 1000 joint steps of f_vis and J_c: docs/preferences.md), with
+the route pairs' views back-propagated through f_vis in the joint phase (the default holds them fixed
+for its 30 min budget):
 
     vrlpap eval --out REPORT --config full
 """
