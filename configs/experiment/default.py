@@ -14,22 +14,18 @@ What the demonstrations teach (issue 13, measured in docs/preferences.md with `v
   campus never offers, which the route pairs against mirror images teach (robot config);
 - fine-tuning on the novel terrain replays the training demos (half of its triplets): demos across
   the novel terrain, 300 f_vis steps, 300 J_c steps, then 1000 joint steps of both, anchored with
-  weight 2, the route pairs' views held fixed in f_vis there (a joint step 2.4x cheaper, so the job
-  fits its 30 min; configs/full.py keeps them). Chosen on the validation worlds (docs/preferences.md,
-  "A cheaper joint phase").
+  weight 2 and the route pairs' views held fixed in f_vis there (the robot config's train section:
+  a joint step 2.4x cheaper, so the job fits its 30 min; configs/full.py back-propagates them).
+  Chosen on the validation worlds (docs/preferences.md, "A cheaper joint phase").
 """
-
-import dataclasses
 
 from configs.robot import default as robot
 from sim.config import DemonstratorConfig, EvalConfig, ExperimentConfig, SimConfig
 
 
 def get_config() -> ExperimentConfig:
-    base = robot.get_config()
-    fine_tune = dataclasses.replace(base.train, anchor_weight=2.0, joint_route_gradients=False)
     return ExperimentConfig.extend(
-        dataclasses.replace(base, train=fine_tune),
+        robot.get_config(),
         sim=SimConfig(episode_s=40.0, num_worlds=4, texture_px=128, texture_seed=2, texture_variants=4, forks=4,
                       demonstrator=DemonstratorConfig(balance_classes=True, balance_candidates=12,
                                                       end_cost_quantile=0.5, straight_every=12, blocked_every=12)),

@@ -23,6 +23,11 @@ configs/robot/full.py, for a GPU. What is smaller here and why:
 - J_c's last layer starts at zero (model.cost_head_init): with a random start, whole classes can begin
   in the softplus's flat tail and never move (seed 2 learned every class at 0); zero kept the frequent
   classes' order on the validation world in 6 of 7 paired GPU draws against 5 of 7 (docs/preferences.md);
+- fine-tunes (`vrlpap train --init RUN --replay DEMOS`; the main job's, eval.adapt_*) anchor the replayed
+  ground with weight 2 and, in a joint phase, hold the route pairs' and never-driven views' embeddings
+  fixed (a joint step 2.4x cheaper on the CPU): chosen with the main job's fine-tune on the validation
+  campus-novel worlds (docs/preferences.md, "A cheaper joint phase"; without a joint phase, weight 1
+  had been chosen among 0, 1, 4, 16);
 - planner.weight_preference 8 (with the evaluation's 6 m carrot), chosen on the validation worlds (campus
   and park seed 4242, texture seed 3, and their lap) among 8 and 16 x carrots 2, 4, 6 with a run of this
   config's training before 4000-step phases (not swept again since): the fewest interventions
@@ -51,7 +56,7 @@ def get_config() -> RobotConfig:
         planner=PlannerConfig(samples_per_arc=40, weight_preference=8.0),
         triplets=TripletConfig(route_pairs_per_demo=200, route_mirrors=True),
         train=TrainConfig(batch_size=128, vis_steps=4000, cost_steps=4000, progress=False, route_weight=4.0,
-                          undriven_weight=1.0, anchor_weight=1.0,
+                          undriven_weight=1.0, anchor_weight=2.0, joint_route_gradients=False,
                           balance=BalanceConfig(clusters=8, power=0.5, undriven_rule="embedding",
                                                 undriven_max_share=0.1)),
     )
