@@ -117,6 +117,11 @@ def test_the_cost_loss_ranks_only_separated_triplets(setup):
     np.testing.assert_allclose(metrics["cost_ranked_fraction"], keep.mean(), atol=LOSS_TOL)
 
 
+def largest_change(a, b) -> float:
+    """The largest absolute difference between two pytrees of one structure."""
+    return max(float(jnp.max(jnp.abs(x - y))) for x, y in zip(jax.tree.leaves(a), jax.tree.leaves(b), strict=True))
+
+
 @pytest.mark.parametrize("route_gradients", [True, False])
 def test_the_joint_phase_sends_route_gradients_to_f_vis_only_when_asked(setup, route_gradients):
     config = dataclasses.replace(setup[3].train, route_weight=1.0, joint_route_gradients=route_gradients)
@@ -129,9 +134,6 @@ def test_the_joint_phase_sends_route_gradients_to_f_vis_only_when_asked(setup, r
         def loss(p):
             return batch_losses(fns, p, patches, validity, "joint", config, 0.85, route_batch)[0]
         return jax.grad(loss)(params)
-
-    def largest_change(a, b):
-        return max(float(jnp.max(jnp.abs(x - y))) for x, y in zip(jax.tree.leaves(a), jax.tree.leaves(b), strict=True))
 
     alone, with_routes = grads(None), grads(routes)
     assert largest_change(alone["cost"], with_routes["cost"]) > 1e-4  # L_r trains J_c either way
@@ -262,9 +264,8 @@ def test_an_anchored_joint_phase_moves_f_vis_under_the_anchor(run, setup, tmp_pa
     phases = [m["phase"] for m in result.metrics]
     assert phases == ["cost", "joint"], phases
     assert all("loss_anchor" in m for m in result.metrics)
-    moved = [float(np.max(np.abs(np.asarray(a) - np.asarray(b))))
-             for a, b in zip(jax.tree.leaves(result.params["vis"]), jax.tree.leaves(run.params["vis"]), strict=True)]
-    assert max(moved) > 1e-4, moved
+    moved = largest_change(result.params["vis"], run.params["vis"])
+    assert moved > 1e-4, moved
 
 
 def test_a_resumed_anchored_fine_tune_anchors_to_the_run_it_started_from(run, setup, tmp_path):

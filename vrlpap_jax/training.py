@@ -383,8 +383,8 @@ def batch_losses(fns: ModelFunctions, params: Params, patches: jax.Array, validi
     if undriven_batch is not None:
         u_patches, u_validity = undriven_batch
         phi_u = fns.embed(compute, u_patches)
-        c_u = fns.cost_of_embedding(compute, jax.lax.stop_gradient(phi_u) if embedding_frozen_for_views(phase, config)
-                                    else phi_u)
+        phi_u = jax.lax.stop_gradient(phi_u) if embedding_frozen_for_views(phase, config) else phi_u
+        c_u = fns.cost_of_embedding(compute, phi_u)
         mean_u = undriven_loss(costs[:, 0], mask, c_u, (u_validity >= min_validity).astype(jnp.float32),
                                config.margin_cost)
         cost_term = cost_term + config.undriven_weight * mean_u
