@@ -11,6 +11,7 @@ from vrlpap_jax.balance import (
     BalanceConfig,
     assign,
     balance_dataset,
+    embedding_rows,
     kmeans,
     neighbour_driven_share,
     pair_weights,
@@ -114,6 +115,46 @@ def test_replay_mix_gives_the_replayed_demos_their_share(lopsided_dataset):
     assert mixed.triplets.size == lopsided_dataset.triplets.size
     with pytest.raises(ConfigError, match="replay_share"):
         replay_mix(lopsided_dataset, 1, 1.0, seed=0)
+
+
+def test_embedding_rows_weigh_each_cluster_pair_and_keep_each_groups_share():
+    """Against exact shares: three separated clusters, pair (0, 1) of 900 triplets and (0, 2) of 100.
+    Power 0 draws both pairs equally, power 1 as they come; replayed triplets keep their 30 %."""
+    rng = np.random.default_rng(6)
+    centres = np.eye(3) * 10.0
+    avoided_cluster = np.r_[np.ones(900, int), np.full(100, 2)]
+    phi_driven = centres[0] + rng.normal(0, 0.3, (1000, 3))
+    phi_avoided = centres[avoided_cluster] + rng.normal(0, 0.3, (1000, 3))
+    replayed = (rng.random(1000) < 0.3).astype(int)
+    for power, rare in [(0.0, 0.5), (1.0, 0.1)]:
+        config = BalanceConfig(embedding_clusters=3, power=power, min_cell=10)
+        rows = embedding_rows(phi_driven, phi_avoided, replayed, 40_000, config, np.random.default_rng(0))
+        assert np.mean(avoided_cluster[rows] == 2) == pytest.approx(rare, abs=0.01)
+        assert np.mean(replayed[rows]) == pytest.approx(replayed.mean(), abs=0.01)
+
+
+def test_the_cost_phase_balanced_in_an_embedding_lifts_the_rare_ground(lopsided_dataset):
+    """Training's hook (`embedding_balanced_rows`), with colour statistics standing in for f_vis: the
+    rare demo's ground forms clusters of its own and gets more than its natural quarter of the
+    triplets (a third to a half over k-means seeds: the common ground splits into more cells); the
+    replayed demo (the first) keeps its share."""
+    from vrlpap_jax.training import device_data, embedding_balanced_rows, make_mesh
+
+    t, demo = lopsided_dataset.triplets, lopsided_dataset.frame_demo[lopsided_dataset.triplets.frame_a]
+    data = device_data(lopsided_dataset, make_mesh())
+    config = BalanceConfig(embedding_clusters=4, power=0.0, min_cell=20, embedding_sample=3000)
+
+    def rows(replayed):
+        return embedding_balanced_rows(lambda _, patches: patch_features(patches), {}, data, t, replayed, SPEC, config)
+
+    new_only = rows(np.zeros(t.size, bool))
+    assert new_only.shape == (t.size,) and len(np.unique(new_only)) <= 3000
+    assert np.mean(demo == 3) == pytest.approx(0.25, abs=0.03)
+    assert np.mean(demo[new_only] == 3) > 0.3
+    replayed = demo == 0
+    assert np.mean(replayed[rows(replayed)]) == pytest.approx(replayed.mean(), abs=0.02)
+    with pytest.raises(ConfigError, match="embedding_clusters"):
+        balance_dataset(lopsided_dataset, SPEC, BalanceConfig(embedding_clusters=1))
 
 
 def test_balancing_a_subset_keeps_the_dataset_size(lopsided_dataset):

@@ -202,6 +202,22 @@ def test_resume_after_interruption_gives_the_uninterrupted_result(run, setup, tm
         np.testing.assert_allclose(np.asarray(a), np.asarray(b), atol=RESUME_TOL)
 
 
+def test_a_cost_phase_balanced_in_f_vis_resumes_to_the_same_result(run, setup, tmp_path):
+    """`train.balance.embedding_clusters` redraws the cost phase's triplets from clusters of the trained
+    f_vis: J_c learns from other batches than without it, and a run resumed inside the cost phase
+    draws the same ones again."""
+    demos = setup[1]
+    config = load_config("tiny", [*OVERRIDES, "train.balance.embedding_clusters=4",
+                                  "train.balance.embedding_sample=2000"])
+    whole = train(config, demos, tmp_path / "whole")
+    assert largest_change(whole.params["cost"], run.params["cost"]) > 1e-3
+    assert largest_change(whole.params["vis"], run.params["vis"]) < RESUME_TOL  # f_vis: untouched
+    train(config, demos, tmp_path / "resumed", stop_after_steps=150)
+    resumed = train(config, demos, tmp_path / "resumed", resume=True)
+    for a, b in zip(jax.tree.leaves(resumed.params), jax.tree.leaves(whole.params), strict=True):
+        np.testing.assert_allclose(np.asarray(a), np.asarray(b), atol=RESUME_TOL)
+
+
 def test_ctrl_c_saves_the_newest_state_and_resume_continues(run, setup, tmp_path, monkeypatch):
     _, demos, _, config = setup
     out = tmp_path / "ctrl_c"

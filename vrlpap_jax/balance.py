@@ -50,7 +50,8 @@ log = logging.getLogger(__name__)
 UNDRIVEN_RULES = ("clusters", "embedding")
 
 
-@checked(one_of(UNDRIVEN_RULES, "undriven_rule"), at_least(1, "undriven_neighbours", "undriven_sample"))
+@checked(one_of(UNDRIVEN_RULES, "undriven_rule"),
+         at_least(1, "undriven_neighbours", "undriven_sample", "embedding_sample"))
 @dataclasses.dataclass(frozen=True)
 class BalanceConfig:
     """How triplets are rebalanced before training (vrlpap_jax/balance.py)."""
@@ -70,6 +71,11 @@ class BalanceConfig:
     undriven_rule: str = "clusters"  # "clusters" (the k-means above) or "embedding" (neighbours in f_vis)
     undriven_neighbours: int = 20  # "embedding": neighbours each avoided patch is judged by
     undriven_sample: int = 20_000  # "embedding": triplets whose driven and avoided patches are embedded
+    # The cost phase's triplets balanced again, over k-means clusters of the trained f_vis instead of
+    # colour statistics (`embedding_rows`): ground that looks alike to colour statistics (flower beds
+    # and grass) falls in clusters of its own there. 0: off.
+    embedding_clusters: int = 0
+    embedding_sample: int = 50_000  # triplets embedded, clustered and resampled for it
 
 
 def patch_features(patches: jax.Array) -> jax.Array:
@@ -164,6 +170,8 @@ def balance_dataset(dataset: TripletDataset, spec: PatchSpec, config: BalanceCon
         raise ConfigError(f"triplet balance: undriven_rule must be one of {UNDRIVEN_RULES}, undriven_neighbours and "
                           f"undriven_sample >= 1; got {config.undriven_rule!r}, {config.undriven_neighbours}, "
                           f"{config.undriven_sample}")
+    if config.embedding_clusters == 1 or config.embedding_clusters < 0:
+        raise ConfigError(f"triplet balance: embedding_clusters must be 0 or >= 2; got {config.embedding_clusters}")
     if config.clusters <= 0:
         return dataset, {}
     if config.clusters < 2 or not 0.0 <= config.power <= 1.0 or config.min_cell < 1:
@@ -201,6 +209,26 @@ def balance_dataset(dataset: TripletDataset, spec: PatchSpec, config: BalanceCon
     if config.undriven_max_share >= 0 and config.undriven_rule == "clusters":
         log.info("never-driven clusters %s: %d avoided patches", report["undriven_clusters"], undriven.size)
     return dataclasses.replace(dataset, triplets=balanced, undriven=undriven), report
+
+
+def embedding_rows(phi_driven: np.ndarray, phi_avoided: np.ndarray, group: np.ndarray, size: int,
+                   config: BalanceConfig, rng: np.random.Generator) -> np.ndarray:
+    """(size,) rows of N embedded triplets, drawn with replacement so that each (driven, avoided) pair
+    of `config.embedding_clusters` k-means clusters of f_vis holding n triplets weighs n ** power (as
+    `pair_weights` does for colour clusters). phi_driven, phi_avoided: (N, D) f_vis of each triplet's
+    driven and avoided patch; group: (N,) int, each group (replayed and new triplets) keeps its share."""
+    k = config.embedding_clusters
+    both = np.concatenate([phi_driven, phi_avoided])
+    mu, sigma = both.mean(0), np.maximum(both.std(0), 1e-6)
+    z_driven, z_avoided = (phi_driven - mu) / sigma, (phi_avoided - mu) / sigma
+    sample = both[rng.choice(len(both), min(config.feature_sample, len(both)), replace=False)]
+    centres = kmeans((sample - mu) / sigma, k, config.iterations, rng)
+    weights = pair_weights(assign(z_driven, centres), assign(z_avoided, centres), k, config.power, config.min_cell)
+    p = np.zeros(len(weights))
+    for g in np.unique(group):
+        members = group == g
+        p[members] = weights[members] / weights[members].sum() * members.mean()
+    return rng.choice(len(weights), size, replace=True, p=p / p.sum())
 
 
 def undriven_rows(c_driven: np.ndarray, c_avoided: np.ndarray, k: int, config: BalanceConfig) -> np.ndarray:

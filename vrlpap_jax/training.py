@@ -45,7 +45,7 @@ from jax.sharding import Mesh, NamedSharding
 from jax.sharding import PartitionSpec as P
 
 from vrlpap_jax import checkpoint as ckpt
-from vrlpap_jax.balance import BalanceConfig, in_chunks, neighbour_driven_share
+from vrlpap_jax.balance import BalanceConfig, embedding_rows, in_chunks, neighbour_driven_share
 from vrlpap_jax.camera import Camera
 from vrlpap_jax.errors import ConfigError, VrlpapError
 from vrlpap_jax.models import (
@@ -680,6 +680,7 @@ class _Run:
     triplets: TripletSet | None = None
     frame_demo: np.ndarray | None = None
     undriven_from_embedding: bool = False  # chosen in this invocation (once: by f_vis at its first phase after "vis")
+    balanced_in_embedding: bool = False  # likewise, the triplets resampled over clusters of f_vis
     init_params: Params | None = None  # the run a fine-tune started from, when L_a anchors to it
 
     def save(self, phase: str | None) -> None:
@@ -839,6 +840,8 @@ def _run_phase(run: _Run, phase: str, first: int, end: int, stop_after_steps: in
     if phase != "vis" and not run.undriven_from_embedding and tcfg.undriven_weight > 0 \
             and tcfg.balance.undriven_rule == "embedding" and tcfg.balance.undriven_max_share >= 0:
         _set_embedding_undriven(run, is_main)
+    if phase != "vis" and not run.balanced_in_embedding and tcfg.balance.embedding_clusters > 0:
+        _balance_in_embedding(run)
     if run.opt_phase != phase or run.opt_state is None:
         optimizer = make_optimizer(tcfg, end - first)
         run.opt_state = replicate(jax.device_get(optimizer.init(trainable_part(run.params, phase))), run.mesh)
@@ -877,6 +880,51 @@ def _set_embedding_undriven(run: _Run, is_main: bool) -> None:
     log.info("never-driven ground in f_vis: %d of the sampled avoided patches", views.size)
 
 
+def _balance_in_embedding(run: _Run) -> None:
+    """The cost phase's triplets on the devices resampled over clusters of the current f_vis
+    (`embedding_balanced_rows`; f_vis is fixed in the cost phase, so a run resumed there draws the
+    same ones). The host copies stay as mined and colour-balanced (the never-driven rule's)."""
+    spec, model, balance = run.config.tiles.patch, run.config.model, run.config.train.balance
+    replayed = np.asarray(jax.device_get(run.data.replayed))
+    chosen = embedding_balanced_rows(model_functions(spec.size_px, model).embed, run.params, run.data, run.triplets,
+                                     replayed, spec, balance)
+    resampled = {name: np.asarray(getattr(run.triplets, name))[chosen] for name in TripletSet._fields}
+    run.data = run.data._replace(**replicate({**resampled, "replayed": replayed[chosen]}, run.mesh))
+    run.balanced_in_embedding = True
+    log.info("cost phase: triplets balanced over %d clusters of f_vis (%d distinct)", balance.embedding_clusters,
+             len(np.unique(chosen)))
+
+
+def embedding_balanced_rows(embed: Callable, params: Params, data: TrainData, triplets: TripletSet,
+                            replayed: np.ndarray, spec: PatchSpec, config: BalanceConfig) -> np.ndarray:
+    """(N,) rows of the N `triplets` (host copies of data's) for the cost phase: a uniform sample of
+    `config.embedding_sample` of them embedded in f_vis and drawn again by `vrlpap_jax.balance.embedding_rows`;
+    replayed: (N,) bool, the replayed old demos' triplets, which keep their share."""
+    rng = np.random.default_rng(config.seed)
+    rows = np.sort(rng.choice(triplets.size, min(triplets.size, config.embedding_sample), replace=False))
+    (phi_driven, _), (phi_avoided, _) = embedded_triplet_views(embed, params, data, triplets, rows, spec, config.chunk)
+    return rows[embedding_rows(phi_driven, phi_avoided, np.asarray(replayed, int)[rows], triplets.size, config, rng)]
+
+
+def embedded_triplet_views(embed: Callable, params: Params, data: TrainData, triplets: TripletSet, rows: np.ndarray,
+                           spec: PatchSpec, chunk: int) -> tuple[tuple[np.ndarray, np.ndarray], ...]:
+    """((phi, valid) of the driven views, (phi, valid) of the avoided views) of triplets[rows], both
+    cut from frame_a as training cuts them; data holds the frames."""
+    frame = np.asarray(triplets.frame_a)[rows]
+
+    @jax.jit
+    def embed_views(params, data, frames, poses):
+        patches, validity = cut_views(data, frames, poses, spec)
+        return embed(params, patches), validity
+
+    def embedded(poses: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        phi, validity = in_chunks(lambda f, p: embed_views(params, data, f, p), frame, poses[rows], chunk)
+        return phi.astype(np.float32), validity >= spec.min_validity
+
+    return (embedded(np.asarray(triplets.ground_pose, np.float32)),
+            embedded(np.asarray(triplets.dissimilar_pose, np.float32)))
+
+
 def embedding_undriven_views(embed: Callable, params: Params, data: TrainData, triplets: TripletSet,
                              frame_demo: np.ndarray, spec: PatchSpec, config: BalanceConfig) -> UndrivenViews:
     """The avoided patches of a uniform sample of `config.undriven_sample` of the `triplets` (host
@@ -887,18 +935,8 @@ def embedding_undriven_views(embed: Callable, params: Params, data: TrainData, t
     rows = np.sort(rng.choice(triplets.size, min(triplets.size, config.undriven_sample), replace=False))
     frame = np.asarray(triplets.frame_a)[rows]
     avoided_pose = np.asarray(triplets.dissimilar_pose, np.float32)[rows]
-
-    @jax.jit
-    def embed_views(params, data, frames, poses):
-        patches, validity = cut_views(data, frames, poses, spec)
-        return embed(params, patches), validity
-
-    def embedded(poses: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        phi, validity = in_chunks(lambda f, p: embed_views(params, data, f, p), frame, poses, config.chunk)
-        return phi.astype(np.float32), validity >= spec.min_validity
-
-    phi_driven, ok_driven = embedded(np.asarray(triplets.ground_pose, np.float32)[rows])
-    phi_avoided, ok_avoided = embedded(avoided_pose)
+    (phi_driven, ok_driven), (phi_avoided, ok_avoided) = embedded_triplet_views(embed, params, data, triplets, rows,
+                                                                              spec, config.chunk)
     group = np.asarray(frame_demo)[frame]
     pool = np.concatenate([phi_driven[ok_driven], phi_avoided[ok_avoided]])
     pool_driven = np.concatenate([np.ones(ok_driven.sum(), bool), np.zeros(ok_avoided.sum(), bool)])
