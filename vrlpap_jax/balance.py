@@ -28,6 +28,11 @@ patch is never-driven ground when at most `undriven_max_share` of its `undriven_
 nearest patches in f_vis (driven and avoided patches of a uniform sample of the triplets) are
 driven ones (`neighbour_driven_share`). Neighbours come from other demos only: one demo sees the
 same ground from many frames, and those views would vouch for each other.
+
+For the same reason the cost phase can draw its triplets again over clusters of the trained f_vis
+(`embedding_clusters` > 0, `embedding_rows`, called by `vrlpap_jax.training` after the f_vis
+phase): f_vis tells flower beds from grass where colour statistics do not, so the few triplets
+that set flowers against driven grass weigh as a cell of their own.
 """
 
 from __future__ import annotations
