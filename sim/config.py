@@ -107,7 +107,9 @@ class SimConfig:
     pictures: bool = True  # write a picture per demo (route over the terrain map, a few frames)
     demonstrator: DemonstratorConfig = DemonstratorConfig()  # the hidden-preference driver
     render: RenderSpec = RenderSpec()  # camera renderer settings, incl. exposure variation (sim/world/render.py)
-    lidar: LidarSpec = LidarSpec(num_beams=180, angle_max_rad=float(np.pi * (1 - 2 / 180)))  # 2-D scan
+    # The demos' 2-D scan; closed-loop runs give the simulator the planner's lidar instead
+    # (sim.eval.episode.closed_loop_config), so an evaluation's config.json records the planner's beams.
+    lidar: LidarSpec = LidarSpec(num_beams=180, angle_max_rad=float(np.pi * (1 - 2 / 180)))
     odometry: OdometryNoise = OdometryNoise()  # wheel-odometry drift, terrain-dependent slip (sim/world/odometry.py)
     lidar_noise: LidarNoise = LidarNoise()  # lidar range noise and dropouts, drawn per scan (sim/world/lidar.py)
     wheel_speed_std: float = 0.03  # each wheel's speed error per control period, relative to its command
