@@ -883,7 +883,8 @@ def _set_embedding_undriven(run: _Run, is_main: bool) -> None:
 def _balance_in_embedding(run: _Run) -> None:
     """The cost phase's triplets on the devices resampled over clusters of the current f_vis
     (`embedding_balanced_rows`; f_vis is fixed in the cost phase, so a run resumed there draws the
-    same ones). The host copies stay as mined and colour-balanced (the never-driven rule's)."""
+    same ones, and one resumed in a joint phase draws from the f_vis it has then, as the never-driven
+    rule does). The host copies stay as mined and colour-balanced (the never-driven rule's)."""
     spec, model, balance = run.config.tiles.patch, run.config.model, run.config.train.balance
     replayed = np.asarray(jax.device_get(run.data.replayed))
     chosen = embedding_balanced_rows(model_functions(spec.size_px, model).embed, run.params, run.data, run.triplets,
