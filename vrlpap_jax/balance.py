@@ -187,14 +187,7 @@ def balance_dataset(dataset: TripletDataset, spec: PatchSpec, config: BalanceCon
     if full.size > config.max_triplets:
         subset = np.sort(rng.choice(full.size, config.max_triplets, replace=False))
         dataset = dataclasses.replace(dataset, triplets=TripletSet(*(np.asarray(a)[subset] for a in full)))
-    f_driven, f_avoided = triplet_features(dataset, spec, config.chunk)
-    both = np.concatenate([f_driven, f_avoided])
-    mu, sigma = both.mean(0), np.maximum(both.std(0), 1e-6)
-    z_driven, z_avoided = (f_driven - mu) / sigma, (f_avoided - mu) / sigma
-    both = (both - mu) / sigma
-    sample = both[rng.choice(len(both), min(config.feature_sample, len(both)), replace=False)]
-    centres = kmeans(sample, config.clusters, config.iterations, rng)
-    c_driven, c_avoided = assign(z_driven, centres), assign(z_avoided, centres)
+    c_driven, c_avoided = cluster_pairs(*triplet_features(dataset, spec, config.chunk), config.clusters, config, rng)
     weights = pair_weights(c_driven, c_avoided, config.clusters, config.power, config.min_cell)
     p = weights / weights.sum()
     t = dataset.triplets
@@ -216,6 +209,18 @@ def balance_dataset(dataset: TripletDataset, spec: PatchSpec, config: BalanceCon
     return dataclasses.replace(dataset, triplets=balanced, undriven=undriven), report
 
 
+def cluster_pairs(f_driven: np.ndarray, f_avoided: np.ndarray, k: int, config: BalanceConfig,
+                  rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray]:
+    """(N,) driven and (N,) avoided cluster of each triplet: k-means (fitted on `config.feature_sample`
+    rows) over the features (N, D) of both patches, each feature standardised over both."""
+    both = np.concatenate([f_driven, f_avoided])
+    mu, sigma = both.mean(0), np.maximum(both.std(0), 1e-6)
+    z = (both - mu) / sigma
+    centres = kmeans(z[rng.choice(len(z), min(config.feature_sample, len(z)), replace=False)], k, config.iterations,
+                     rng)
+    return assign(z[:len(f_driven)], centres), assign(z[len(f_driven):], centres)
+
+
 def embedding_rows(phi_driven: np.ndarray, phi_avoided: np.ndarray, group: np.ndarray, size: int,
                    config: BalanceConfig, rng: np.random.Generator) -> np.ndarray:
     """(size,) rows of N embedded triplets, drawn with replacement so that each (driven, avoided) pair
@@ -223,12 +228,7 @@ def embedding_rows(phi_driven: np.ndarray, phi_avoided: np.ndarray, group: np.nd
     `pair_weights` does for colour clusters). phi_driven, phi_avoided: (N, D) f_vis of each triplet's
     driven and avoided patch; group: (N,) int, each group (replayed and new triplets) keeps its share."""
     k = config.embedding_clusters
-    both = np.concatenate([phi_driven, phi_avoided])
-    mu, sigma = both.mean(0), np.maximum(both.std(0), 1e-6)
-    z_driven, z_avoided = (phi_driven - mu) / sigma, (phi_avoided - mu) / sigma
-    sample = both[rng.choice(len(both), min(config.feature_sample, len(both)), replace=False)]
-    centres = kmeans((sample - mu) / sigma, k, config.iterations, rng)
-    weights = pair_weights(assign(z_driven, centres), assign(z_avoided, centres), k, config.power, config.min_cell)
+    weights = pair_weights(*cluster_pairs(phi_driven, phi_avoided, k, config, rng), k, config.power, config.min_cell)
     p = np.zeros(len(weights))
     for g in np.unique(group):
         members = group == g
