@@ -9,9 +9,10 @@ It simulates the main job's training demos and its fine-tuning demos in `eval.ad
 same worlds and seeds as `vrlpap eval`; the latter per variant, as `eval.adapt_across` changes
 them), fine-tunes --run on them once per variant (overrides of the experiment config; f_vis for
 `eval.adapt_steps`, J_c for `eval.adapt_cost_steps`, both for `eval.adapt_joint_steps`, the
-training demos replayed when `eval.adapt_replay`), and scores pure-class patches of two campus-novel
-worlds the training never saw: a **validation** world (seed 4242, held-out texture seed; choose
-settings here) and the evaluation world (`eval.world_seed`; report only). Per variant and world:
+training demos replayed when `eval.adapt_replay`), and scores pure-class patches of campus-novel
+worlds the training never saw: the **validation** worlds (`--validation-seeds`, 4242 unless told,
+held-out texture seed, their patches pooled; choose settings here) and the evaluation world
+(`eval.world_seed`; report only). Per variant and world:
 the mean learned cost per class, Kendall tau of the known classes against --run, and how much more
 the novel terrain costs than the dearest sidewalk class and than grass (the ways round it). Terrain labels are
 read only to group the scores. Writes OUT/finetune.json and prints a table.
@@ -49,6 +50,14 @@ def class_costs(run_dir: Path, probes: dict) -> dict[str, dict[str, float]]:
     return out
 
 
+def pooled_probe(config, worlds: list, settings) -> tuple:
+    """(first world, patches, labels): the pure-class patches of worlds of one kind, pooled."""
+    from sim.eval.diagnosis import probe_patches
+
+    patches, labels = zip(*(probe_patches(config, w, settings)[:2] for w in worlds), strict=True)
+    return worlds[0], np.concatenate(patches), np.concatenate(labels)
+
+
 def compare(costs: dict, before: dict) -> dict:
     """Per world: tau of the known classes against `before`, and whether novel > every sidewalk."""
     from sim.eval.quality import kendall_tau
@@ -71,13 +80,15 @@ def main(argv=None) -> int:
     p.add_argument("--run", type=Path, required=True, help="the main job's trained run (OUT/run_vrlpap)")
     p.add_argument("--out", type=Path, required=True)
     p.add_argument("--config", default="default")
+    p.add_argument("--validation-seeds", default="4242",
+                   help="comma-separated campus-novel world seeds whose patches are pooled as the validation probe")
     p.add_argument("--variant", action="append", default=[], metavar="'NAME: FIELD=VALUE ...'",
                    help="fine-tuning settings (repeatable; 'default:' for the config as it is)")
     args = p.parse_args(argv)
 
     from sim.config import load_experiment_config
     from sim.demos.obstacle_checks import demo_obstacle_checks
-    from sim.eval.diagnosis import DiagnosisSettings, parse_variant, probe_patches, training_demos, validation_world
+    from sim.eval.diagnosis import DiagnosisSettings, parse_variant, training_demos, validation_world
     from sim.eval.evaluation import adaptation_demos, eval_world, fine_tune_config
     from vrlpap_jax.config import apply_overrides
     from vrlpap_jax.training import train
@@ -88,9 +99,9 @@ def main(argv=None) -> int:
     args.out.mkdir(parents=True, exist_ok=True)
     demos, worlds = training_demos(config)
     settings = DiagnosisSettings(survey_stride=3)
-    probe_worlds = {"validation": validation_world(config, ev.adapt_world, settings.validation_world_seed),
-                    "evaluation": eval_world(config, ev.adapt_world, ev.world_seed)}
-    probes = {k: (w, *probe_patches(config, w, settings)[:2]) for k, w in probe_worlds.items()}
+    validation = [validation_world(config, ev.adapt_world, int(s)) for s in args.validation_seeds.split(",")]
+    probes = {"validation": pooled_probe(config, validation, settings),
+              "evaluation": pooled_probe(config, [eval_world(config, ev.adapt_world, ev.world_seed)], settings)}
     before = class_costs(args.run, probes)
     result = {"before": compare(before, before)}
     for name, overrides in variants:

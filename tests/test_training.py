@@ -30,6 +30,7 @@ from vrlpap_jax.training import (
     anchor_loss,
     batch_losses,
     cost_loss,
+    cost_margins,
     l2_distance,
     separated,
     train,
@@ -115,6 +116,26 @@ def test_the_cost_loss_ranks_only_separated_triplets(setup):
                               dataclasses.replace(config.train, cost_min_separation=1.0), 0.85)
     np.testing.assert_allclose(metrics["loss_cost"], l_c[keep].mean(), rtol=1e-5)
     np.testing.assert_allclose(metrics["cost_ranked_fraction"], keep.mean(), atol=LOSS_TOL)
+
+
+def test_a_fine_tune_ranks_its_new_demos_with_their_own_margin(setup):
+    config = setup[3]
+    train_config = dataclasses.replace(config.train, new_margin_cost=3.0)
+    replayed = jnp.array([True, False, True, False, False, True, False, True])
+    indices = jnp.arange(8)
+    np.testing.assert_allclose(cost_margins(train_config, replayed, indices), np.where(replayed, 1.0, 3.0))
+    # No replayed demo (a first training or a fine-tune without replay): every triplet keeps margin_cost.
+    np.testing.assert_allclose(cost_margins(train_config, jnp.zeros(8, bool), indices), 1.0)
+    assert cost_margins(config.train, replayed, indices) == config.train.margin_cost
+
+    fns, params, patches, validity = random_batch(config)
+    phi = fns.embed(params, patches.reshape(24, 16, 16, 3)).reshape(8, 3, -1)
+    costs = fns.cost_of_embedding(params, phi.reshape(24, -1)).reshape(8, 3)
+    margins = cost_margins(train_config, replayed, indices)
+    _, metrics = batch_losses(fns, params, patches, validity, "cost", train_config, 0.85, cost_margin=margins)
+    by_hand = cost_loss(costs[:, 0], costs[:, 1], costs[:, 2], np.where(replayed, 1.0, 3.0))
+    np.testing.assert_allclose(metrics["loss_cost"], np.mean(by_hand), rtol=1e-5)
+    assert np.mean(by_hand) > np.mean(cost_loss(costs[:, 0], costs[:, 1], costs[:, 2], 1.0)) + 1.0
 
 
 def largest_change(a, b) -> float:

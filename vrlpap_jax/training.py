@@ -74,7 +74,7 @@ DISTANCE_EPS = 1e-12  # squared distances are floored here so the gradient of sq
                   "at least one training step over vis_steps, cost_steps and joint_steps"),
          above(0, "learning_rate", "grad_clip_norm", "margin_vis", "margin_cost", "frame_scale"),
          at_least(0.0, "weight_decay", "cost_weight", "local_cost_weight", "route_weight", "route_margin",
-                  "undriven_weight", "anchor_weight", "cost_min_separation"),
+                  "undriven_weight", "anchor_weight", "cost_min_separation", "new_margin_cost"),
          at_least(1, "route_batch", "undriven_batch", "anchor_batch"),
          one_of(("cosine", "constant"), "schedule"),
          one_of(("float32", "bfloat16"), "compute_dtype"))
@@ -118,6 +118,9 @@ class TrainConfig:
     balance: BalanceConfig = BalanceConfig()  # label-free rebalancing of the mined triplets (vrlpap_jax/balance.py)
     replay_share: float = 0.5  # fine-tuning with replayed old demos: share of triplets drawn from them
     anchor_weight: float = 0.0  # fine-tuning with replayed old demos: weight of L_a (their ground keeps its cost)
+    # Fine-tuning with replayed old demos: delta_c of L_c on the new demos' triplets (0: margin_cost), so
+    # what they avoid is set that much above what they drive while the old triplets keep margin_cost.
+    new_margin_cost: float = 0.0
     anchor_batch: int = 256  # triplets of each batch (every batch_size / anchor_batch-th) that L_a looks at
 
 
@@ -355,12 +358,14 @@ def route_losses(fns: ModelFunctions, compute: Params, route_batch: tuple, phase
 
 def batch_losses(fns: ModelFunctions, params: Params, patches: jax.Array, validity: jax.Array, phase: str,
                  config: TrainConfig, min_validity: float, route_batch: tuple | None = None,
-                 undriven_batch: tuple | None = None, anchor_batch: tuple | None = None) -> tuple[jax.Array, dict]:
+                 undriven_batch: tuple | None = None, anchor_batch: tuple | None = None,
+                 cost_margin: jax.Array | float | None = None) -> tuple[jax.Array, dict]:
     """Scalar loss of a batch of triplet patches (B, 3, S, S, 3) and its metrics; with a route batch
     the cost loss is local_cost_weight * L_c + route_weight * L_r, with a batch of never-driven
     patches (U, S, S, 3) and their validity (U,) it adds undriven_weight * L_u. anchor_batch
     (`anchor_costs`): the init run's costs of every `stride`-th triplet and where they count; every
-    phase then adds anchor_weight * L_a.
+    phase then adds anchor_weight * L_a. cost_margin: L_c's delta_c, one or per triplet (B,)
+    (`cost_margins`; None: config.margin_cost).
 
     Triplets with any patch below min_validity (rare: mining checked them) are masked out.
     """
@@ -372,7 +377,7 @@ def batch_losses(fns: ModelFunctions, params: Params, patches: jax.Array, validi
     l_vis = triplet_loss(phi[:, 0], phi[:, 1], phi[:, 2], config.margin_vis)
     phi_for_cost = jax.lax.stop_gradient(phi) if phase == "cost" else phi
     costs = fns.cost_of_embedding(compute, phi_for_cost.reshape(B * 3, -1)).reshape(B, 3)
-    l_c = cost_loss(costs[:, 0], costs[:, 1], costs[:, 2], config.margin_cost)
+    l_c = cost_loss(costs[:, 0], costs[:, 1], costs[:, 2], config.margin_cost if cost_margin is None else cost_margin)
     mean_vis = jnp.sum(mask * l_vis) / count
     cost_mask = mask * separated(phi, mask, config.cost_min_separation) if config.cost_min_separation else mask
     mean_c = jnp.sum(cost_mask * l_c) / jnp.maximum(jnp.sum(cost_mask), 1.0)
@@ -405,6 +410,15 @@ def batch_losses(fns: ModelFunctions, params: Params, patches: jax.Array, validi
         "cost_avoided": jnp.sum(mask * costs[:, 2]) / count,
     }
     return loss, metrics
+
+
+def cost_margins(config: TrainConfig, replayed: jax.Array, indices: jax.Array) -> jax.Array | float:
+    """delta_c of L_c for triplets `indices` (B,): `new_margin_cost` for the new demos' triplets of a
+    fine-tune with replayed old demos (`replayed` (N,) has some), `margin_cost` for the rest."""
+    if not config.new_margin_cost:
+        return config.margin_cost
+    new = jnp.logical_and(jnp.any(replayed), ~replayed[indices])
+    return jnp.where(new, config.new_margin_cost, config.margin_cost)
 
 
 def anchor_costs(fns: ModelFunctions, init_params: Params, data: TrainData, indices: jax.Array, patches: jax.Array,
@@ -442,7 +456,8 @@ def make_train_call(fns: ModelFunctions, spec: PatchSpec, config: TrainConfig, p
 
         def loss_fn(trainable):
             return batch_losses(fns, {**state.params, **trainable}, patches, validity, phase, config,
-                                spec.min_validity, routes, undriven, anchored)
+                                spec.min_validity, routes, undriven, anchored,
+                                cost_margins(config, data.replayed, indices))
 
         grads, metrics = jax.grad(loss_fn, has_aux=True)(trainable_part(state.params, phase))
         updates, opt_state = optimizer.update(grads, state.opt_state, trainable_part(state.params, phase))
