@@ -82,6 +82,7 @@ def main(argv=None) -> int:
     p.add_argument("--config", default="default")
     p.add_argument("--validation-seeds", default="4242",
                    help="comma-separated campus-novel world seeds whose patches are pooled as the validation probe")
+    p.add_argument("--survey-stride", type=int, default=3, help="every n-th pose of the 3 m probe lattice is rendered")
     p.add_argument("--variant", action="append", default=[], metavar="'NAME: FIELD=VALUE ...'",
                    help="fine-tuning settings (repeatable; 'default:' for the config as it is)")
     args = p.parse_args(argv)
@@ -98,7 +99,7 @@ def main(argv=None) -> int:
     variants = [parse_variant(v) for v in args.variant] or [("default", [])]
     args.out.mkdir(parents=True, exist_ok=True)
     demos, worlds = training_demos(config)
-    settings = DiagnosisSettings(survey_stride=3)
+    settings = DiagnosisSettings(survey_stride=args.survey_stride)
     validation = [validation_world(config, ev.adapt_world, int(s)) for s in args.validation_seeds.split(",")]
     probes = {"validation": pooled_probe(config, validation, settings),
               "evaluation": pooled_probe(config, [eval_world(config, ev.adapt_world, ev.world_seed)], settings)}

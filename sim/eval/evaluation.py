@@ -654,7 +654,9 @@ def adaptability(bench: Bench, trained: Trained) -> dict:
                             "cost_steps": ev.adapt_cost_steps, "joint_steps": ev.adapt_joint_steps,
                             "replayed_demos": len(replay),
                             "replay_share": config.train.replay_share if replay else 0.0,
-                            "anchor_weight": config.train.anchor_weight if replay else 0.0}
+                            "anchor_weight": config.train.anchor_weight if replay else 0.0,
+                            "margin_cost": config.train.margin_cost,
+                            "new_margin_cost": config.train.new_margin_cost if replay else 0.0}
     metrics["trajectories"] = {"count": len(tasks), "across_novel": across}
     return {"world": novel_world, "tasks": tasks, "runs": runs, "metrics": metrics, "run": augmented_run,
             "calibration": stats}

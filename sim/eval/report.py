@@ -261,7 +261,9 @@ def _fine_tune_line(f: dict) -> str:
     if f["replayed_demos"]:
         how += (f"; the {f['replayed_demos']} training demos replayed ({f['replay_share']:.0%} of the triplets)"
                 + (f", their ground anchored to the initial costs (weight {f['anchor_weight']:g})"
-                   if f["anchor_weight"] else ""))
+                   if f["anchor_weight"] else "")
+                + (f", the new demos' triplets ranked with margin {f['new_margin_cost']:g} (the replayed ones "
+                   f"{f['margin_cost']:g})" if f.get("new_margin_cost") else ""))
     demos = f"{f['demos']} demos in worlds other than the evaluation's, " + (
         "each across the novel terrain with the demonstrator going round it" if f["demos_across_novel"]
         else "chosen as the training demos are")
