@@ -32,6 +32,7 @@ from vrlpap_jax.training import (
     cost_loss,
     cost_margins,
     l2_distance,
+    margins_for_replay,
     separated,
     train,
     triplet_loss,
@@ -125,7 +126,9 @@ def test_a_fine_tune_ranks_its_new_demos_with_their_own_margin(setup):
     indices = jnp.arange(8)
     np.testing.assert_allclose(cost_margins(train_config, replayed, indices), np.where(replayed, 1.0, 3.0))
     # No replayed demo (a first training or a fine-tune without replay): every triplet keeps margin_cost.
-    np.testing.assert_allclose(cost_margins(train_config, jnp.zeros(8, bool), indices), 1.0)
+    for nothing_replayed in (None, np.zeros(8, bool)):
+        assert margins_for_replay(train_config, nothing_replayed).new_margin_cost == 0.0
+    assert margins_for_replay(train_config, np.asarray(replayed)) is train_config
     assert cost_margins(config.train, replayed, indices) == config.train.margin_cost
 
     fns, params, patches, validity = random_batch(config)

@@ -413,12 +413,21 @@ def batch_losses(fns: ModelFunctions, params: Params, patches: jax.Array, validi
 
 
 def cost_margins(config: TrainConfig, replayed: jax.Array, indices: jax.Array) -> jax.Array | float:
-    """delta_c of L_c for triplets `indices` (B,): `new_margin_cost` for the new demos' triplets of a
-    fine-tune with replayed old demos (`replayed` (N,) has some), `margin_cost` for the rest."""
+    """delta_c of L_c for triplets `indices` (B,): `new_margin_cost` for those not `replayed` (N,),
+    the new demos' triplets of a fine-tune, and `margin_cost` for the rest (`margins_for_replay`
+    switches new_margin_cost off where nothing is replayed)."""
     if not config.new_margin_cost:
         return config.margin_cost
-    new = jnp.logical_and(jnp.any(replayed), ~replayed[indices])
-    return jnp.where(new, config.new_margin_cost, config.margin_cost)
+    return jnp.where(replayed[indices], config.margin_cost, config.new_margin_cost)
+
+
+def margins_for_replay(config: TrainConfig, replayed: np.ndarray | None) -> TrainConfig:
+    """`config` as the training steps use it: without replayed old demos (a first training, or a
+    fine-tune without replay) every triplet is a new demo's and keeps `margin_cost`. Decided once
+    here, so the jitted step needs no look at the whole `replayed` mask."""
+    if replayed is not None and np.any(replayed):
+        return config
+    return dataclasses.replace(config, new_margin_cost=0.0)
 
 
 def anchor_costs(fns: ModelFunctions, init_params: Params, data: TrainData, indices: jax.Array, patches: jax.Array,
@@ -790,7 +799,8 @@ def _init_or_restore(config, demos: Sequence, run_dir: Path, resume: bool, init_
         _check_resumable(run_dir, start_step, arch, names)
     if jax.process_index() == 0:
         _write_run_records(run_dir, config, arch, init_run, names, data.replay_demos, dataset, mesh)
-    run = _Run(run_dir, config, mesh, device_data(dataset, mesh, replayed), arch, phase_plan(config.train),
+    step_config = dataclasses.replace(config, train=margins_for_replay(config.train, replayed))
+    run = _Run(run_dir, step_config, mesh, device_data(dataset, mesh, replayed), arch, phase_plan(config.train),
                ckpt.manager(run_dir, config.train.keep_checkpoints), replicate(params, mesh), key=key_batches,
                triplets=dataset.triplets, frame_demo=dataset.frame_demo,
                init_params=replicate(loaded.params, mesh) if anchored else None)
