@@ -29,10 +29,10 @@ configs/robot/full.py, for a GPU. What is smaller here and why:
   campus-novel worlds (docs/preferences.md, "A cheaper joint phase"; without a joint phase, weight 1
   had been chosen among 0, 1, 4, 16); the new demos' triplets are ranked with a margin of 6
   (train.new_margin_cost; the replayed ones keep 1): among 4, 6, 8 and 12 on validation worlds,
-  the margins that lift the novel terrain above grass on four pooled worlds (6, 8, 12; margin 4
-  left it 0.5 below grass, margin 1 level with brick), then the one whose fine-tuned planner spends
-  least time on it where it beats the initial planner and segmentation on both closed-loop worlds
-  (docs/preferences.md, "A wider margin for the new demos");
+  the margins that lift the novel terrain above grass on four pooled worlds in a first draw (6, 8,
+  12; margin 4 left it 0.5 below grass, margin 1 level with brick), then the one whose fine-tuned
+  planner spends least time on it where it beats the initial planner and segmentation on both
+  closed-loop worlds (docs/preferences.md, "A wider margin for the new demos");
 - planner.weight_preference 8 (with the evaluation's 6 m carrot), chosen on the validation worlds (campus
   and park seed 4242, texture seed 3, and their lap) among 8 and 16 x carrots 2, 4, 6 with a run of this
   config's training before 4000-step phases (not swept again since): the fewest interventions
