@@ -13,9 +13,11 @@ training demos replayed when `eval.adapt_replay`), and scores pure-class patches
 worlds the training never saw: the **validation** worlds (`--validation-seeds`, 4242 unless told,
 held-out texture seed, their patches pooled; choose settings here) and the evaluation world
 (`eval.world_seed`; report only). Per variant and world:
-the mean learned cost per class, Kendall tau of the known classes against --run, and how much more
-the novel terrain costs than the dearest sidewalk class and than grass (the ways round it). Terrain labels are
-read only to group the scores. Writes OUT/finetune.json and prints a table.
+the mean learned cost per class, Kendall tau of the known classes against --run and against the
+demonstrator's hidden order, the pairs the fine-tune reordered (towards the hidden order: corrected;
+away: forgotten), and how much more the novel terrain costs than the dearest sidewalk class and than
+grass (the ways round it). Terrain labels and hidden costs are read only to score, never to train.
+Writes OUT/finetune.json and prints a table.
 """
 
 from __future__ import annotations
@@ -30,9 +32,6 @@ import numpy as np
 
 REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
-
-SIDEWALKS = ("pavers", "concrete", "brick")
-
 
 def class_costs(run_dir: Path, probes: dict) -> dict[str, dict[str, float]]:
     """{world: {class: mean learned cost}} of each probe world's pure-class patches."""
@@ -58,20 +57,18 @@ def pooled_probe(config, worlds: list, settings) -> tuple:
     return worlds[0], np.concatenate(patches), np.concatenate(labels)
 
 
-def compare(costs: dict, before: dict) -> dict:
-    """Per world: tau of the known classes against `before`, and whether novel > every sidewalk."""
-    from sim.eval.quality import kendall_tau
+def compare(costs: dict, before: dict, probes: dict) -> dict:
+    """Per world: `sim.eval.quality.fine_tune_order` of `costs` against `before` (tau of the known
+    classes against before and against the hidden order, the pairs reordered, the novel terrain's
+    margins)."""
+    from sim.eval.quality import fine_tune_order
     from sim.world.worlds import NOVEL_CLASS
 
     out = {}
-    for world, c in costs.items():
-        known = [k for k in c if k != NOVEL_CLASS and k in before[world]]
-        dearest_sidewalk = max(c[k] for k in SIDEWALKS if k in c)
-        out[world] = {"costs": c, "tau_known_vs_before": kendall_tau([c[k] for k in known],
-                                                                     [before[world][k] for k in known]),
-                      "novel_above_sidewalks": bool(c[NOVEL_CLASS] > dearest_sidewalk),
-                      "novel_over_dearest_sidewalk": c[NOVEL_CLASS] - dearest_sidewalk,
-                      "novel_over_grass": c[NOVEL_CLASS] - c["grass"]}
+    for name, c in costs.items():
+        world = probes[name][0]
+        hidden = {n: float(world.class_costs[world.class_names.index(n)]) for n in c}
+        out[name] = {"costs": c, **fine_tune_order(before[name], c, hidden, NOVEL_CLASS)}
     return out
 
 
@@ -104,7 +101,7 @@ def main(argv=None) -> int:
     probes = {"validation": pooled_probe(config, validation, settings),
               "evaluation": pooled_probe(config, [eval_world(config, ev.adapt_world, ev.world_seed)], settings)}
     before = class_costs(args.run, probes)
-    result = {"before": compare(before, before)}
+    result = {"before": compare(before, before, probes)}
     for name, overrides in variants:
         cfg = apply_overrides(config, overrides)
         adapt, adapt_worlds, across = adaptation_demos(cfg)  # per variant: eval.adapt_across changes them
@@ -112,17 +109,18 @@ def main(argv=None) -> int:
         t = time.time()
         train(fine_tune_config(cfg), adapt, args.out / name, init_run=args.run,
               replay_demos=demos if cfg.eval.adapt_replay else (), is_free=checks)
-        result[name] = compare(class_costs(args.out / name, probes), before) | {"overrides": overrides,
+        result[name] = compare(class_costs(args.out / name, probes), before, probes) | {"overrides": overrides,
                                                                                 "demos_across_novel": across,
                                                                                 "wall_s": time.time() - t}
     print(f"{'variant':14s} {'world':10s} {'novel':>6s} {'brick':>6s} {'grass':>6s} {'tau':>5s} "
-          f"{'over sidewalks':>14s} {'over grass':>10s}")
+          f"{'over sidewalks':>14s} {'over grass':>10s}  reordered (toward the hidden order | away)")
     for name, r in result.items():
         for world in probes:
             w, c = r[world], r[world]["costs"]
             print(f"{name:14s} {world:10s} {c['novel']:6.2f} {c['brick']:6.2f} {c['grass']:6.2f} "
                   f"{w['tau_known_vs_before']:5.2f} {w['novel_over_dearest_sidewalk']:14.2f} "
-                  f"{w['novel_over_grass']:10.2f}")
+                  f"{w['novel_over_grass']:10.2f}  {', '.join(w['reordered']['toward']) or '-'} | "
+                  f"{', '.join(w['reordered']['away']) or '-'}")
     (args.out / "finetune.json").write_text(json.dumps(result, indent=2))
     return 0
 

@@ -41,6 +41,9 @@ def test_results_follow_the_schema(report):
     assert on_disk["adaptability"]["fine_tune"]["driving_s"] <= 60.0
     assert on_disk["adaptability"]["fine_tune"]["joint_steps"] == 20
     assert on_disk["adaptability"]["trajectories"]["count"] >= 1
+    fine_tune = on_disk["adaptability"]["class_costs"]
+    assert "novel" in fine_tune["after"] and set(fine_tune["before"]) == set(fine_tune["after"])
+    assert set(fine_tune["reordered"]) == {"toward", "away"} and -1 <= fine_tune["tau_known_vs_before"] <= 1
     assert set(on_disk["extended"]) == set(PLANNERS) == set(on_disk["park"])  # every planner, both CDFs
     for ext in on_disk["extended"].values():
         assert ext["goals"] == 4 and 0 <= ext["within_1m_fraction"] <= 1 and ext["length_m"] > 0
@@ -60,6 +63,7 @@ def test_report_and_figures_are_written(report):
     text = (out / "report.md").read_text()
     assert "Table 1" in text and "Kendall" in text and "with >= 100 patches (" in text and "Extended deployment" in text
     assert "What changed from the paper's protocol" in text and "How each planner was set up" in text
+    assert "What the fine-tune did to the learned costs" in text
     for name in ("campus_trajectories.png", "campus_costmap.png", "park_cdf.png", "adaptability.png",
                  "extended.png", "extended_cdf.png", "class_costs.png"):
         assert (out / name).stat().st_size > 10_000, name

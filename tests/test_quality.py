@@ -38,6 +38,39 @@ def test_class_order_ranks_every_class_and_the_frequent_ones_apart():
     assert np.isnan(quality.class_order(learned, hidden, patches, min_patches=1000)["kendall_tau_frequent"])
 
 
+@pytest.mark.parametrize("seed", range(4))
+def test_order_changes_count_the_discordant_pairs_and_split_them_by_the_hidden_order(seed):
+    rng = np.random.default_rng(seed)
+    names = [f"c{i}" for i in range(7)]
+    before, after, hidden = (dict(zip(names, rng.normal(size=7), strict=True)) for _ in range(3))
+    changes = quality.order_changes(before, after, hidden)
+    tau = kendalltau([before[n] for n in names], [after[n] for n in names]).statistic
+    pairs = len(names) * (len(names) - 1) // 2
+    assert len(changes["toward"]) + len(changes["away"]) == round(pairs * (1 - tau) / 2)
+    for kind, agrees in (("toward", True), ("away", False)):
+        for pair in changes[kind]:
+            cheap, dear = pair.split(" < ")
+            assert after[cheap] < after[dear] and before[cheap] > before[dear]
+            assert (hidden[cheap] < hidden[dear]) == agrees
+    assert quality.order_changes(before, hidden, hidden)["away"] == []  # learning the hidden order forgets nothing
+
+
+def test_fine_tune_order_tells_a_correction_from_forgetting():
+    hidden = {"pavers": 0.1, "concrete": 0.15, "brick": 0.25, "grass": 1.0, "novel": 3.0}
+    before = {"pavers": 0.7, "concrete": 0.6, "brick": 2.0, "grass": 3.0, "novel": 0.5}
+    corrected = {"pavers": 0.8, "concrete": 1.0, "brick": 1.9, "grass": 3.1, "novel": 2.5}
+    order = quality.fine_tune_order(before, corrected, hidden, "novel")
+    assert order["reordered"] == {"toward": ["pavers < concrete"], "away": []}
+    assert order["tau_known_vs_before"] == pytest.approx(2 / 3)  # one of six known pairs reordered
+    assert order["tau_known_vs_hidden_before"] == pytest.approx(2 / 3)
+    assert order["tau_known_vs_hidden_after"] == 1.0
+    assert order["novel_above_sidewalks"] and order["novel_over_dearest_sidewalk"] == pytest.approx(0.6)
+    assert order["novel_over_grass"] == pytest.approx(-0.6)
+    forgot = quality.fine_tune_order(before, corrected | {"brick": 3.5}, hidden, "novel")
+    assert forgot["reordered"] == {"toward": ["pavers < concrete"], "away": ["grass < brick"]}
+    assert not forgot["novel_above_sidewalks"]
+
+
 def test_knn_accuracy_matches_a_brute_force_vote():
     rng = np.random.default_rng(0)
     x = np.concatenate([rng.normal(c * 2.0, 1.0, (20, 3)) for c in range(3)])

@@ -6,6 +6,8 @@ hidden demonstrator costs) that training never sees.
   different-location pairs (lower is better; 1 means viewpoint changes look like new ground);
 - `kendall_tau`: rank agreement (tau-b, ties handled) of learned and hidden per-class costs;
 - `class_costs`: mean learned cost per class;
+- `fine_tune_order`: what a fine-tune did to the known classes' order (kept, corrected, forgot) and
+  how far it lifted the novel terrain;
 - `hybrid_between`: share of patches straddling two classes whose cost lies between the costs of
   their parts (a cost that interpolates, rather than jumps, at terrain borders);
 - plots: `plot_embedding` (2-D PCA scatter coloured by class), `plot_class_costs`.
@@ -13,6 +15,7 @@ hidden demonstrator costs) that training never sees.
 
 from __future__ import annotations
 
+import itertools
 import os
 from collections.abc import Sequence
 from pathlib import Path
@@ -90,6 +93,40 @@ def kendall_tau(x: Sequence[float], y: Sequence[float]) -> float:
     n1, n2 = np.sum(sx == 0), np.sum(sy == 0)
     denom = np.sqrt(float(n0 - n1) * float(n0 - n2))
     return float(np.sum(sx * sy) / denom) if denom > 0 else float("nan")
+
+
+SIDEWALKS = ("pavers", "concrete", "brick")
+
+
+def order_changes(before: dict, after: dict, hidden: dict) -> dict[str, list[str]]:
+    """The pairs of classes (keys of `before`, all in `after` and `hidden`; {class: cost}) that `after`
+    orders otherwise than `before`, each written "cheaper < dearer" as `after` has it: {"toward":
+    pairs `after` now orders as `hidden` does (corrected), "away": the others (forgotten)}."""
+    changes = {"toward": [], "away": []}
+    for a, b in itertools.combinations(before, 2):
+        now = np.sign(after[a] - after[b])
+        if now == np.sign(before[a] - before[b]):
+            continue
+        cheap, dear = (a, b) if after[a] < after[b] else (b, a)
+        changes["toward" if now == np.sign(hidden[a] - hidden[b]) else "away"].append(f"{cheap} < {dear}")
+    return changes
+
+
+def fine_tune_order(before: dict, after: dict, hidden: dict, novel: str) -> dict:
+    """A fine-tune's class costs on one world ({class: mean learned cost} before and after, the hidden
+    costs): Kendall tau of the known classes (all but `novel`) after against before and against the
+    hidden order before and after, the pairs it reordered (`order_changes`), and how much more the
+    novel terrain costs after than the dearest sidewalk and than grass (the ways round it)."""
+    known = [k for k in before if k != novel and k in after]
+    def tau(x, y):
+        return kendall_tau([x[k] for k in known], [y[k] for k in known])
+    dearest_sidewalk = max(after[k] for k in SIDEWALKS if k in after)
+    return {"tau_known_vs_before": tau(after, before), "tau_known_vs_hidden_before": tau(before, hidden),
+            "tau_known_vs_hidden_after": tau(after, hidden),
+            "reordered": order_changes({k: before[k] for k in known}, after, hidden),
+            "novel_above_sidewalks": bool(after[novel] > dearest_sidewalk),
+            "novel_over_dearest_sidewalk": after[novel] - dearest_sidewalk,
+            "novel_over_grass": after[novel] - after["grass"]}
 
 
 def hybrid_between(hybrid_costs: np.ndarray, parts: np.ndarray, per_class: dict[int, float],

@@ -14,9 +14,9 @@ from sim.demos.demonstrator import MIN_ACROSS_M
 from sim.eval.baselines import labelled_tiles
 from sim.eval.figures import pyplot, save_figure
 from sim.eval.protocol import choices, planner_setup, protocol_changes, sensor_line
-from sim.eval.quality import FREQUENT_PATCHES, class_order, plot_class_costs
+from sim.eval.quality import FREQUENT_PATCHES, class_order, fine_tune_order, plot_class_costs
 from sim.world.render import base_from_camera_of, camera_rays, render_rays
-from sim.world.worlds import World, cost_at, world_bounds, world_image
+from sim.world.worlds import NOVEL_CLASS, World, cost_at, world_bounds, world_image
 from vrlpap_jax.geometry import base_to_world
 from vrlpap_jax.io.atomic import atomic_write_text
 from vrlpap_jax.projection import tile_frame
@@ -130,12 +130,16 @@ def plot_cost_maps(path: Path, world: World, learned: np.ndarray, title: str) ->
     return _save(fig, path)
 
 
-def per_class_costs(world: World, camera, base_from_camera, tiles, cost_fn, params, poses: np.ndarray):
-    """Mean learned cost of pure-class patches per class name, from frames rendered at `poses`."""
+def labelled_survey(world: World, camera, base_from_camera, tiles, poses: np.ndarray):
+    """Pure-class patches (N, S, S, 3) and class ids (N,) of the frames rendered at `poses`."""
     rays = camera_rays(camera, jnp.asarray(base_from_camera))
     render = jax.jit(lambda p: render_rays(rays, world, p))
     frames = np.stack([np.asarray(render(jnp.asarray(p))) for p in poses])
-    patches, labels = labelled_tiles(camera, frames, poses, world, tiles.centres(), tiles.patch)
+    return labelled_tiles(camera, frames, poses, world, tiles.centres(), tiles.patch)
+
+
+def mean_cost_per_class(world: World, patches: np.ndarray, labels: np.ndarray, cost_fn, params):
+    """({class name: mean learned cost}, {class name: patches}) of labelled patches."""
     costs = np.asarray(jax.jit(cost_fn)(params, jnp.asarray(patches)))
     return {world.class_names[c]: float(costs[labels == c].mean()) for c in np.unique(labels)}, \
         {world.class_names[c]: int(np.sum(labels == c)) for c in np.unique(labels)}
@@ -186,7 +190,8 @@ def _class_costs(out: Path, config, ctx: dict, figs: dict) -> dict:
     poses = survey_poses(campus, 3.0)
     learned = learned_cost_map(campus, camera, T, tiles, run.cost, run.params, poses)
     figs["costmap"] = plot_cost_maps(out / "campus_costmap.png", campus, learned, "VRL-PAP")
-    class_cost, class_count = per_class_costs(campus, camera, T, tiles, run.cost, run.params, poses[::7])
+    class_cost, class_count = mean_cost_per_class(campus, *labelled_survey(campus, camera, T, tiles, poses[::7]),
+                                                  run.cost, run.params)
     hidden = {n: float(np.asarray(campus.class_costs)[campus.class_names.index(n)]) for n in class_cost}
     names = list(class_cost)
     order = class_order(class_cost, hidden, class_count)
@@ -196,6 +201,22 @@ def _class_costs(out: Path, config, ctx: dict, figs: dict) -> dict:
                      out / "class_costs.png", names, f"per-class costs, Kendall tau = {tau:.2f}")
     figs["class_costs"] = "class_costs.png"
     return {"learned": class_cost, "hidden": hidden, "patches": class_count, **order}
+
+
+def _fine_tune_costs(config, ctx: dict) -> dict:
+    """Per-class costs of the novel-terrain world before (the trained run) and after the fine-tune (the
+    augmented run), from one set of survey patches, and what the fine-tune did to the order
+    (`sim.eval.quality.fine_tune_order`)."""
+    from vrlpap_jax.calibration import calibration_from_config
+
+    world = ctx["adapt"][0]
+    T = base_from_camera_of(calibration_from_config(config.camera))
+    patches, labels = labelled_survey(world, ctx["camera"], T, ctx["tiles"], survey_poses(world, 3.0)[::7])
+    before, count = mean_cost_per_class(world, patches, labels, ctx["vrlpap_run"].cost, ctx["vrlpap_run"].params)
+    after, _ = mean_cost_per_class(world, patches, labels, ctx["augmented_run"].cost, ctx["augmented_run"].params)
+    hidden = {n: float(np.asarray(world.class_costs)[world.class_names.index(n)]) for n in before}
+    return {"before": before, "after": after, "hidden": hidden, "patches": count,
+            **fine_tune_order(before, after, hidden, NOVEL_CLASS)}
 
 
 def _trials_line(config) -> str:
@@ -282,7 +303,21 @@ def _adapt_lines(results: dict, figs: dict) -> list[str]:
         lines.append(f"| {name} | {_pm(r, 'hausdorff_m')} | {_pm(r, 'hausdorff_max_m')} | "
                      f"{_pm(r, 'off_path_s', '{:.1f}')} | {_pm(r, 'novel_s', '{:.1f}')} | "
                      f"{_pm(r, 'interventions', '{:.1f}')} |")
-    return [*lines, "", f"![adaptability]({figs['adapt']})", ""]
+    return [*lines, "", f"![adaptability]({figs['adapt']})", "", *_fine_tune_cost_lines(a["class_costs"])]
+
+
+def _fine_tune_cost_lines(c: dict) -> list[str]:
+    reordered = c["reordered"]
+    lines = ["What the fine-tune did to the learned costs, on pure-class patches of the novel-terrain world: "
+             f"Kendall τ of the known classes after against before {c['tau_known_vs_before']:.2f}; against the "
+             f"hidden order {c['tau_known_vs_hidden_before']:.2f} before, {c['tau_known_vs_hidden_after']:.2f} after. "
+             f"Pairs it reordered towards the hidden order: {', '.join(reordered['toward']) or 'none'}; away from "
+             f"it: {', '.join(reordered['away']) or 'none'}. The novel terrain costs "
+             f"{c['novel_over_dearest_sidewalk']:+.2f} over the dearest sidewalk and {c['novel_over_grass']:+.2f} "
+             "over grass.\n", "| class | before | after | hidden cost | patches |", "|---|---|---|---|---|"]
+    for n in sorted(c["after"], key=lambda n: c["hidden"][n]):
+        lines.append(f"| {n} | {c['before'][n]:.3f} | {c['after'][n]:.3f} | {c['hidden'][n]:.2f} | {c['patches'][n]} |")
+    return [*lines, ""]
 
 
 def _extended_lines(results: dict, figs: dict) -> list[str]:
@@ -314,6 +349,7 @@ def write_report(out: Path, config, results: dict, ctx: dict) -> Path:
     """Figures and report.md into `out` (results.json is written by the caller)."""
     figs = _figures(out, ctx)
     results["class_costs"] = _class_costs(out, config, ctx, figs)
+    results["adaptability"]["class_costs"] = _fine_tune_costs(config, ctx)
     lines = ["# VRL-PAP in simulation: evaluation report\n",
              f"Commit `{results['commit']}`, config `{config.eval}` (resolved config: `config.json`), devices "
              f"{results['devices']}. Total wall time {results['timings_s']['total_s'] / 60:.1f} min.\n",
