@@ -68,42 +68,24 @@ def summary_row(experiment: str, runs: list[dict], rows: list[dict]) -> dict:
 def main(argv=None) -> int:
     args = parse_arguments(argv)
 
-    import jax
-    import jax.numpy as jnp
-
     from sim.config import load_experiment_config
     from sim.eval.episode import closed_loop_config, concat_inputs
     from sim.eval.evaluation import (
         Contender,
-        cost_statistics,
         driving_experiment,
-        eval_world,
         make_bench,
         run_batch,
         task_guides,
         task_inputs,
         trial_metrics,
     )
-    from sim.eval.report import survey_poses
-    from sim.world.render import base_from_camera_of, camera_rays, render_rays
-    from vrlpap_jax.calibration import calibration_from_config
     from vrlpap_jax.inference import load_run
-    from vrlpap_jax.projection import tile_frame
 
     overrides = [f"eval.texture_seed={args.texture_seed}", *args.set]
     config = closed_loop_config(load_experiment_config(args.config, overrides))
     bench = make_bench(config, args.out)
-    calibration = calibration_from_config(config.camera)
-
-    held_out = eval_world(config, "campus", args.world_seed)
-    rays = camera_rays(bench.camera, jnp.asarray(base_from_camera_of(calibration)))
-    tile = jax.jit(lambda pose: tile_frame(bench.camera, render_rays(rays, held_out, pose), config.tiles))
-    tiles = []
-    for pose in survey_poses(held_out, 3.0)[::7]:
-        t = tile(jnp.asarray(pose))
-        tiles.append(np.asarray(t.patches)[np.asarray(t.validity) >= config.tiles.patch.min_validity])
     run = load_run(args.run)
-    stats = cost_statistics(run.cost, run.params, np.concatenate(tiles))
+    stats = validation_calibration(config, run, args.world_seed)
 
     groups = planner_groups(args, config, bench.camera, run, stats)
     summary, tracks, t0 = [], {}, time.time()
@@ -137,6 +119,30 @@ def main(argv=None) -> int:
             if args.save_trajectories:
                 np.savez_compressed(args.out / "trajectories.npz", **tracks)
     return 0
+
+
+def validation_calibration(config, run, world_seed: int) -> dict:
+    """`cost_statistics` of a trained run over valid tile patches of the campus of `world_seed` (a run
+    folder does not keep the training demos' tiles, which the main job calibrates on)."""
+    import jax
+    import jax.numpy as jnp
+
+    from sim.eval.evaluation import cost_statistics, eval_world
+    from sim.eval.report import survey_poses
+    from sim.world.render import base_from_camera_of, camera_rays, render_rays
+    from vrlpap_jax.calibration import calibration_from_config
+    from vrlpap_jax.projection import tile_frame
+
+    calibration = calibration_from_config(config.camera)
+    camera = calibration.camera()
+    campus = eval_world(config, "campus", world_seed)
+    rays = camera_rays(camera, jnp.asarray(base_from_camera_of(calibration)))
+    tile = jax.jit(lambda pose: tile_frame(camera, render_rays(rays, campus, pose), config.tiles))
+    tiles = []
+    for pose in survey_poses(campus, 3.0)[::7]:
+        t = tile(jnp.asarray(pose))
+        tiles.append(np.asarray(t.patches)[np.asarray(t.validity) >= config.tiles.patch.min_validity])
+    return cost_statistics(run.cost, run.params, np.concatenate(tiles))
 
 
 def trial_tracks(prefix: str, tasks, trials: int, runs: list[dict], guides: list[np.ndarray]) -> dict:

@@ -1,5 +1,7 @@
 """Evaluation metrics against SciPy and hand-worked cases."""
 
+import itertools
+
 import numpy as np
 import pytest
 from hypothesis import given, settings
@@ -16,6 +18,8 @@ from sim.eval.metrics import (
     driven_metrics,
     driven_off_path_seconds,
     hausdorff,
+    lap_legs,
+    leg_comparison,
     off_path_seconds,
     point_to_polyline_distance,
     split_at_carries,
@@ -162,3 +166,24 @@ def test_driven_hausdorff_matches_scipy_on_dense_pieces(points, reference, seed)
     tol = DENSE_TOL_M + REFERENCE_SPACING_M / 2  # h(reference, pieces) samples the reference this often
     assert abs(ours["hausdorff_max_m"] - max(forward, backward)) <= tol
     assert abs(ours["hausdorff_m"] - (forward + backward)) <= 2 * tol
+
+
+def test_a_lap_is_cut_at_its_stops_and_each_leg_scored():
+    from sim.demos.demonstrator import CostGrid, path_cost
+
+    corners = np.array([[2.0, 2.0], [18.0, 2.0], [18.0, 18.0], [2.0, 18.0], [2.0, 2.0]])
+    lap = np.concatenate([np.linspace(a, b, 81)[:-1] for a, b in itertools.pairwise(corners)] + [corners[-1:]])
+    legs = lap_legs(lap, list(corners))
+    assert len(legs) == 4
+    for leg, (a, b) in zip(legs, itertools.pairwise(corners), strict=True):
+        np.testing.assert_allclose(leg[[0, -1]], [a, b])
+    cost = np.ones((40, 40))
+    cost[:, 20:] = 2.0  # x >= 10 m costs twice as much per metre
+    zeros = np.zeros(cost.shape)
+    grid = CostGrid(cost, zeros.astype(bool), np.zeros(2), 0.5, zeros.astype(bool), zeros)
+    inside = [legs[0] + [0.0, 2.0], *legs[1:]]  # leg 1 driven 2 m inside, on the same two costs
+    rows = leg_comparison(inside, legs, lambda points: path_cost(grid, points))
+    assert [r["leg"] for r in rows] == [1, 2, 3, 4]
+    assert [round(r["reference_cost"], 6) for r in rows] == [24.0, 32.0, 24.0, 16.0]  # 8 m + 8 m x 2, ...
+    assert rows[0]["farthest_m"] == pytest.approx(2.0) and rows[0]["route_dearer"] == pytest.approx(0.0)
+    assert all(r["farthest_m"] == 0.0 and r["route_dearer"] == 0.0 for r in rows[1:])

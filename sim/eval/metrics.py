@@ -17,9 +17,15 @@ within x m and off-path seconds over those pieces, so a carry can never lend a p
 stretch of reference it skipped. Point samples for the CDF are taken every `spacing_m` along each
 piece (the share is "of the distance driven", as in the paper's extended run), so neither a
 robot standing still nor the carried jump adds samples.
+
+`lap_legs` and `leg_comparison` cut a run's reference at its goals and compare a route with it leg by
+leg under a given cost (`bench.route_ceiling`: how near the person's own cost a far-off route is).
 """
 
 from __future__ import annotations
+
+import itertools
+from collections.abc import Callable, Sequence
 
 import numpy as np
 
@@ -163,3 +169,28 @@ def summarize_metrics(rows: list[dict], keys: tuple[str, ...]) -> dict[str, dict
         out[k] = {"mean": float(v.mean()) if v.size else float("nan"),
                   "std": float(v.std()) if v.size else float("nan")}
     return out
+
+
+def lap_legs(reference: np.ndarray, stops: Sequence[np.ndarray]) -> list[np.ndarray]:
+    """The reference (M, 2) of a run through `stops` (start, goals...) cut at its vertex nearest each
+    intermediate stop, in order: each cut is searched after the previous one, so a lap whose last goal
+    is its start is cut there and not at its first vertex."""
+    cuts = [0]
+    for stop in stops[1:-1]:
+        cuts.append(cuts[-1] + int(np.argmin(np.linalg.norm(reference[cuts[-1]:] - stop, axis=1))))
+    cuts.append(len(reference) - 1)
+    return [reference[a:b + 1] for a, b in itertools.pairwise(cuts)]
+
+
+def leg_comparison(route_legs: Sequence[np.ndarray], reference_legs: Sequence[np.ndarray],
+                   cost_of: Callable[[np.ndarray], float]) -> list[dict]:
+    """Per leg (1, 2, ...): `cost_of` the route's leg and of the reference's, how much dearer the route
+    is (a fraction), and the route's farthest point from the reference leg (m): two ways within a few
+    per cent of each other's cost that lie metres apart are a near-tie, not a preference."""
+    rows = []
+    for i, (leg, ref) in enumerate(zip(route_legs, reference_legs, strict=True)):
+        route_cost, ref_cost = float(cost_of(leg)), float(cost_of(ref))
+        rows.append({"leg": i + 1, "route_cost": route_cost, "reference_cost": ref_cost,
+                     "route_dearer": route_cost / ref_cost - 1.0,
+                     "farthest_m": float(point_to_polyline_distance(leg, ref).max())})
+    return rows
