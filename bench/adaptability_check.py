@@ -62,11 +62,13 @@ def main(argv=None) -> int:
     results = {}
     print(f"{'variant':12s} {'world':>6s} {'planner':14s} " + " ".join(f"{m:>20s}" for m in METRICS))
     for name, overrides in variants:
+        variant = dataclasses.replace(bench, config=ev.closed_loop_config(apply_overrides(config, overrides)),
+                                      out=args.out / name)
+        variant.out.mkdir(parents=True, exist_ok=True)
+        tuned = ev.fine_tune(variant, trained)  # the fine-tune does not depend on the world it is driven in
         for seed in seeds:
             cfg = ev.closed_loop_config(apply_overrides(config, [*overrides, f"eval.world_seed={seed}"]))
-            (args.out / f"{name}_{seed}").mkdir(parents=True, exist_ok=True)
-            metrics = ev.adaptability(dataclasses.replace(bench, config=cfg, out=args.out / f"{name}_{seed}"),
-                                      trained)["metrics"]
+            metrics = ev.adaptability(dataclasses.replace(variant, config=cfg), trained, tuned)["metrics"]
             results.setdefault(name, {})[seed] = metrics | {"overrides": [*args.overrides, *overrides]}
             for planner in ("initial", "augmented", "segmentation"):
                 r = metrics[planner]

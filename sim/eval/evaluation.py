@@ -617,28 +617,48 @@ def adaptability_tasks(world: World, config) -> tuple[list[Task], bool]:
         return evaluation_tasks(world, config, ev.adapt_trajectories, ev.world_seed + 2, ev.trajectory_s), False
 
 
-def adaptability(bench: Bench, trained: Trained) -> dict:
-    """Step 5: fine-tune VRL-PAP on a few demos of a world with a novel terrain; the initial and the
-    augmented planner and segmentation across it."""
+def fine_tune(bench: Bench, trained: Trained) -> dict:
+    """Step 5, first half: VRL-PAP fine-tuned on a few demos of a world with a novel terrain
+    (`adaptation_demos`, `fine_tune_config`, the training demos replayed where eval.adapt_replay), into
+    OUT/run_vrlpap_augmented. {"run", "calibration": its cost statistics, "metrics": how it was tuned}."""
     from vrlpap_jax.inference import load_run
     from vrlpap_jax.training import train
 
     config, ev = bench.config, bench.config.eval
     log(f"adaptability: {ev.adapt_demos} demos of <= {ev.adapt_demo_s:g} s in {ev.adapt_world}, fine-tuning")
-    novel_world = eval_world(config, ev.adapt_world, ev.world_seed)
     adapt_demos, adapt_worlds, demos_across = adaptation_demos(config)
     t = time.time()
-    tune = fine_tune_config(config)
     replay = trained.demos if ev.adapt_replay else ()
-    train(tune, adapt_demos, bench.out / "run_vrlpap_augmented", init_run=trained.run_dir, replay_demos=replay,
-          is_free=demo_obstacle_checks([*adapt_demos, *replay], {**adapt_worlds, **trained.worlds}))
-    augmented_run = load_run(bench.out / "run_vrlpap_augmented")
+    is_free = demo_obstacle_checks([*adapt_demos, *replay], {**adapt_worlds, **trained.worlds})
+    train(fine_tune_config(config), adapt_demos, bench.out / "run_vrlpap_augmented", init_run=trained.run_dir,
+          replay_demos=replay, is_free=is_free)
+    run = load_run(bench.out / "run_vrlpap_augmented")
     bench.timings["fine_tune_s"] = time.time() - t
+    metrics = {"demos": len(adapt_demos), "demos_across_novel": demos_across,
+               "driving_s": float(sum(d.duration_s for d in adapt_demos)),
+               "wall_s": bench.timings["fine_tune_s"], "vis_steps": ev.adapt_steps,
+               "cost_steps": ev.adapt_cost_steps, "joint_steps": ev.adapt_joint_steps,
+               "replayed_demos": len(replay),
+               "replay_share": config.train.replay_share if replay else 0.0,
+               "anchor_weight": config.train.anchor_weight if replay else 0.0,
+               "margin_cost": config.train.margin_cost,
+               "new_margin_cost": config.train.new_margin_cost if replay else 0.0}
+    return {"run": run, "calibration": cost_statistics(run.cost, run.params, trained.training_tiles),
+            "metrics": metrics}
+
+
+def adaptability(bench: Bench, trained: Trained, tuned: dict | None = None) -> dict:
+    """Step 5: the initial and the augmented planner (VRL-PAP after `fine_tune`; `tuned`: its result,
+    when several worlds share one fine-tune) and segmentation across the novel terrain of the
+    campus-novel world of eval.world_seed."""
+    config, ev = bench.config, bench.config.eval
+    tuned = fine_tune(bench, trained) if tuned is None else tuned
+    novel_world = eval_world(config, ev.adapt_world, ev.world_seed)
     tasks, across = adaptability_tasks(novel_world, config)
-    stats = cost_statistics(augmented_run.cost, augmented_run.params, trained.training_tiles)
+    stats = tuned["calibration"]
     vrlpap = trained.planners["vrlpap"]
     planners = {"initial": vrlpap,
-                "augmented": Contender("augmented", vrlpap.planner, {"model": augmented_run.params, **stats},
+                "augmented": Contender("augmented", vrlpap.planner, {"model": tuned["run"].params, **stats},
                                        carrot_m=vrlpap.carrot_m, calibration=stats),
                 "segmentation": trained.planners["segmentation"]}
     metrics, runs = {}, {}
@@ -648,17 +668,9 @@ def adaptability(bench: Bench, trained: Trained) -> dict:
         runs[name] = res
         rows = [trial_metrics(r[0], t, novel_world, ev.within_m) for r, t in zip(res, tasks, strict=True)]
         metrics[name] = mean_std(rows, (*TABLE_METRICS, "novel_s", "reached"))
-    metrics["fine_tune"] = {"demos": len(adapt_demos), "demos_across_novel": demos_across,
-                            "driving_s": float(sum(d.duration_s for d in adapt_demos)),
-                            "wall_s": bench.timings["fine_tune_s"], "vis_steps": ev.adapt_steps,
-                            "cost_steps": ev.adapt_cost_steps, "joint_steps": ev.adapt_joint_steps,
-                            "replayed_demos": len(replay),
-                            "replay_share": config.train.replay_share if replay else 0.0,
-                            "anchor_weight": config.train.anchor_weight if replay else 0.0,
-                            "margin_cost": config.train.margin_cost,
-                            "new_margin_cost": config.train.new_margin_cost if replay else 0.0}
+    metrics["fine_tune"] = tuned["metrics"]
     metrics["trajectories"] = {"count": len(tasks), "across_novel": across}
-    return {"world": novel_world, "tasks": tasks, "runs": runs, "metrics": metrics, "run": augmented_run,
+    return {"world": novel_world, "tasks": tasks, "runs": runs, "metrics": metrics, "run": tuned["run"],
             "calibration": stats}
 
 
