@@ -62,13 +62,13 @@ def compare(costs: dict, before: dict, probes: dict) -> dict:
     classes against before and against the hidden order, the pairs reordered, the novel terrain's
     margins)."""
     from sim.eval.quality import fine_tune_order
+    from sim.eval.report import hidden_costs
     from sim.world.worlds import NOVEL_CLASS
 
     out = {}
     for name, c in costs.items():
         world = probes[name][0]
-        hidden = {n: float(world.class_costs[world.class_names.index(n)]) for n in c}
-        out[name] = {"costs": c, **fine_tune_order(before[name], c, hidden, NOVEL_CLASS)}
+        out[name] = {"costs": c, **fine_tune_order(before[name], c, hidden_costs(world, c), NOVEL_CLASS)}
     return out
 
 

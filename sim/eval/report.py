@@ -192,7 +192,7 @@ def _class_costs(out: Path, config, ctx: dict, figs: dict) -> dict:
     figs["costmap"] = plot_cost_maps(out / "campus_costmap.png", campus, learned, "VRL-PAP")
     class_cost, class_count = mean_cost_per_class(campus, *labelled_survey(campus, camera, T, tiles, poses[::7]),
                                                   run.cost, run.params)
-    hidden = {n: float(np.asarray(campus.class_costs)[campus.class_names.index(n)]) for n in class_cost}
+    hidden = hidden_costs(campus, class_cost)
     names = list(class_cost)
     order = class_order(class_cost, hidden, class_count)
     tau = order["kendall_tau"]
@@ -201,6 +201,11 @@ def _class_costs(out: Path, config, ctx: dict, figs: dict) -> dict:
                      out / "class_costs.png", names, f"per-class costs, Kendall tau = {tau:.2f}")
     figs["class_costs"] = "class_costs.png"
     return {"learned": class_cost, "hidden": hidden, "patches": class_count, **order}
+
+
+def hidden_costs(world: World, names) -> dict[str, float]:
+    """{class name: the demonstrator's hidden cost per metre} of the named classes of `world`."""
+    return {n: float(np.asarray(world.class_costs)[world.class_names.index(n)]) for n in names}
 
 
 def _fine_tune_costs(config, ctx: dict) -> dict:
@@ -214,7 +219,7 @@ def _fine_tune_costs(config, ctx: dict) -> dict:
     patches, labels = labelled_survey(world, ctx["camera"], T, ctx["tiles"], survey_poses(world, 3.0)[::7])
     before, count = mean_cost_per_class(world, patches, labels, ctx["vrlpap_run"].cost, ctx["vrlpap_run"].params)
     after, _ = mean_cost_per_class(world, patches, labels, ctx["augmented_run"].cost, ctx["augmented_run"].params)
-    hidden = {n: float(np.asarray(world.class_costs)[world.class_names.index(n)]) for n in before}
+    hidden = hidden_costs(world, before)
     return {"before": before, "after": after, "hidden": hidden, "patches": count,
             **fine_tune_order(before, after, hidden, NOVEL_CLASS)}
 
