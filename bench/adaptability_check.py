@@ -40,6 +40,9 @@ def main(argv=None) -> int:
     p.add_argument("--world-seeds", default="", help="comma-separated eval.world_seed values (default: the config's)")
     p.add_argument("--variant", action="append", default=[], metavar="'NAME: FIELD=VALUE ...'",
                    help="overrides of one run (repeatable; default: one run, 'main:')")
+    p.add_argument("--augmented-only", action="store_true",
+                   help="drive only the fine-tuned planner (variants that change the fine-tune alone leave the "
+                        "initial planner and segmentation as they are: drive those once, in another run)")
     args = p.parse_args(argv)
 
     from sim.config import load_experiment_config
@@ -57,6 +60,7 @@ def main(argv=None) -> int:
     config = load_experiment_config(args.config, args.overrides)
     seeds = [int(s) for s in args.world_seeds.split(",") if s.strip()] or [config.eval.world_seed]
     variants = [parse_variant(v) for v in args.variant] or [("main", [])]
+    drive = ("augmented",) if args.augmented_only else ev.ADAPT_PLANNERS
     bench = ev.make_bench(ev.closed_loop_config(config), args.out)
     trained = ev.train_contenders(bench, trained_run=args.main / "run_vrlpap")
     results = {}
@@ -68,9 +72,9 @@ def main(argv=None) -> int:
         tuned = ev.fine_tune(variant, trained)  # the fine-tune does not depend on the world it is driven in
         for seed in seeds:
             cfg = ev.closed_loop_config(apply_overrides(config, [*overrides, f"eval.world_seed={seed}"]))
-            metrics = ev.adaptability(dataclasses.replace(variant, config=cfg), trained, tuned)["metrics"]
+            metrics = ev.adaptability(dataclasses.replace(variant, config=cfg), trained, tuned, drive)["metrics"]
             results.setdefault(name, {})[seed] = metrics | {"overrides": [*args.overrides, *overrides]}
-            for planner in ("initial", "augmented", "segmentation"):
+            for planner in drive:
                 r = metrics[planner]
                 print(f"{name:12s} {seed:6d} {planner:14s} "
                       + " ".join(f"{r[m]:11.2f} ± {r[m + '_std']:6.2f}" for m in METRICS), flush=True)

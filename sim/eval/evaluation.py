@@ -647,10 +647,14 @@ def fine_tune(bench: Bench, trained: Trained) -> dict:
             "metrics": metrics}
 
 
-def adaptability(bench: Bench, trained: Trained, tuned: dict | None = None) -> dict:
+ADAPT_PLANNERS = ("initial", "augmented", "segmentation")
+
+
+def adaptability(bench: Bench, trained: Trained, tuned: dict | None = None,
+                 drive: tuple[str, ...] = ADAPT_PLANNERS) -> dict:
     """Step 5: the initial and the augmented planner (VRL-PAP after `fine_tune`; `tuned`: its result,
     when several worlds share one fine-tune) and segmentation across the novel terrain of the
-    campus-novel world of eval.world_seed."""
+    campus-novel world of eval.world_seed (`drive`: those of the three to run)."""
     config, ev = bench.config, bench.config.eval
     tuned = fine_tune(bench, trained) if tuned is None else tuned
     novel_world = eval_world(config, ev.adapt_world, ev.world_seed)
@@ -662,7 +666,8 @@ def adaptability(bench: Bench, trained: Trained, tuned: dict | None = None) -> d
                                        carrot_m=vrlpap.carrot_m, calibration=stats),
                 "segmentation": trained.planners["segmentation"]}
     metrics, runs = {}, {}
-    for name, contender in planners.items():
+    for name in drive:
+        contender = planners[name]
         log(f"adaptability: {name}")
         res = run_tasks(bench, novel_world, contender, tasks, 1, ev.trajectory_s, bench.keys["adapt"])
         runs[name] = res
