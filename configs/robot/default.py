@@ -27,12 +27,14 @@ configs/robot/full.py, for a GPU. What is smaller here and why:
   ground with weight 2 and, in a joint phase, hold the route pairs' and never-driven views' embeddings
   fixed (a joint step 2.4x cheaper on the CPU): chosen with the main job's fine-tune on the validation
   campus-novel worlds (docs/preferences.md, "A cheaper joint phase"; without a joint phase, weight 1
-  had been chosen among 0, 1, 4, 16); the new demos' triplets are ranked with a margin of 6
-  (train.new_margin_cost; the replayed ones keep 1): among 4, 6, 8 and 12 on validation worlds,
-  the margins that lift the novel terrain above grass on four pooled worlds in a first draw (6, 8,
-  12; margin 4 left it 0.5 below grass, margin 1 level with brick), then the one whose fine-tuned
-  planner spends least time on it where it beats the initial planner and segmentation on both
-  closed-loop worlds (docs/preferences.md, "A wider margin for the new demos");
+  had been chosen among 0, 1, 4, 16); the new demos' triplets are ranked with a margin of 12
+  (train.new_margin_cost; the replayed ones keep 1): of 6, 12 and 24 on six closed-loop validation
+  worlds, all three less time on the novel terrain in sum than the initial planner and
+  segmentation (8.05-8.15 s against 14.25 and 15.15 s); 24 drops the known order on the pooled
+  validation worlds (tau against the trained run 0.71, flowers below grass) and 6 leaves the novel
+  terrain level with grass there (-0.01), 12 keeps the order (0.86, only corrections) with it 0.87
+  above grass and the least sum of the two (docs/preferences.md, "The margin on six validation
+  worlds"; before: 6, chosen on two worlds in "A wider margin for the new demos");
 - planner.weight_preference 8 (with the evaluation's 6 m carrot), chosen on the validation worlds (campus
   and park seed 4242, texture seed 3, and their lap) among 8 and 16 x carrots 2, 4, 6 with a run of this
   config's training before 4000-step phases (not swept again since): the fewest interventions
@@ -61,7 +63,7 @@ def get_config() -> RobotConfig:
         planner=PlannerConfig(samples_per_arc=40, weight_preference=8.0),
         triplets=TripletConfig(route_pairs_per_demo=200, route_mirrors=True),
         train=TrainConfig(batch_size=128, vis_steps=4000, cost_steps=4000, progress=False, route_weight=4.0,
-                          undriven_weight=1.0, anchor_weight=2.0, new_margin_cost=6.0, joint_route_gradients=False,
+                          undriven_weight=1.0, anchor_weight=2.0, new_margin_cost=12.0, joint_route_gradients=False,
                           balance=BalanceConfig(clusters=8, power=0.5, undriven_rule="embedding",
                                                 undriven_max_share=0.1)),
     )
