@@ -42,7 +42,7 @@ def test_results_follow_the_schema(report):
     assert on_disk["adaptability"]["fine_tune"]["joint_steps"] == 20
     assert on_disk["adaptability"]["trajectories"]["count"] >= 1
     fine_tune = on_disk["adaptability"]["class_costs"]
-    assert "novel" in fine_tune["after"] and set(fine_tune["before"]) == set(fine_tune["after"])
+    assert set(fine_tune["before"]) == set(fine_tune["after"]) == set(fine_tune["hidden"])
     assert set(fine_tune["reordered"]) == {"toward", "away"} and -1 <= fine_tune["tau_known_vs_before"] <= 1
     assert set(on_disk["extended"]) == set(PLANNERS) == set(on_disk["park"])  # every planner, both CDFs
     for ext in on_disk["extended"].values():

@@ -69,6 +69,8 @@ def test_fine_tune_order_tells_a_correction_from_forgetting():
     forgot = quality.fine_tune_order(before, corrected | {"brick": 3.5}, hidden, "novel")
     assert forgot["reordered"] == {"toward": ["pavers < concrete"], "away": ["grass < brick"]}
     assert not forgot["novel_above_sidewalks"]
+    unseen = quality.fine_tune_order(before, {k: v for k, v in corrected.items() if k != "novel"}, hidden, "novel")
+    assert np.isnan(unseen["novel_over_grass"]) and not unseen["novel_above_sidewalks"]  # the probe saw no gravel
 
 
 def test_knn_accuracy_matches_a_brute_force_vote():

@@ -116,17 +116,20 @@ def fine_tune_order(before: dict, after: dict, hidden: dict, novel: str) -> dict
     """A fine-tune's class costs on one world ({class: mean learned cost} before and after, the hidden
     costs): Kendall tau of the known classes (all but `novel`) after against before and against the
     hidden order before and after, the pairs it reordered (`order_changes`), and how much more the
-    novel terrain costs after than the dearest sidewalk and than grass (the ways round it)."""
+    novel terrain costs after than the dearest sidewalk and than grass (the ways round it; nan where the
+    probe saw no patch of them)."""
     known = [k for k in before if k != novel and k in after]
     def tau(x, y):
-        return kendall_tau([x[k] for k in known], [y[k] for k in known])
-    dearest_sidewalk = max(after[k] for k in SIDEWALKS if k in after)
+        return kendall_tau([x[k] for k in known], [y[k] for k in known]) if len(known) > 1 else float("nan")
+    nan = float("nan")
+    novel_cost = after.get(novel, nan)
+    dearest_sidewalk = max((after[k] for k in SIDEWALKS if k in after), default=nan)
     return {"tau_known_vs_before": tau(after, before), "tau_known_vs_hidden_before": tau(before, hidden),
             "tau_known_vs_hidden_after": tau(after, hidden),
             "reordered": order_changes({k: before[k] for k in known}, after, hidden),
-            "novel_above_sidewalks": bool(after[novel] > dearest_sidewalk),
-            "novel_over_dearest_sidewalk": after[novel] - dearest_sidewalk,
-            "novel_over_grass": after[novel] - after["grass"]}
+            "novel_above_sidewalks": bool(novel_cost > dearest_sidewalk),
+            "novel_over_dearest_sidewalk": novel_cost - dearest_sidewalk,
+            "novel_over_grass": novel_cost - after.get("grass", nan)}
 
 
 def hybrid_between(hybrid_costs: np.ndarray, parts: np.ndarray, per_class: dict[int, float],
