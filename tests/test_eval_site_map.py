@@ -17,13 +17,21 @@ from hypothesis import strategies as st
 from skimage.graph import MCP_Geometric
 
 from sim.demos.demonstrator import path_cost
-from sim.eval.route import RouteConfig, free_cells, graph_of, occupancy_router, route_grid, shortest_chain
+from sim.eval.route import (
+    PULL_STEP,
+    RouteConfig,
+    free_cells,
+    graph_of,
+    occupancy_router,
+    route_grid,
+    shortest_chain,
+)
 from sim.eval.site_map import render_orthophoto
 from sim.world import render as rd
 from sim.world import worlds as wl
 from vrlpap_jax.camera import jackal_calibration, scaled_calibration
 from vrlpap_jax.errors import VrlpapError
-from vrlpap_jax.geometry import polyline_length
+from vrlpap_jax.geometry import points_every, polyline_length
 from vrlpap_jax.projection import PatchSpec, patch_offsets, project_patch
 from vrlpap_jax.site_map import Orthophoto, cost_map, orthophoto_patches
 
@@ -144,7 +152,13 @@ def test_string_pulled_route_stays_free_and_is_never_dearer(campus, seed):
     raw = np.vstack([a, nodes[shortest_chain(nodes, adjacency, a, b)], b])
     np.testing.assert_allclose(route[[0, -1]], [a, b])
     assert not grid.forbidden_at(route).any()
-    assert path_cost(grid, route, 0.01) <= path_cost(grid, raw, 0.01) * (1 + 1e-2)  # sampled every cell / 8
+    # String pulling prices a shortcut by samples every PULL_STEP cells, so where it crosses from one
+    # cost to another it may misplace the edge by up to one sample: no dearer than the grid chain up
+    # to that, at each cost edge the route crosses (both measured every 1 cm).
+    fine = 0.01
+    jumps = np.abs(np.diff(grid.cost_at(points_every(route, fine / 2))))
+    slack = float(np.sum(jumps)) * (PULL_STEP * CONFIG.cell_m + 2 * fine)
+    assert path_cost(grid, route, fine) <= path_cost(grid, raw, fine) + slack + 1e-9
     assert polyline_length(route) <= polyline_length(raw) + 1e-6
 
 
