@@ -57,7 +57,7 @@ def main(argv=None) -> int:
     from sim.eval.episode import closed_loop_config
     from sim.eval.evaluation import driving_experiment
     from sim.eval.metrics import lap_legs, leg_comparison, within_fraction
-    from sim.eval.route import occupancy_router
+    from sim.eval.route import joined, occupancy_router
     from sim.world.worlds import cost_at
     from vrlpap_jax.geometry import points_every
     from vrlpap_jax.inference import load_run
@@ -82,7 +82,7 @@ def main(argv=None) -> int:
         for name, route_config, cost in planners:
             router = occupancy_router(world, route_config, cost)
             route_legs = [router(a, b) for a, b in itertools.pairwise(stops)]
-            route = np.concatenate([route_legs[0], *(leg[1:] for leg in route_legs[1:])])
+            route = joined(route_legs)
             share = within_fraction(points_every(route, 0.1), task.reference, config.eval.within_m)
             laps.append({"lap": seed + 3, "route": name, "within_1m_fraction": share})
             legs += [{"lap": seed + 3, "route": name, **r}

@@ -157,7 +157,11 @@ def route_through(route: Callable[[np.ndarray, np.ndarray], np.ndarray], start_x
                   goals: Sequence[np.ndarray]) -> np.ndarray:
     """(W, 2) one route from start through every goal in order: route(a, b) for each leg, joined."""
     stops = [np.asarray(start_xy, float)] + [np.asarray(g, float) for g in goals]
-    legs = [route(a, b) for a, b in itertools.pairwise(stops)]
+    return joined([route(a, b) for a, b in itertools.pairwise(stops)])
+
+
+def joined(legs: Sequence[np.ndarray]) -> np.ndarray:
+    """(W, 2) consecutive legs (each starting where the last ended) as one polyline."""
     return np.concatenate([legs[0]] + [leg[1:] for leg in legs[1:]])
 
 
