@@ -35,8 +35,9 @@ def test_results_follow_the_schema(report):
     for r in rows:
         assert r["hausdorff_m"] >= r["hausdorff_max_m"] >= 0  # sum of two directed distances >= their max
         assert r["off_path_s"] >= 0 and r["interventions"] >= 0
+        assert r["cost_ratio"] > 0  # the person's cost over the reference's
     for name in ("initial", "augmented", "segmentation"):
-        assert {"hausdorff_m", "hausdorff_max_m", "off_path_s", "interventions", "novel_s"} <= set(
+        assert {"hausdorff_m", "hausdorff_max_m", "off_path_s", "interventions", "novel_s", "cost_ratio"} <= set(
             on_disk["adaptability"][name])
     assert on_disk["adaptability"]["fine_tune"]["driving_s"] <= 60.0
     assert on_disk["adaptability"]["fine_tune"]["joint_steps"] == 20
@@ -47,9 +48,9 @@ def test_results_follow_the_schema(report):
     assert set(on_disk["extended"]) == set(PLANNERS) == set(on_disk["park"])  # every planner, both CDFs
     for ext in on_disk["extended"].values():
         assert ext["goals"] == 4 and 0 <= ext["within_1m_fraction"] <= 1 and ext["length_m"] > 0
-        assert ext["cdf"]["fraction"][-1] <= 1.0
+        assert ext["cdf"]["fraction"][-1] <= 1.0 and ext["cost_ratio"] > 0
     for park in on_disk["park"].values():
-        assert park["trials"] >= 1 and 0 <= park["within_1m_fraction"] <= 1
+        assert park["trials"] >= 1 and 0 <= park["within_1m_fraction"] <= 1 and park["cost_ratio"] > 0
     costs = on_disk["class_costs"]
     assert costs["frequent_classes"] == [n for n in costs["learned"] if costs["patches"][n] >= 100]
     tau = costs["kendall_tau_frequent"]
@@ -63,7 +64,7 @@ def test_report_and_figures_are_written(report):
     text = (out / "report.md").read_text()
     assert "Table 1" in text and "Kendall" in text and "with >= 100 patches (" in text and "Extended deployment" in text
     assert "What changed from the paper's protocol" in text and "How each planner was set up" in text
-    assert "What the fine-tune did to the learned costs" in text
+    assert "What the fine-tune did to the learned costs" in text and "person's cost" in text
     for name in ("campus_trajectories.png", "campus_costmap.png", "park_cdf.png", "adaptability.png",
                  "extended.png", "extended_cdf.png", "class_costs.png"):
         assert (out / name).stat().st_size > 10_000, name

@@ -22,10 +22,11 @@ from sim.eval.metrics import (
     leg_comparison,
     off_path_seconds,
     point_to_polyline_distance,
+    run_cost_ratio,
     split_at_carries,
     within_fraction,
 )
-from vrlpap_jax.geometry import points_every, polyline_length
+from vrlpap_jax.geometry import line_integral, points_every, polyline_length
 
 DENSE_TOL_M = 1e-3  # polyline vs vertex distances on curves resampled every 1 mm
 
@@ -187,3 +188,56 @@ def test_a_lap_is_cut_at_its_stops_and_each_leg_scored():
     assert [round(r["reference_cost"], 6) for r in rows] == [24.0, 32.0, 24.0, 16.0]  # 8 m + 8 m x 2, ...
     assert rows[0]["farthest_m"] == pytest.approx(2.0) and rows[0]["route_dearer"] == pytest.approx(0.0)
     assert all(r["farthest_m"] == 0.0 and r["route_dearer"] == 0.0 for r in rows[1:])
+
+
+def test_line_integral_matches_scipy_quad_on_a_smooth_field():
+    """Along a three-segment polyline, against scipy.integrate.quad of the field on each segment."""
+    from scipy.integrate import quad
+
+    def field(xy):
+        return 1.0 + 0.5 * np.sin(xy[..., 0]) * np.cos(0.7 * xy[..., 1])
+
+    polyline = np.array([[0.0, 0.0], [4.0, 1.0], [5.0, 6.0], [-2.0, 7.5]])
+    expected = 0.0
+    for a, b in itertools.pairwise(polyline):
+        length = float(np.linalg.norm(b - a))
+        expected += quad(lambda t, a=a, b=b: float(field(a + t * (b - a))), 0.0, 1.0)[0] * length
+    assert line_integral(polyline, field, step_m=0.01) == pytest.approx(expected, rel=1e-5)
+    assert line_integral(polyline[:1], field) == 0.0  # a point has no length
+
+
+def two_cost_ground(xy):
+    """1 per metre, 3 per metre on a strip 4 <= x < 6 (the dear ground a person avoids)."""
+    return np.where((xy[..., 0] >= 4.0) & (xy[..., 0] < 6.0), 3.0, 1.0)
+
+
+def test_the_persons_cost_of_a_run_against_hand_worked_ones():
+    reference = np.array([[0.0, 0.0], [10.0, 0.0]])  # 8 m at 1 + 2 m at 3 = 14
+    line = np.column_stack([np.linspace(0, 10, 101), np.zeros(101)])
+    assert run_cost_ratio([line], reference, two_cost_ground) == pytest.approx(1.0)
+    # 8 m to the side, as cheap: the person's cost cannot tell it from the reference, Hausdorff can.
+    aside = line + [0.0, 8.0]
+    assert run_cost_ratio([aside], reference, two_cost_ground) == pytest.approx(1.0)
+    assert driven_hausdorff([aside], reference)["hausdorff_max_m"] == pytest.approx(8.0)
+    # A detour 1 m aside still crosses the strip (it spans every y) and is 2 m longer:
+    # 3 + 1 + (1 + 2 x 3 + 1) + 1 + 3 = 16 against 14.
+    detour = np.array([[0.0, 0.0], [3.0, 0.0], [3.0, 1.0], [7.0, 1.0], [7.0, 0.0], [10.0, 0.0]])
+    assert run_cost_ratio([detour], reference, two_cost_ground) == pytest.approx(16 / 14)
+    zero = run_cost_ratio([line], reference, lambda xy: np.zeros(len(xy)))
+    assert np.isnan(zero)
+
+
+def test_a_carry_over_dear_ground_is_charged_as_the_move_it_stands_in_for():
+    """Lifted at x = 3 and put down at x = 7, past the dear strip: charged as driving 3 -> 7 straight,
+    so the run costs what the reference does, not the 10 of the driven metres alone."""
+    run = np.column_stack([np.linspace(0, 10, 101), np.zeros(101)])
+    keep = (run[:, 0] <= 3.0 + 1e-9) | (run[:, 0] >= 7.0 - 1e-9)
+    trajectory = run[keep]
+    carried = np.zeros(len(trajectory) - 1, bool)
+    carried[np.flatnonzero(trajectory[:, 0] <= 3.0 + 1e-9)[-1]] = True
+    pieces = split_at_carries(trajectory, carried)
+    assert len(pieces) == 2
+    reference = np.array([[0.0, 0.0], [10.0, 0.0]])
+    assert run_cost_ratio(pieces, reference, two_cost_ground) == pytest.approx(1.0)
+    driven_only = sum(line_integral(p, two_cost_ground) for p in pieces) / 14
+    assert driven_only == pytest.approx(6 / 14)  # what skipping the strip would have bought

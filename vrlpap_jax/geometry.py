@@ -124,6 +124,21 @@ def points_every(points: np.ndarray, spacing_m: float) -> np.ndarray:
     return interpolate_along(points, s, np.append(np.arange(0.0, s[-1], spacing_m), s[-1]))
 
 
+def line_integral(points: np.ndarray, field, step_m: float = 0.02) -> float:
+    """Integral of a field along a polyline (P, 2) by the midpoint rule: each segment cut into equal
+    pieces at most `step_m` long (its vertices kept, so no corner is cut), each piece's length times
+    `field` ((K, 2) points -> (K,) values) at its midpoint."""
+    points = np.asarray(points, float)
+    seg = np.diff(points, axis=0)
+    lengths = np.linalg.norm(seg, axis=1)
+    pieces = np.maximum(1, np.ceil(lengths / step_m)).astype(int)
+    which = np.repeat(np.arange(len(seg)), pieces)
+    first = np.repeat(np.cumsum(pieces) - pieces, pieces)
+    t = (np.arange(pieces.sum()) - first + 0.5) / pieces[which]
+    mid = points[which] + t[:, None] * seg[which]
+    return float(np.sum(np.asarray(field(mid), float) * (lengths / pieces)[which]))
+
+
 def resample_poses(points: np.ndarray, spacing_m: float) -> np.ndarray:
     """Poses (M, 3) evenly spaced at most `spacing_m` apart along a polyline (K, 2), ends included,
     heading along the path."""

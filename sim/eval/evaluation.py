@@ -57,11 +57,11 @@ from sim.eval.episode import (
     episode_summary,
     run_episodes,
 )
-from sim.eval.metrics import avoided_classes, driven_metrics, driven_off_path_seconds, within_fraction
+from sim.eval.metrics import avoided_classes, driven_metrics, driven_off_path_seconds, run_cost_ratio, within_fraction
 from sim.eval.route import occupancy_router, route_through, shortest_route
 from sim.eval.site_map import render_orthophoto
 from sim.world import env
-from sim.world.worlds import NOVEL_CLASS, WORLD_NAMES, World, make_world, terrain_at, world_class_names
+from sim.world.worlds import NOVEL_CLASS, WORLD_NAMES, World, cost_at, make_world, terrain_at, world_class_names
 from vrlpap_jax.calibration import calibration_from_config
 from vrlpap_jax.config import save_config
 from vrlpap_jax.errors import VrlpapError
@@ -73,7 +73,7 @@ from vrlpap_jax.provenance import git_commit
 from vrlpap_jax.site_map import cost_map
 
 PLANNERS = ("vrlpap", "segmentation", "annotated_geometric", "pure_geometric")
-TABLE_METRICS = ("hausdorff_m", "hausdorff_max_m", "off_path_s", "interventions")
+TABLE_METRICS = ("hausdorff_m", "hausdorff_max_m", "off_path_s", "interventions", "cost_ratio")
 
 
 @dataclasses.dataclass
@@ -307,7 +307,8 @@ def release_compiled() -> None:
 
 def trial_metrics(summary: dict, task: Task, world: World, within_m: float) -> dict:
     """One trial's metrics over driven motion only (sim.eval.metrics.driven_metrics): the operator's
-    carries are cut out of Hausdorff, the CDF, the share within `within_m` and the off-path time."""
+    carries are cut out of Hausdorff, the CDF, the share within `within_m` and the off-path time.
+    cost_ratio: the person's cost of the run over the reference's (`run_cost_ratio`, hidden costs)."""
     ref = task.reference
     ref_classes = np.asarray(terrain_at(world, jnp.asarray(ref)))
     avoided = avoided_classes(ref_classes, np.asarray(world.class_costs))
@@ -320,6 +321,8 @@ def trial_metrics(summary: dict, task: Task, world: World, within_m: float) -> d
     m["length_m"] = summary["driven_m"]
     m["within_1m_fraction"] = driven["within_fraction"]
     m["cdf"] = driven["cdf"]
+    m["cost_ratio"] = run_cost_ratio(summary["pieces"], ref,
+                                     lambda xy: np.asarray(cost_at(world, jnp.asarray(xy, jnp.float32))))
     if NOVEL_CLASS in world.class_names:
         novel = world.class_names.index(NOVEL_CLASS)
         m["novel_s"] = driven_off_path_seconds(summary["times_s"], summary["terrain"],
@@ -598,9 +601,10 @@ def park_cdf(bench: Bench, trained: Trained) -> dict:
 
 def cdf_summary(rows: list[dict]) -> dict:
     """Trials' CDFs merged by distance driven (each trial counts as much as it drove), the share
-    within 1 m and the interventions as mean and std over trials."""
+    within 1 m, the interventions and the person's cost as mean and std over trials."""
     cdf = _merge_cdfs([r["cdf"] for r in rows], [max(r["length_m"], 1e-9) for r in rows])
-    return {"cdf": cdf, "trials": len(rows), **mean_std(rows, ("within_1m_fraction", "interventions", "length_m"))}
+    keys = ("within_1m_fraction", "interventions", "length_m", "cost_ratio")
+    return {"cdf": cdf, "trials": len(rows), **mean_std(rows, keys)}
 
 
 def adaptability_tasks(world: World, config) -> tuple[list[Task], bool]:
@@ -696,7 +700,7 @@ def extended_run(bench: Bench, trained: Trained) -> dict:
                          "intervention_reasons": run["intervention_reasons"],
                          "within_1m_fraction": m["within_1m_fraction"], "duration_s": run["duration_s"],
                          "hausdorff_m": m["hausdorff_m"], "hausdorff_max_m": m["hausdorff_max_m"],
-                         "off_path_s": m["off_path_s"], "cdf": m["cdf"],
+                         "off_path_s": m["off_path_s"], "cost_ratio": m["cost_ratio"], "cdf": m["cdf"],
                          # what a robot that drove its global route exactly would score
                          "route_within_1m_fraction": within_fraction(points_every(run["guide"], 0.1), task.reference,
                                                                      ev.within_m)}

@@ -18,6 +18,13 @@ stretch of reference it skipped. Point samples for the CDF are taken every `spac
 piece (the share is "of the distance driven", as in the paper's extended run), so neither a
 robot standing still nor the carried jump adds samples.
 
+The person's cost (`run_cost_ratio`): what the run cost under the demonstrator's hidden cost per
+metre, over what the reference costs, so 1.02 is a run 2 % dearer to the person than their own
+route. It does not care *where* a run drove, only what the ground cost: two routes a metre apart
+and two 8 m apart that cost the same score the same, which the distances above cannot tell apart.
+A carry is charged as the straight move it stands in for, so skipping a stretch never makes a
+run cheaper.
+
 `lap_legs` and `leg_comparison` cut a run's reference at its goals and compare a route with it leg by
 leg under a given cost (`bench.route_ceiling`: how near the person's own cost a far-off route is).
 """
@@ -29,7 +36,7 @@ from collections.abc import Callable, Sequence
 
 import numpy as np
 
-from vrlpap_jax.geometry import points_every
+from vrlpap_jax.geometry import line_integral, points_every
 
 
 def point_to_polyline_distance(points: np.ndarray, polyline: np.ndarray) -> np.ndarray:
@@ -159,6 +166,16 @@ def driven_off_path_seconds(times_s: np.ndarray, classes: np.ndarray, avoided: n
         return 0.0
     on_avoided = np.asarray(avoided)[np.asarray(classes[:-1], dtype=int)]
     return float(np.sum(np.diff(times_s)[on_avoided & ~np.asarray(carried, dtype=bool)]))
+
+
+def run_cost_ratio(pieces: list[np.ndarray], reference: np.ndarray,
+                   cost_per_m: Callable[[np.ndarray], np.ndarray], step_m: float = 0.02) -> float:
+    """The run's cost under `cost_per_m` ((K, 2) points -> (K,) cost per metre) over the reference's
+    (nan if the reference costs nothing): the driven pieces in order, each carry between two pieces
+    charged as the straight move from where the robot was lifted to where it was put down."""
+    run = np.concatenate([p for p in pieces if len(p)])
+    reference_cost = line_integral(reference, cost_per_m, step_m)
+    return line_integral(run, cost_per_m, step_m) / reference_cost if reference_cost > 0 else float("nan")
 
 
 def summarize_metrics(rows: list[dict], keys: tuple[str, ...]) -> dict[str, dict[str, float]]:

@@ -236,12 +236,15 @@ def _table1_lines(results: dict, figs: dict, costs: dict) -> list[str]:
              "Over driven motion only (the operator's carries cut out). Hausdorff: the paper's sum form "
              "h(A,B) + h(B,A), and the max form max(h(A,B), h(B,A)), metres, to the demonstrator's reference "
              "route. Off-path: seconds driven on terrain classes the reference avoids. Interventions: the "
-             "safety operator (collision, unsafe terrain, no progress).\n",
-             "| trajectory | planner | trials | Hausdorff (sum) m | Hausdorff (max) m | off-path s | interventions "
-             "| reached |", "|---|---|---|---|---|---|---|---|"]
+             "safety operator (collision, unsafe terrain, no progress). Person's cost: what the run cost under the "
+             "demonstrator's hidden costs over what the reference costs (1.00: as cheap as the person's own route; "
+             "blind to where a run drove, so two routes metres apart that cost the same score the same; a carry "
+             "is charged as the straight move it stands in for).\n",
+             "| trajectory | planner | trials | Hausdorff (sum) m | Hausdorff (max) m | off-path s | person's cost "
+             "| interventions | reached |", "|---|---|---|---|---|---|---|---|---|"]
     for row in sorted(results["table"], key=lambda r: (r["trajectory"], r["planner"])):
         lines.append(f"| {row['trajectory']} | {row['planner']} | {row['trials']} | {_pm(row, 'hausdorff_m')} | "
-                     f"{_pm(row, 'hausdorff_max_m')} | {_pm(row, 'off_path_s', '{:.1f}')} | "
+                     f"{_pm(row, 'hausdorff_max_m')} | {_pm(row, 'off_path_s', '{:.1f}')} | {_pm(row, 'cost_ratio')} | "
                      f"{_pm(row, 'interventions', '{:.1f}')} | {row['reached']:.2f} |")
     lines += ["", f"![campus trajectories]({figs['campus']})", "",
               f"![learned cost map]({figs['costmap']})", "",
@@ -262,13 +265,14 @@ def _cdf_at(cdf: dict, distances=(0.5, 1.0, 2.0)) -> list[float]:
 def _park_lines(results: dict, figs: dict) -> list[str]:
     lines = ["## Park: distance to the reference\n",
              "Shares of the distance driven within 0.5 / 1 / 2 m of the reference (the merged CDF of all "
-             "trials), the share within 1 m and the interventions as mean ± std over trials.\n",
-             "| planner | trials | within 0.5 m | within 1 m | within 2 m | within 1 m per trial | interventions |",
-             "|---|---|---|---|---|---|---|"]
+             "trials), the share within 1 m, the person's cost (as in Table 1) and the interventions as mean ± "
+             "std over trials.\n",
+             "| planner | trials | within 0.5 m | within 1 m | within 2 m | within 1 m per trial | person's cost | "
+             "interventions |", "|---|---|---|---|---|---|---|---|"]
     for name, r in results["park"].items():
         at = _cdf_at(r["cdf"])
         lines.append(f"| {name} | {r['trials']} | {at[0]:.2f} | {at[1]:.2f} | {at[2]:.2f} | "
-                     f"{_pm(r, 'within_1m_fraction')} | {_pm(r, 'interventions', '{:.1f}')} |")
+                     f"{_pm(r, 'within_1m_fraction')} | {_pm(r, 'cost_ratio')} | {_pm(r, 'interventions', '{:.1f}')} |")
     return [*lines, "", f"![park CDF]({figs['park_cdf']}) ![park]({figs['park']})", ""]
 
 
@@ -301,12 +305,13 @@ def _adapt_lines(results: dict, figs: dict) -> list[str]:
     a = results["adaptability"]
     lines = ["## Adaptability: novel terrain\n", _fine_tune_line(a["fine_tune"]),
              _adapt_trajectories_line(a["trajectories"]),
-             "| planner | Hausdorff (sum) m | Hausdorff (max) m | off-path s | on novel s | interventions |",
-             "|---|---|---|---|---|---|"]
+             "| planner | Hausdorff (sum) m | Hausdorff (max) m | off-path s | on novel s | person's cost "
+             "| interventions |",
+             "|---|---|---|---|---|---|---|"]
     for name in ("initial", "augmented", "segmentation"):
         r = a[name]
         lines.append(f"| {name} | {_pm(r, 'hausdorff_m')} | {_pm(r, 'hausdorff_max_m')} | "
-                     f"{_pm(r, 'off_path_s', '{:.1f}')} | {_pm(r, 'novel_s', '{:.1f}')} | "
+                     f"{_pm(r, 'off_path_s', '{:.1f}')} | {_pm(r, 'novel_s', '{:.1f}')} | {_pm(r, 'cost_ratio')} | "
                      f"{_pm(r, 'interventions', '{:.1f}')} |")
     return [*lines, "", f"![adaptability]({figs['adapt']})", "", *_fine_tune_cost_lines(a["class_costs"])]
 
@@ -332,14 +337,14 @@ def _extended_lines(results: dict, figs: dict) -> list[str]:
              f"One lap around the park through {first['goals']} sequential goals, reference "
              f"{first['reference_length_m']:.0f} m, one run per planner, over driven motion only. Route within "
              "1 m: the share of the planner's global route within 1 m of the reference, what a robot that drove "
-             "its route exactly would score.\n",
+             "its route exactly would score. Person's cost as in Table 1.\n",
              "| planner | driven m | s | all goals | interventions | within 1 m | route within 1 m | "
-             "Hausdorff (sum) m | off-path s |",
-             "|---|---|---|---|---|---|---|---|---|"]
+             "Hausdorff (sum) m | off-path s | person's cost |",
+             "|---|---|---|---|---|---|---|---|---|---|"]
     for name, r in e.items():
         lines.append(f"| {name} | {r['length_m']:.0f} | {r['duration_s']:.0f} | {r['reached_all']} | "
                      f"{r['interventions']} | {r['within_1m_fraction']:.0%} | {r['route_within_1m_fraction']:.0%} | "
-                     f"{r['hausdorff_m']:.2f} | {r['off_path_s']:.1f} |")
+                     f"{r['hausdorff_m']:.2f} | {r['off_path_s']:.1f} | {r['cost_ratio']:.3f} |")
     return [*lines, "", f"![extended CDF]({figs['extended_cdf']}) ![extended]({figs['extended']})", ""]
 
 
