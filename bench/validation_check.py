@@ -58,7 +58,8 @@ def floats(text: str | None, default: float) -> list[float]:
 def summary_row(experiment: str, runs: list[dict], rows: list[dict]) -> dict:
     """One planner setting's figures over an experiment's trials (runs: episode summaries, rows: their
     trial_metrics)."""
-    mean = {k: float(np.mean([r[k] for r in rows])) for k in ("hausdorff_m", "off_path_s", "within_1m_fraction")}
+    keys = ("hausdorff_m", "off_path_s", "within_1m_fraction", "cost_ratio")
+    mean = {k: float(np.mean([r[k] for r in rows])) for k in keys}
     reasons = {k: sum(run["intervention_reasons"][k] for run in runs) for k in runs[0]["intervention_reasons"]}
     return {"experiment": experiment, "trials": len(rows), **mean,
             "interventions_per_trial": float(np.mean([r["interventions"] for r in rows])),
@@ -198,7 +199,8 @@ def planner_groups(args, config, camera, run, stats) -> list[tuple]:
 def print_row(r: dict, elapsed_s: float) -> None:
     print(f"{r['experiment']:9s} {r['planner']:20s} w {r['weight_preference']!s:5s} carrot {r['carrot_m']:g} "
           f"route w {r['route_weight']!s:5s} Hausdorff {r['hausdorff_m']:6.2f}  off-path {r['off_path_s']:5.1f} s  "
-          f"within 1 m {r['within_1m_fraction']:.2f}  interventions/trial {r['interventions_per_trial']:.2f}  "
+          f"within 1 m {r['within_1m_fraction']:.2f}  person's cost {r['cost_ratio']:.3f}  "
+          f"interventions/trial {r['interventions_per_trial']:.2f}  "
           f"{r['intervention_reasons']}  reached {r['reached']:.2f}  ({elapsed_s:.0f} s)", flush=True)
 
 
