@@ -69,7 +69,7 @@ class DemonstratorConfig:
 
 
 @checked(above(0, "world_size_m"),  # world: checked by sim.worlds.world_class_names before any work
-         at_least(0, "max_obstacles", "forks", "box_slots", "cylinder_slots", "wheel_speed_std"),
+         at_least(0, "max_obstacles", "forks", "planting_strips", "box_slots", "cylinder_slots", "wheel_speed_std"),
          Rule(("texture_px",), lambda n: n >= 8 and n & (n - 1) == 0, "a power of two >= 8", refused=100),
          at_least(100, "physics_hz"),
          at_least(1, "camera_hz", "num_worlds", "episodes_per_world", "frames_per_chunk"),
@@ -86,6 +86,9 @@ class SimConfig:
     # Campus demo worlds: sidewalks that fork round a flower bed, one branch of another material (a
     # choice between sidewalks the plain campus never offers). Evaluation worlds never fork.
     forks: int = 0
+    # Campus demo worlds: mulch strips along the sidewalks with flower clusters and drivable gaps
+    # (mulch driven beside flowers avoided, a lesson the plain campus lacks). Evaluation worlds have none.
+    planting_strips: int = 0
     max_obstacles: int = 64  # obstacle slots per world (sim.world.worlds.make_world)
     texture_px: int = 256  # texels a side of each class texture (power of two)
     # Texture samples of the demo worlds: world w of a run uses texture seed texture_seed + 2 (w %

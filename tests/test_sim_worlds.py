@@ -114,6 +114,42 @@ def test_a_fork_has_two_equal_branches_and_the_demonstrator_takes_the_cheaper(ma
     assert taken[cheaper] > 20 and taken[1 - cheaper] == 0
 
 
+def test_a_planting_strip_has_drivable_gaps_that_the_demonstrator_takes_past_the_flowers():
+    from scipy import ndimage
+
+    from sim.demos.demonstrator import CostGrid, metres_on, plan_route
+
+    names = wl.world_class_names("campus")
+    cid = {c: i for i, c in enumerate(names)}
+    grid = wl._Grid(300, 0.1)  # 30 m
+    cls = np.full((300, 300), cid["grass"], np.int32)
+    path = ((0.0, 15.0), (30.0, 15.0), 2.0, "pavers")
+    cls[np.abs(grid.Y - 15.0) < 1.0] = cid["pavers"]
+    before = cls.copy()
+    wl._planting_strip(np.random.default_rng(0), grid, cls, cid, [path], [cid["grass"], cid["pavers"]])
+    changed = cls != before
+    assert set(np.unique(cls[changed])) == {cid["mulch"], cid["flowers"]} and np.all(before[changed] == cid["grass"])
+    offset = np.abs(grid.Y[changed] - 15.0)
+    assert offset.min() >= 1.3 - 0.05 and offset.max() <= 1.3 + 2.0 + 0.05  # past a 0.3 m verge, on one side
+    assert len(np.unique(np.sign(grid.Y[changed] - 15.0))) == 1
+    flowers = cls == cid["flowers"]
+    assert not np.any(ndimage.binary_dilation(flowers) & (cls == cid["grass"]))  # edged with mulch
+    # From the lawn straight towards the path through a cluster between two gaps: the person
+    # crosses the strip's mulch at a gap, never the flowers, and does not go round the strip's end.
+    side = np.sign(grid.Y[changed][0] - 15.0)
+    labels, count = ndimage.label(flowers)
+    assert count == 3  # this draw: three clusters, two gaps
+    x = sorted(grid.X[labels == k].mean() for k in range(1, count + 1))[1]
+    start, goal = np.array([x, 15.0 + side * (offset.max() + 2.0)]), np.array([x, 15.0])
+    costs = np.array([wl.DEFAULT_COSTS[c] for c in names])[cls] + 1e-3
+    grown = ndimage.distance_transform_edt(~flowers) * 0.1 < 0.385 + 0.05  # as cost_grid grows unsafe ground
+    cost_grid = CostGrid(costs, grown, np.zeros(2), 0.1, flowers, np.full(cls.shape, 9.0))
+    assert metres_on(cost_grid, flowers, np.stack([start, goal])) > 0.5
+    route = plan_route(cost_grid, start, goal)
+    assert metres_on(cost_grid, flowers, route.points) == 0.0
+    assert metres_on(cost_grid, cls == cid["mulch"], route.points) > 1.0
+
+
 def test_forks_change_only_worlds_that_ask_for_them():
     plain = np.asarray(wl.make_world("campus", seed=5).class_map)
     assert np.array_equal(np.asarray(wl.make_world("campus", seed=5, forks=0).class_map), plain)
@@ -122,24 +158,30 @@ def test_forks_change_only_worlds_that_ask_for_them():
     assert (np.asarray(forked.class_map) == flowers).sum() > (plain == flowers).sum()
     assert np.array_equal(np.asarray(wl.make_world("park", seed=5, forks=2).class_map),
                           np.asarray(wl.make_world("park", seed=5).class_map))
+    striped = wl.make_world("campus", seed=5, planting_strips=2)
+    assert (np.asarray(striped.class_map) == flowers).sum() > (plain == flowers).sum()
     with pytest.raises(VrlpapError, match="forks"):
         wl.make_world("campus", forks=-1)
+    with pytest.raises(VrlpapError, match="planting_strips"):
+        wl.make_world("campus", planting_strips=-1)
 
 
-def test_forks_are_a_layout_of_the_demo_worlds_never_of_the_evaluated_site():
+def test_forks_and_strips_are_layouts_of_the_demo_worlds_never_of_the_evaluated_site():
     from sim.config import load_experiment_config
     from sim.eval.evaluation import eval_world, labelled_worlds
 
     def class_maps(forks):
-        config = load_experiment_config("tiny", [f"sim.forks={forks}", "sim.texture_px=16"])
+        config = load_experiment_config("tiny", [f"sim.forks={forks}", f"sim.planting_strips={forks}",
+                                                 "sim.texture_px=16"])
         worlds = [eval_world(config, kind, seed=5) for kind in ("campus", "park")] + labelled_worlds(config)
         return [np.asarray(w.class_map) for w in worlds]
 
     for plain, forked in zip(class_maps(0), class_maps(4), strict=True):
         assert np.array_equal(plain, forked)
     # ... while the same config's demo worlds do fork.
-    assert not np.array_equal(np.asarray(wl.make_world("campus", seed=5, texture_px=16, forks=4).class_map),
-                              np.asarray(wl.make_world("campus", seed=5, texture_px=16).class_map))
+    for layout in ({"forks": 4}, {"planting_strips": 4}):
+        assert not np.array_equal(np.asarray(wl.make_world("campus", seed=5, texture_px=16, **layout).class_map),
+                                  np.asarray(wl.make_world("campus", seed=5, texture_px=16).class_map))
 
 
 def test_sizes_and_static_fields(worlds):

@@ -117,7 +117,7 @@ def world_options(sim: SimConfig) -> dict:
     return dict(terrain_folders=parse_assignments(sim.terrain, "--terrain", str, names),
                 costs=parse_assignments(sim.costs, "--cost", float, names),
                 size_m=sim.world_size_m, max_obstacles=sim.max_obstacles, texture_px=sim.texture_px,
-                forks=sim.forks)
+                forks=sim.forks, planting_strips=sim.planting_strips)
 
 
 def plan_demos(config, num_demos: int, seed: int | None = None,

@@ -530,8 +530,8 @@ def train_contenders(bench: Bench, trained_run: Path | None = None) -> Trained:
 
 def site_options(sim, kind: str) -> dict:
     """make_world options of a world of `kind` that is not a demo world (evaluated or labelled): the
-    demo worlds' options without forks, a layout of the demo worlds only."""
-    return world_options(dataclasses.replace(sim, world=kind)) | {"forks": 0}
+    demo worlds' options without forks or planting strips, layouts of the demo worlds only."""
+    return world_options(dataclasses.replace(sim, world=kind)) | {"forks": 0, "planting_strips": 0}
 
 
 def eval_world_options(config, kind: str) -> dict:

@@ -295,7 +295,7 @@ def _base_name(name: str) -> str:
 def make_world(name: str, seed: int = 0, terrain_folders: Mapping[str, str] | None = None,
                costs: Mapping[str, float] | None = None, size_m: float | None = None, cell_m: float = 0.1,
                max_obstacles: int = 64, texture_px: int = 256, texture_m: float = 0.01,
-               texture_seed: int = 0, forks: int = 0) -> World:
+               texture_seed: int = 0, forks: int = 0, planting_strips: int = 0) -> World:
     """Generates a world procedurally from its name and seed (deterministic).
 
     terrain_folders: {class name: folder of top-down photos} replacing that class's texture
@@ -306,7 +306,9 @@ def make_world(name: str, seed: int = 0, terrain_folders: Mapping[str, str] | No
     per class; textures depend on texture_seed and the folders only, not on `seed`, so worlds of
     one kind can share them (`stack_worlds(..., share_textures=True)`). forks (campus only): up to
     this many sidewalks fork round a flower bed, one branch of another sidewalk material (drawn from
-    their own random stream, so that worlds without forks are as before).
+    their own random stream, so that worlds without forks are as before). planting_strips (campus
+    only): up to this many mulch strips with flower clusters along the sidewalks (`_planting_strip`,
+    their own random stream too).
     Raises VrlpapError for unknown names, classes, bad costs or texture folders.
     """
     base = _base_name(name)
@@ -324,8 +326,8 @@ def make_world(name: str, seed: int = 0, terrain_folders: Mapping[str, str] | No
                           "4096 cells a side")
     if max_obstacles < 1:
         raise VrlpapError(f"max_obstacles must be >= 1, got {max_obstacles}")
-    if forks < 0:
-        raise VrlpapError(f"forks must be >= 0, got {forks}")
+    if forks < 0 or planting_strips < 0:
+        raise VrlpapError(f"forks and planting_strips must be >= 0, got {forks} and {planting_strips}")
     if texture_px < 4 or texture_px & (texture_px - 1):
         raise VrlpapError(f"texture_px must be a power of two >= 4, got {texture_px}")
 
@@ -333,7 +335,8 @@ def make_world(name: str, seed: int = 0, terrain_folders: Mapping[str, str] | No
     rng = np.random.default_rng([seed, WORLD_NAMES.index(base), 7919])
     grid = _Grid(n, cell_m)
     layout = _campus_layout if base == "campus" else _park_layout
-    extra = {"forks": (forks, np.random.default_rng([seed, 104729]))} if base == "campus" else {}
+    extra = {"forks": (forks, np.random.default_rng([seed, 104729])),
+             "strips": (planting_strips, np.random.default_rng([seed, 130363]))} if base == "campus" else {}
     terrain = layout(rng, grid, class_names, novel=name.endswith("-novel"), **extra)
     obstacles = terrain.obstacles[:max_obstacles]
     sun = _sun_direction(rng)
@@ -500,10 +503,11 @@ def _ids(class_names, *names):
 # --------------------------------------------------------------------------- campus
 
 
-def _campus_layout(rng, grid, class_names, novel, forks=(0, None)) -> _Terrain:  # noqa: C901, PLR0915  # one layout recipe read top to bottom: paths, beds, then obstacles
+def _campus_layout(rng, grid, class_names, novel, forks=(0, None), strips=(0, None)) -> _Terrain:  # noqa: C901, PLR0915  # one layout recipe read top to bottom: paths, beds, then obstacles
     """Sidewalks of pavers, concrete and brick in a grid through grass; mulch beds with shrubs,
     flower beds, a dirt desire path cutting a corner, trees along the paths, benches, bollards.
-    forks: (count, rng), sidewalks that fork round a flower bed (`_fork`)."""
+    forks: (count, rng), sidewalks that fork round a flower bed (`_fork`); strips: (count, rng),
+    planting strips along the sidewalks (`_planting_strip`)."""
     L = grid.size_m
     cid = {c: i for i, c in enumerate(class_names)}
     cls = np.full((grid.n, grid.n), cid["grass"], np.int32)
@@ -554,6 +558,9 @@ def _campus_layout(rng, grid, class_names, novel, forks=(0, None)) -> _Terrain: 
         _bed(rng, grid, cls, cid, grass_only, inner="shrubs", wobble=wobble)
     for _ in range(rng.integers(3, 5)):
         _bed(rng, grid, cls, cid, grass_only, inner="flowers", wobble=wobble)
+    count, strip_rng = strips
+    for _ in range(count):
+        _planting_strip(strip_rng, grid, cls, cid, paths, _ids(class_names, "grass", "dirt", *materials))
 
     obstacles: list[_Obstacle] = []
     soft = _ids(class_names, "grass", "mulch")
@@ -628,6 +635,37 @@ def _fork(rng, grid, cls, cid, paths, path, plaza, materials, tries=30):
     cls[ring & (side * (dx * normal[0] + dy * normal[1]) > 0)] = cid[other]
     cls[d < inner] = cid["mulch"]
     cls[d < inner - 0.35] = cid["flowers"]
+
+
+def _planting_strip(rng, grid, cls, cid, paths, allowed, tries=60):
+    """A planting strip beside one of `paths`: a mulch band on the grass past a 0.3 m verge, with
+    flower clusters along it and bare mulch gaps between them wide enough to drive. Crossing from
+    the lawn to the sidewalk, a person takes a gap: mulch driven beside flowers avoided, a choice
+    the plain campus never offers (its flower beds are edged with mulch too narrow to drive).
+    Nothing is drawn if no place is clear of other paths, beds and the map edge."""
+    length, depth = rng.uniform(8.0, 12.0), rng.uniform(1.4, 2.0)
+    for _ in range(tries):
+        p0, p1, width, _ = paths[rng.integers(len(paths))]
+        p0, p1 = np.asarray(p0, float), np.asarray(p1, float)
+        along = (p1 - p0) / np.linalg.norm(p1 - p0)
+        normal = np.array([-along[1], along[0]]) * rng.choice([-1.0, 1.0])
+        centre = p0 + rng.uniform(0.15, 0.85) * (p1 - p0) + normal * (width / 2 + 0.3 + depth / 2)
+        u = (grid.X - centre[0]) * along[0] + (grid.Y - centre[1]) * along[1]
+        v = (grid.X - centre[0]) * normal[0] + (grid.Y - centre[1]) * normal[1]
+        strip = (np.abs(u) < length / 2) & (np.abs(v) < depth / 2)
+        near = (np.abs(u) < length / 2 + 0.5) & (np.abs(v) < depth / 2 + 0.5)
+        reach = np.abs(along) * length / 2 + np.abs(normal) * depth / 2 + 1.0  # half extents in x, y, with a margin
+        if np.all((centre > reach) & (centre < grid.size_m - reach)) and np.all(cls[strip] == cid["grass"]) \
+                and np.all(np.isin(cls[near], allowed)):
+            break
+    else:
+        return
+    cls[strip] = cid["mulch"]
+    start = -length / 2 + rng.uniform(0.3, 1.0)  # short bare ends
+    while (flowers := min(rng.uniform(1.5, 2.5), length / 2 - 0.3 - start)) >= 1.0:
+        inside = ((u - start - flowers / 2) / (flowers / 2)) ** 2 + (v / (depth / 2 - 0.3)) ** 2 < 1
+        cls[inside & strip] = cid["flowers"]
+        start += flowers + rng.uniform(1.6, 2.0)
 
 
 def _cell_class(grid, cls, xy):
