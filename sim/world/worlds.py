@@ -643,7 +643,7 @@ def _planting_strip(rng, grid, cls, cid, paths, allowed, tries=60):
     the lawn to the sidewalk, a person takes a gap: mulch driven beside flowers avoided, a choice
     the plain campus never offers (its flower beds are edged with mulch too narrow to drive).
     Nothing is drawn if no place is clear of other paths, beds and the map edge."""
-    length, depth = rng.uniform(8.0, 12.0), rng.uniform(1.4, 2.0)
+    length, depth = rng.uniform(10.0, 14.0), rng.uniform(1.4, 2.0)
     for _ in range(tries):
         p0, p1, width, _ = paths[rng.integers(len(paths))]
         p0, p1 = np.asarray(p0, float), np.asarray(p1, float)
@@ -662,7 +662,7 @@ def _planting_strip(rng, grid, cls, cid, paths, allowed, tries=60):
         return
     cls[strip] = cid["mulch"]
     start = -length / 2 + rng.uniform(0.3, 1.0)  # short bare ends
-    while (flowers := min(rng.uniform(1.5, 2.5), length / 2 - 0.3 - start)) >= 1.0:
+    while (flowers := min(rng.uniform(3.0, 4.5), length / 2 - 0.3 - start)) >= 1.5:
         inside = ((u - start - flowers / 2) / (flowers / 2)) ** 2 + (v / (depth / 2 - 0.3)) ** 2 < 1
         cls[inside & strip] = cid["flowers"]
         start += flowers + rng.uniform(1.6, 2.0)
