@@ -134,12 +134,14 @@ def test_a_planting_strip_has_drivable_gaps_that_the_demonstrator_takes_past_the
     assert len(np.unique(np.sign(grid.Y[changed] - 15.0))) == 1
     flowers = cls == cid["flowers"]
     assert not np.any(ndimage.binary_dilation(flowers) & (cls == cid["grass"]))  # edged with mulch
-    # From the lawn straight towards the path through a cluster between two gaps: the person
-    # crosses the strip's mulch at a gap, never the flowers, and does not go round the strip's end.
+    # From the lawn straight towards the path through the first cluster, 0.75 m from its end at the
+    # gap: the person crosses the strip's mulch at the gap, never the flowers, and does not go
+    # round the strip's end.
     side = np.sign(grid.Y[changed][0] - 15.0)
     labels, count = ndimage.label(flowers)
-    assert count == 3  # this draw: three clusters, two gaps
-    x = sorted(grid.X[labels == k].mean() for k in range(1, count + 1))[1]
+    assert count >= 2
+    first = min(range(1, count + 1), key=lambda k: grid.X[labels == k].mean())
+    x = grid.X[labels == first].max() - 0.75
     start, goal = np.array([x, 15.0 + side * (offset.max() + 2.0)]), np.array([x, 15.0])
     costs = np.array([wl.DEFAULT_COSTS[c] for c in names])[cls] + 1e-3
     grown = ndimage.distance_transform_edt(~flowers) * 0.1 < 0.385 + 0.05  # as cost_grid grows unsafe ground
