@@ -241,3 +241,23 @@ def test_a_carry_over_dear_ground_is_charged_as_the_move_it_stands_in_for():
     assert run_cost_ratio(pieces, reference, two_cost_ground) == pytest.approx(1.0)
     driven_only = sum(line_integral(p, two_cost_ground) for p in pieces) / 14
     assert driven_only == pytest.approx(6 / 14)  # what skipping the strip would have bought
+
+
+def test_the_figures_mark_where_the_operator_stepped_in(tmp_path):
+    from sim.eval.evaluation import Task
+    from sim.eval.report import lift_points, plot_trajectories
+    from sim.world.worlds import make_world
+
+    off = np.column_stack([np.linspace(5, 15, 21), np.full(21, 8.0)])
+    on = np.column_stack([np.linspace(16, 30, 21), np.full(21, 10.0)])
+    carried = np.zeros(41, bool)
+    carried[20] = True
+    run = {"pieces": split_at_carries(np.concatenate([off, on]), carried)}
+    np.testing.assert_allclose(lift_points(run), [[15.0, 8.0]])  # lifted at the end of the first piece
+    assert lift_points({"pieces": [on]}).shape == (0, 2) and lift_points({"trajectory": on}).shape == (0, 2)
+    task = Task(np.array([5.0, 10.0, 0.0], np.float32), np.array([[30.0, 10.0]], np.float32),
+                np.array([[5.0, 10.0], [30.0, 10.0]], np.float32))
+    world = make_world("campus", seed=1, texture_px=16)
+    name = plot_trajectories(tmp_path / "lap.png", world, [task], {"vrlpap": [[run]], "pure_geometric": [[{
+        "pieces": [on]}]]}, "lap")
+    assert (tmp_path / name).stat().st_size > 10_000

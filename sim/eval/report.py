@@ -55,8 +55,14 @@ def _map_axes(ax, world: World):
     ax.set_yticks([])
 
 
+def lift_points(run: dict) -> np.ndarray:
+    """(K, 2) where the operator lifted the robot: the last point of every driven piece but the last."""
+    return np.array([p[-1] for p in run.get("pieces", [])[:-1] if len(p)]).reshape(-1, 2)
+
+
 def plot_trajectories(path: Path, world: World, tasks, runs: dict, title: str) -> str:
-    """One panel per task: the reference (white, dashed) and every planner's first trial."""
+    """One panel per task: the reference (white, dashed) and every planner's first trial, a cross
+    where the operator stepped in."""
     plt = pyplot()
     n = len(tasks)
     fig, axes = plt.subplots(1, n, figsize=(4.2 * n, 4.4), squeeze=False)
@@ -66,6 +72,7 @@ def plot_trajectories(path: Path, world: World, tasks, runs: dict, title: str) -
         for name, results in runs.items():
             traj = drawable_run(results[i][0])
             ax.plot(*traj.T, color=COLOURS.get(name, "k"), lw=1.6, label=name)
+            ax.plot(*lift_points(results[i][0]).T, "x", color=COLOURS.get(name, "k"), ms=10, mew=2.5)
         ax.plot(*task.start[:2], "o", color="white", ms=6)
         ax.plot(*task.goals.T, "*", color="yellow", ms=12, mec="k")
         ax.set_title(f"{title} {i + 1}")
@@ -337,7 +344,8 @@ def _extended_lines(results: dict, figs: dict) -> list[str]:
              f"One lap around the park through {first['goals']} sequential goals, reference "
              f"{first['reference_length_m']:.0f} m, one run per planner, over driven motion only. Route within "
              "1 m: the share of the planner's global route within 1 m of the reference, what a robot that drove "
-             "its route exactly would score. Person's cost as in Table 1.\n",
+             "its route exactly would score. Person's cost as in Table 1. In the figures a cross marks where the "
+             "operator stepped in.\n",
              "| planner | driven m | s | all goals | interventions | within 1 m | route within 1 m | "
              "Hausdorff (sum) m | off-path s | person's cost |",
              "|---|---|---|---|---|---|---|---|---|---|"]
