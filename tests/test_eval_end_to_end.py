@@ -49,6 +49,7 @@ def test_results_follow_the_schema(report):
     for ext in on_disk["extended"].values():
         assert ext["goals"] == 4 and 0 <= ext["within_1m_fraction"] <= 1 and ext["length_m"] > 0
         assert ext["cdf"]["fraction"][-1] <= 1.0 and ext["cost_ratio"] > 0
+        assert len(ext["lifted_at"]) <= ext["interventions"]  # a place for each carry (none after the last step)
     for park in on_disk["park"].values():
         assert park["trials"] >= 1 and 0 <= park["within_1m_fraction"] <= 1 and park["cost_ratio"] > 0
     costs = on_disk["class_costs"]

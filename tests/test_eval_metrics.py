@@ -20,6 +20,7 @@ from sim.eval.metrics import (
     hausdorff,
     lap_legs,
     leg_comparison,
+    lift_points,
     off_path_seconds,
     point_to_polyline_distance,
     run_cost_ratio,
@@ -245,7 +246,7 @@ def test_a_carry_over_dear_ground_is_charged_as_the_move_it_stands_in_for():
 
 def test_the_figures_mark_where_the_operator_stepped_in(tmp_path):
     from sim.eval.evaluation import Task
-    from sim.eval.report import lift_points, plot_trajectories
+    from sim.eval.report import plot_trajectories
     from sim.world.worlds import make_world
 
     off = np.column_stack([np.linspace(5, 15, 21), np.full(21, 8.0)])

@@ -57,7 +57,14 @@ from sim.eval.episode import (
     episode_summary,
     run_episodes,
 )
-from sim.eval.metrics import avoided_classes, driven_metrics, driven_off_path_seconds, run_cost_ratio, within_fraction
+from sim.eval.metrics import (
+    avoided_classes,
+    driven_metrics,
+    driven_off_path_seconds,
+    lift_points,
+    run_cost_ratio,
+    within_fraction,
+)
 from sim.eval.route import occupancy_router, route_through, shortest_route
 from sim.eval.site_map import render_orthophoto
 from sim.world import env
@@ -698,6 +705,7 @@ def extended_run(bench: Bench, trained: Trained) -> dict:
         metrics[name] = {"length_m": run["driven_m"], "reference_length_m": reference_m, "goals": ev.extended_goals,
                          "reached_all": run["reached"], "interventions": run["interventions"],
                          "intervention_reasons": run["intervention_reasons"],
+                         "lifted_at": lift_points(run).round(2).tolist(),  # where the operator stepped in
                          "within_1m_fraction": m["within_1m_fraction"], "duration_s": run["duration_s"],
                          "hausdorff_m": m["hausdorff_m"], "hausdorff_max_m": m["hausdorff_max_m"],
                          "off_path_s": m["off_path_s"], "cost_ratio": m["cost_ratio"], "cdf": m["cdf"],

@@ -126,6 +126,12 @@ def split_at_carries(points: np.ndarray, carried: np.ndarray) -> list[np.ndarray
     return np.split(points, np.flatnonzero(carried) + 1)
 
 
+def lift_points(run: dict) -> np.ndarray:
+    """(K, 2) where the operator lifted the robot in an episode summary: the last point of every
+    driven piece but the last (none without pieces)."""
+    return np.array([p[-1] for p in run.get("pieces", [])[:-1] if len(p)]).reshape(-1, 2)
+
+
 def driven_samples(pieces: list[np.ndarray], spacing_m: float = 0.1) -> np.ndarray:
     """(S, 2) points every `spacing_m` along each piece (ends kept), never across a carry. A piece
     the robot did not move along counts once, so a run that never moved still has samples."""

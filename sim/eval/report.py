@@ -13,6 +13,7 @@ import numpy as np
 from sim.demos.demonstrator import MIN_ACROSS_M
 from sim.eval.baselines import labelled_tiles
 from sim.eval.figures import pyplot, save_figure
+from sim.eval.metrics import lift_points
 from sim.eval.protocol import choices, planner_setup, protocol_changes, sensor_line
 from sim.eval.quality import FREQUENT_PATCHES, class_order, fine_tune_order, plot_class_costs
 from sim.world.render import base_from_camera_of, camera_rays, render_rays
@@ -55,11 +56,6 @@ def _map_axes(ax, world: World):
     ax.set_yticks([])
 
 
-def lift_points(run: dict) -> np.ndarray:
-    """(K, 2) where the operator lifted the robot: the last point of every driven piece but the last."""
-    return np.array([p[-1] for p in run.get("pieces", [])[:-1] if len(p)]).reshape(-1, 2)
-
-
 def plot_trajectories(path: Path, world: World, tasks, runs: dict, title: str) -> str:
     """One panel per task: the reference (white, dashed) and every planner's first trial, a cross
     where the operator stepped in."""
@@ -72,11 +68,12 @@ def plot_trajectories(path: Path, world: World, tasks, runs: dict, title: str) -
         for name, results in runs.items():
             traj = drawable_run(results[i][0])
             ax.plot(*traj.T, color=COLOURS.get(name, "k"), lw=1.6, label=name)
-            ax.plot(*lift_points(results[i][0]).T, "x", color=COLOURS.get(name, "k"), ms=10, mew=2.5)
         ax.plot(*task.start[:2], "o", color="white", ms=6)
         ax.plot(*task.goals.T, "*", color="yellow", ms=12, mec="k")
+        for name, results in runs.items():  # over the goals: a robot stuck at a goal is lifted there
+            ax.plot(*lift_points(results[i][0]).T, "x", color=COLOURS.get(name, "k"), ms=10, mew=2.5)
         ax.set_title(f"{title} {i + 1}")
-    axes[0][0].legend(loc="lower left", fontsize=7, framealpha=0.8)
+    axes[0][0].legend(loc="best", fontsize=7, framealpha=0.8)  # off the stops where it can
     return _save(fig, path)
 
 
