@@ -73,7 +73,7 @@ def plot_trajectories(path: Path, world: World, tasks, runs: dict, title: str) -
         for name, results in runs.items():  # over the goals: a robot stuck at a goal is lifted there
             ax.plot(*lift_points(results[i][0]).T, "x", color=COLOURS.get(name, "k"), ms=10, mew=2.5)
         ax.set_title(f"{title} {i + 1}")
-    axes[0][0].legend(loc="best", fontsize=7, framealpha=0.8)  # off the stops where it can
+    axes[0][0].legend(loc="best", fontsize=7, framealpha=0.8)  # where it hides the fewest lines
     return _save(fig, path)
 
 
