@@ -70,7 +70,7 @@ def plot_trajectories(path: Path, world: World, tasks, runs: dict, title: str) -
             ax.plot(*traj.T, color=COLOURS.get(name, "k"), lw=1.6, label=name)
         ax.plot(*task.start[:2], "o", color="white", ms=6)
         ax.plot(*task.goals.T, "*", color="yellow", ms=12, mec="k")
-        for name, results in runs.items():  # over the goals: a robot stuck at a goal is lifted there
+        for name, results in runs.items():  # after the stars, so no cross hides under one
             ax.plot(*lift_points(results[i][0]).T, "x", color=COLOURS.get(name, "k"), ms=10, mew=2.5)
         ax.set_title(f"{title} {i + 1}")
     axes[0][0].legend(loc="best", fontsize=7, framealpha=0.8)  # where it hides the fewest lines
