@@ -19,7 +19,7 @@ from sim.eval.route import (
     shortest_chain,
     shortest_route,
 )
-from sim.world.worlds import make_world, obstacle_distance
+from sim.world.worlds import make_world, obstacle_distance, world_bounds
 from vrlpap_jax.errors import VrlpapError
 from vrlpap_jax.geometry import polyline_length
 
@@ -46,6 +46,26 @@ def test_route_keeps_clear_of_obstacles_and_visits_the_goals_in_order(park):
     # Between two free cell centres a step stays within half a diagonal of both.
     clearance = np.asarray(obstacle_distance(park, jnp.asarray(route, jnp.float32)))
     assert clearance.min() >= CONFIG.clearance_m - CONFIG.cell_m * np.sqrt(2) / 2
+
+
+def test_route_keeps_inside_the_maps_edge(park):
+    """Between two points by the map's lower edge the edge-free route runs along it; with
+    edge_clearance_m it keeps that far in (within half a cell, where a pulled segment passes a cell's
+    side) except where it must reach its ends."""
+    x0, y0, x1, _ = world_bounds(park)
+    mask, centres = free_cells(park, CONFIG)
+    row = np.flatnonzero(mask[0])  # free cells of the lowest row (centres a quarter metre from the edge)
+    a, b = centres[0, row[0]], centres[0, row[-1]]
+    assert b[0] - a[0] > 0.6 * (x1 - x0)  # a long way along the edge
+
+    def inside_m(route):
+        far = np.minimum(np.linalg.norm(route - a, axis=1), np.linalg.norm(route - b, axis=1)) > 2.0
+        return np.min(route[far, 1] - y0)
+
+    assert inside_m(occupancy_route(park, a, [b], CONFIG)) < 0.5
+    edge = RouteConfig(**{**CONFIG.__dict__, "edge_clearance_m": 1.5})
+    assert not free_cells(park, edge)[0][:3].any()  # cell centres 0.25, 0.75, 1.25 m from the edge
+    assert inside_m(occupancy_route(park, a, [b], edge)) >= edge.edge_clearance_m - 0.5 * CONFIG.cell_m - 1e-6
 
 
 def test_shortest_path_length_matches_skimage(park):

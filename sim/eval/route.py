@@ -28,6 +28,7 @@ from scipy.sparse.csgraph import dijkstra
 from sim.world.worlds import World, obstacle_distance, world_bounds
 from vrlpap_jax.errors import VrlpapError
 from vrlpap_jax.geometry import points_every
+from vrlpap_jax.validate import above, at_least, checked
 
 # String pulling samples a shortcut's cost this often (x cell side): coarse cells need fine samples
 # where a shortcut crosses from cheap to dear ground.
@@ -37,12 +38,17 @@ PULL_STEP = 0.125
 HALF_NEIGHBOURHOOD = ((0, 1), (1, 0), (1, 1), (1, -1))
 
 
+@checked(above(0, "cell_m", "spacing_m"),
+         at_least(0.0, "clearance_m", "edge_clearance_m", "terrain_weight"))
 @dataclasses.dataclass(frozen=True)
 class RouteConfig:
     """The occupancy route of VRL-PAP, pure geometric and segmentation (no terrain annotation)."""
 
     cell_m: float = 0.5  # coarse grid cell side (the obstacles are trees and benches, >= 0.25 m across)
     clearance_m: float = 0.5  # free cells: centre this far from every footprint (robot half-length + margin)
+    # ... and this far inside the map's edge: the site map ends there, and the local planner, which
+    # sees obstacles but no edge, must not be led along it (off the map is unsafe to the operator).
+    edge_clearance_m: float = 0.0
     spacing_m: float = 0.5  # spacing of the route's points (what the carrot slides along)
     # A planner with a terrain cost routes over its own cost of the site map (sim.eval.site_map): a
     # metre costs 1 + terrain_weight x the cell's cost. 0: every planner gets the terrain-free route.
@@ -78,13 +84,16 @@ def grid_graph_edges(mask: np.ndarray, cell_m: float,
 
 
 def free_cells(world: World, config: RouteConfig) -> tuple[np.ndarray, np.ndarray]:
-    """(mask (rows, cols) bool of cells clear of every obstacle by clearance_m, centres (rows, cols, 2))."""
+    """(mask (rows, cols) bool of cells clear of every obstacle by clearance_m and edge_clearance_m
+    inside the map's edge, centres (rows, cols, 2))."""
     x0, y0, x1, y1 = world_bounds(world)
     xs = np.arange(x0 + 0.5 * config.cell_m, x1, config.cell_m)
     ys = np.arange(y0 + 0.5 * config.cell_m, y1, config.cell_m)
     centres = np.stack(np.meshgrid(xs, ys), -1)
     clear = np.asarray(obstacle_distance(world, jnp.asarray(centres, jnp.float32))) >= config.clearance_m
-    return clear, centres
+    x, y = centres[..., 0], centres[..., 1]
+    inside = np.minimum(np.minimum(x - x0, x1 - x), np.minimum(y - y0, y1 - y)) >= config.edge_clearance_m
+    return clear & inside, centres
 
 
 def route_grid(world: World, config: RouteConfig = RouteConfig(),
