@@ -4,6 +4,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
 from skimage.graph import MCP_Geometric
 
 from sim.config import load_experiment_config
@@ -48,24 +50,36 @@ def test_route_keeps_clear_of_obstacles_and_visits_the_goals_in_order(park):
     assert clearance.min() >= CONFIG.clearance_m - CONFIG.cell_m * np.sqrt(2) / 2
 
 
-def test_route_keeps_inside_the_maps_edge(park):
-    """Between two points by the map's lower edge the edge-free route runs along it; with
-    edge_clearance_m it keeps that far in (within half a cell, where a pulled segment passes a cell's
-    side) except where it must reach its ends."""
-    x0, y0, x1, _ = world_bounds(park)
+def edge_distance_m(world, points: np.ndarray) -> np.ndarray:
+    """(N,) distance of points (N, 2) inside the map's edge (negative outside)."""
+    x0, y0, x1, y1 = world_bounds(world)
+    x, y = points[:, 0], points[:, 1]
+    return np.minimum(np.minimum(x - x0, x1 - x), np.minimum(y - y0, y1 - y))
+
+
+def test_without_an_edge_clearance_a_route_runs_along_the_edge(park):
+    """The premise of the next test: two points by the map's lower edge, routed along it."""
+    x0, _, x1, _ = world_bounds(park)
     mask, centres = free_cells(park, CONFIG)
     row = np.flatnonzero(mask[0])  # free cells of the lowest row (centres a quarter metre from the edge)
     a, b = centres[0, row[0]], centres[0, row[-1]]
     assert b[0] - a[0] > 0.6 * (x1 - x0)  # a long way along the edge
+    route = occupancy_route(park, a, [b], CONFIG)
+    assert np.median(edge_distance_m(park, route)) < 0.5
 
-    def inside_m(route):
-        far = np.minimum(np.linalg.norm(route - a, axis=1), np.linalg.norm(route - b, axis=1)) > 2.0
-        return np.min(route[far, 1] - y0)
 
-    assert inside_m(occupancy_route(park, a, [b], CONFIG)) < 0.5
-    edge = RouteConfig(**{**CONFIG.__dict__, "edge_clearance_m": 1.5})
-    assert not free_cells(park, edge)[0][:3].any()  # cell centres 0.25, 0.75, 1.25 m from the edge
-    assert inside_m(occupancy_route(park, a, [b], edge)) >= edge.edge_clearance_m - 0.5 * CONFIG.cell_m - 1e-6
+@settings(max_examples=12, deadline=None)
+@given(margin=st.floats(0.5, 3.0), seed=st.integers(0, 2**16))
+def test_routes_keep_the_edge_clearance(park, margin, seed):
+    """Between free cells, a route keeps edge_clearance_m inside the map's edge, within half a cell
+    (a pulled segment may pass along a free cell's outer side)."""
+    config = RouteConfig(**{**CONFIG.__dict__, "edge_clearance_m": margin})
+    mask, centres = free_cells(park, config)
+    assert np.all(edge_distance_m(park, centres[mask]) >= margin)
+    free = centres[mask]
+    start, goal = free[np.random.default_rng(seed).choice(len(free), 2, replace=False)]
+    route = occupancy_route(park, start, [goal], config)
+    assert edge_distance_m(park, route).min() >= margin - 0.5 * CONFIG.cell_m - 1e-6
 
 
 def test_shortest_path_length_matches_skimage(park):
