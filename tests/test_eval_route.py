@@ -21,7 +21,7 @@ from sim.eval.route import (
     shortest_chain,
     shortest_route,
 )
-from sim.world.worlds import make_world, obstacle_distance, world_bounds
+from sim.world.worlds import edge_distance_m, make_world, obstacle_distance, world_bounds
 from vrlpap_jax.errors import VrlpapError
 from vrlpap_jax.geometry import polyline_length
 
@@ -48,13 +48,6 @@ def test_route_keeps_clear_of_obstacles_and_visits_the_goals_in_order(park):
     # Between two free cell centres a step stays within half a diagonal of both.
     clearance = np.asarray(obstacle_distance(park, jnp.asarray(route, jnp.float32)))
     assert clearance.min() >= CONFIG.clearance_m - CONFIG.cell_m * np.sqrt(2) / 2
-
-
-def edge_distance_m(world, points: np.ndarray) -> np.ndarray:
-    """(N,) distance of points (N, 2) inside the map's edge (negative outside)."""
-    x0, y0, x1, y1 = world_bounds(world)
-    x, y = points[:, 0], points[:, 1]
-    return np.minimum(np.minimum(x - x0, x1 - x), np.minimum(y - y0, y1 - y))
 
 
 def test_without_an_edge_clearance_a_route_runs_along_the_edge(park):

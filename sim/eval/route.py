@@ -25,7 +25,7 @@ import numpy as np
 from scipy.sparse import coo_matrix, csr_matrix
 from scipy.sparse.csgraph import dijkstra
 
-from sim.world.worlds import World, obstacle_distance, world_bounds
+from sim.world.worlds import World, edge_distance_m, obstacle_distance, world_bounds
 from vrlpap_jax.errors import VrlpapError
 from vrlpap_jax.geometry import points_every
 from vrlpap_jax.validate import above, at_least, checked
@@ -91,9 +91,7 @@ def free_cells(world: World, config: RouteConfig) -> tuple[np.ndarray, np.ndarra
     ys = np.arange(y0 + 0.5 * config.cell_m, y1, config.cell_m)
     centres = np.stack(np.meshgrid(xs, ys), -1)
     clear = np.asarray(obstacle_distance(world, jnp.asarray(centres, jnp.float32))) >= config.clearance_m
-    x, y = centres[..., 0], centres[..., 1]
-    inside = np.minimum(np.minimum(x - x0, x1 - x), np.minimum(y - y0, y1 - y)) >= config.edge_clearance_m
-    return clear & inside, centres
+    return clear & (edge_distance_m(world, centres) >= config.edge_clearance_m), centres
 
 
 def route_grid(world: World, config: RouteConfig = RouteConfig(),

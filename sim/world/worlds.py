@@ -208,6 +208,13 @@ def world_bounds(world: World) -> tuple[float, float, float, float]:
     return float(lo[0]), float(lo[1]), float(hi[0]), float(hi[1])
 
 
+def edge_distance_m(world: World, xy_world: np.ndarray) -> np.ndarray:
+    """(...,) host distance of world points (..., 2) inside the map's edge (negative outside)."""
+    x0, y0, x1, y1 = world_bounds(world)
+    x, y = xy_world[..., 0], xy_world[..., 1]
+    return np.minimum(np.minimum(x - x0, x1 - x), np.minimum(y - y0, y1 - y))
+
+
 def obstacle_distance(world: World, xy_world: jax.Array) -> jax.Array:
     """Signed distance (...,) m from world points to the nearest obstacle footprint.
 
@@ -922,9 +929,7 @@ def sample_start_goal(world: World, seed: int, num: int, min_length_m: float = 8
     ok = np.asarray(cost_fn(jnp.asarray(centres))) <= 1.6 * cheap + 1e-6
     ok &= ~np.asarray(unsafe_fn(jnp.asarray(centres)))
     ok &= np.asarray(clear_fn(jnp.asarray(centres))) >= clearance_m
-    inner = ((centres[..., 0] > x0 + 1) & (centres[..., 0] < x1 - 1)
-             & (centres[..., 1] > y0 + 1) & (centres[..., 1] < y1 - 1))
-    candidates = centres[ok & inner]
+    candidates = centres[ok & (edge_distance_m(world, centres) > 1)]
     if len(candidates) < 2:
         raise VrlpapError(f"world {world.name!r}: no cheap, obstacle-free cells to start or end a demo on")
     batch = 512
