@@ -28,7 +28,8 @@ from vrlpap_jax.validate import Relation, Rule, above, at_least, checked, each, 
 
 
 @checked(within(0, 2, "cruise_speed_mps", low_open=True),
-         at_least(0.0, "speed_variation", "wobble_amplitude_m", "lateral_noise_m", "obstacle_margin_m", "min_detour_m"),
+         at_least(0.0, "speed_variation", "wobble_amplitude_m", "lateral_noise_m", "obstacle_margin_m",
+                  "edge_clearance_m", "min_detour_m"),
          above(0, "speed_correlation_s", "wobble_period_s", "lookahead_m", "max_lateral_accel_mps2",
                "goal_tolerance_m", "route_spacing_m", "min_straight_m"),
          within(0, 1, "max_route_fraction", low_open=True),
@@ -49,6 +50,10 @@ class DemonstratorConfig:
     goal_tolerance_m: float = 0.4  # the demo ends when the robot is this close to the goal
     route_spacing_m: float = 0.1  # spacing of the resampled route points the tracker follows
     obstacle_margin_m: float = 0.15  # clearance kept from obstacles beyond the robot's radius
+    # The robot's centre stays this far inside the map's edge (at least the footprint's radius, the
+    # band kept when this is below it): a person keeps off a site's border, as the routes do
+    # (eval.route.edge_clearance_m).
+    edge_clearance_m: float = 0.0
     min_straight_m: float = 6.0  # start and goal at least this far apart
     max_route_fraction: float = 0.75  # the route may take at most this share of the episode at cruise speed
     min_detour_m: float = 1.0  # the route must leave the straight line by at least this (the paper's T)

@@ -2,6 +2,7 @@
 the sharded generation (4 host devices, in a subprocess), determinism, the disk format, and the
 `vrlpap demos` command's errors."""
 
+import dataclasses
 import heapq
 import itertools
 import json
@@ -30,6 +31,7 @@ from sim.demos.demonstrator import (
     ClassCoverage,
     CostGrid,
     choose_episodes,
+    cost_grid,
     driver_command,
     driver_init,
     grid_graph,
@@ -39,7 +41,15 @@ from sim.demos.demonstrator import (
     resample_polyline,
 )
 from sim.world.jackal import constants
-from sim.world.worlds import cost_at, is_unsafe_at, make_world, obstacle_distance, terrain_at
+from sim.world.worlds import (
+    cost_at,
+    edge_distance_m,
+    is_unsafe_at,
+    make_world,
+    obstacle_distance,
+    terrain_at,
+    world_bounds,
+)
 from vrlpap_jax.cli import main
 from vrlpap_jax.errors import ConfigError, VrlpapError
 
@@ -158,6 +168,34 @@ def test_route_avoids_unsafe_terrain_and_obstacles(world, episodes):
         line = jnp.asarray(resample_polyline(np.stack([e.start_xy, e.goal_xy]), 0.02), jnp.float32)
         assert np.min(np.asarray(obstacle_distance(world, line))) >= constants.FOOTPRINT_RADIUS_M
         assert np.allclose(e.route.points[0], e.start_xy) and np.allclose(e.route.points[-1], e.goal_xy)
+
+
+@settings(max_examples=8, deadline=None)
+@given(st.floats(0.0, 2.5), st.integers(0, 3), st.floats(0.1, 0.9), st.integers(0, 3), st.floats(0.1, 0.9))
+def test_demonstrator_keeps_its_edge_clearance(world, margin, side_a, along_a, side_b, along_b):
+    """Between ends on the map's edge, a demonstrator's route keeps edge_clearance_m inside it (at
+    least the footprint's radius), measured by sim.world.worlds.edge_distance_m, and every cell
+    reaching into that band is forbidden on all four sides alike."""
+    grid = cost_grid(world, dataclasses.replace(DEMO_CONFIG, edge_clearance_m=margin))
+    band = max(constants.FOOTPRINT_RADIUS_M, margin)
+    centres, cell = grid.centres(), grid.cell_m
+    depth = edge_distance_m(world, centres)
+    assert np.all(grid.forbidden[depth < band])
+    assert np.all(depth[~grid.forbidden] >= band + 0.5 * cell - 1e-6)
+    x0, y0, x1, y1 = world_bounds(world)
+
+    def nearest_allowed(side, along):
+        t = x0 + along * (x1 - x0), y0 + along * (y1 - y0)
+        on_edge = np.array([(t[0], y0), (x1, t[1]), (t[0], y1), (x0, t[1])][side])
+        allowed = centres[~grid.forbidden]
+        return allowed[np.argmin(np.linalg.norm(allowed - on_edge, axis=-1))]
+
+    a, b = nearest_allowed(side_a, along_a), nearest_allowed(side_b, along_b)
+    assume(np.linalg.norm(b - a) > 1.0)
+    route = plan_route(grid, a, b)
+    assume(route is not None)
+    along_route = edge_distance_m(world, resample_polyline(route.points, 0.02))
+    assert along_route.min() >= band - 1e-6
 
 
 def _toy_grid(seed=0, n=24, cell=0.5):

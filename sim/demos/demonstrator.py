@@ -99,19 +99,20 @@ def cost_grid(world: World, config: DemonstratorConfig = DemonstratorConfig()) -
     # world's is_unsafe_at, so routes keep clear of it).
     unsafe = unsafe_class[a] | (unsafe_class[b] & (w > 0))
     cell = float(world.cell_m)
-    rows, cols = a.shape
     grow_unsafe_m = 0.5 * constants.CHASSIS_WIDTH_M + config.wobble_amplitude_m + config.lateral_noise_m
     near_unsafe = ndimage.distance_transform_edt(~unsafe) * cell < grow_unsafe_m + 0.5 * cell
     grid = CostGrid(cost, np.zeros_like(unsafe), np.asarray(world.origin_m, np.float64), cell, unsafe,
                     np.zeros(a.shape))
-    centres = grid.centres().astype(np.float32)
-    dist = np.asarray(jax.jit(obstacle_distance)(world, jnp.asarray(centres)))
+    centres = grid.centres()
+    dist = np.asarray(jax.jit(obstacle_distance)(world, jnp.asarray(centres, jnp.float32)))
     near_obstacle = dist < constants.FOOTPRINT_RADIUS_M + config.obstacle_margin_m
-    edge_cells = max(1, int(np.ceil(constants.FOOTPRINT_RADIUS_M / cell)))
-    edge = np.zeros_like(unsafe)
-    edge[:edge_cells], edge[-edge_cells:], edge[:, :edge_cells], edge[:, -edge_cells:] = True, True, True, True
-    del rows, cols
-    return dataclasses.replace(grid, forbidden=near_unsafe | near_obstacle | edge, obstacle_distance_m=dist)
+    # Every cell reaching into the band along the edge (at least the footprint's radius wide),
+    # counted in cells so that all four sides keep the same band.
+    edge_band_m = max(constants.FOOTPRINT_RADIUS_M, config.edge_clearance_m)
+    n = max(1, int(np.ceil(edge_band_m / cell - 1e-9)))
+    near_edge = np.zeros_like(unsafe)
+    near_edge[:n], near_edge[-n:], near_edge[:, :n], near_edge[:, -n:] = True, True, True, True
+    return dataclasses.replace(grid, forbidden=near_unsafe | near_obstacle | near_edge, obstacle_distance_m=dist)
 
 
 # --------------------------------------------------------------------------- routes (host)
