@@ -10,6 +10,11 @@ for its 30 min budget):
 
 from configs.robot import full as robot
 from sim.config import DemonstratorConfig, EvalConfig, ExperimentConfig, SimConfig
+from sim.eval.route import RouteConfig
+
+# The demonstrator and every planner's route keep this far inside the map's edge: the robot left
+# the map following routes laid along it (docs/evaluation.md, "The map's edge on nine validation laps").
+EDGE_CLEARANCE_M = 1.0
 
 
 def get_config() -> ExperimentConfig:
@@ -17,9 +22,11 @@ def get_config() -> ExperimentConfig:
         robot.get_config(),
         sim=SimConfig(episode_s=60.0, num_worlds=16, texture_seed=2, texture_variants=4, forks=4,
                       demonstrator=DemonstratorConfig(balance_classes=True, balance_candidates=12,
-                                                      end_cost_quantile=0.5, straight_every=12, blocked_every=12)),
+                                                      end_cost_quantile=0.5, straight_every=12, blocked_every=12,
+                                                      edge_clearance_m=EDGE_CLEARANCE_M)),
         eval=EvalConfig(train_demos=32, trajectories=4, trials=5, trajectory_s=90.0, park_trajectories=4,
                         adapt_demos=3, adapt_demo_s=20.0, adapt_steps=300, adapt_cost_steps=300, adapt_joint_steps=1000,
                         adapt_trajectories=4, adapt_replay=True, adapt_across=True, extended_world_size_m=140.0,
-                        extended_s=900.0, texture_seed=1),
+                        extended_s=900.0, texture_seed=1,
+                        route=RouteConfig(edge_clearance_m=EDGE_CLEARANCE_M)),
     )
