@@ -9,10 +9,10 @@ from vrlpap_jax.validate import Relation, above, at_least, checked, each, valida
 
 
 @checked(at_least(1, "num_arcs", "samples_per_arc"),
-         at_least(0.0, "max_curvature", "footprint_margin_m", "goal_tolerance_m", "uncertainty_cost"),
+         at_least(0.0, "max_curvature", "footprint_margin_m", "goal_tolerance_m", "uncertainty_cost", "backup_m"),
          above(0, "horizon_m", "horizon_s", "clearance_max_m", "min_free_length_m", "footprint_length_m",
                "footprint_width_m", "max_speed_mps", "max_accel_mps2", "max_decel_mps2", "max_angular_speed_radps",
-               "control_period_s", "costmap_resolution_m"),
+               "control_period_s", "costmap_resolution_m", "backup_speed_mps"),
          each(within(0, 1, "speed_options", low_open=True), non_empty=True),
          within(0, 1, "discount", low_open=True),  # a discount that never turns negative
          within(0, 0.5, "arc_blur"),  # a convex blend of neighbours
@@ -20,7 +20,9 @@ from vrlpap_jax.validate import Relation, above, at_least, checked, each, valida
          Relation("costmap_size_m", lambda c: c.costmap_size_m >= 2 * c.horizon_m + c.footprint_length_m,
                   lambda c: f"a number >= 2 * horizon_m + footprint_length_m = "
                             f"{2 * c.horizon_m + c.footprint_length_m:g} m (the arcs must fit)"),
-         within(0, 1, "map_blend", low_open=True))
+         within(0, 1, "map_blend", low_open=True),
+         Relation("backup_speed_mps", lambda c: c.backup_speed_mps <= c.max_speed_mps,
+                  lambda c: f"a number <= max_speed_mps ({c.max_speed_mps:g})"))
 @dataclasses.dataclass(frozen=True)
 class PlannerConfig:
     """Arcs, cost weights, robot limits and the local cost map. Lengths in metres, angles in radians."""
@@ -41,6 +43,11 @@ class PlannerConfig:
     arc_blur: float = 0.0  # J_p_i += arc_blur * sum over neighbour arcs (J_p_n - J_p_i); 0 = off, <= 0.5
     clearance_max_m: float = 0.5  # clearance beyond this earns nothing more
     min_free_length_m: float = 0.05  # an arc is "free" if it can move this far (or to its end) without contact
+    # --- recovery: with no forward arc free (an obstacle against the footprint's front corners, where
+    # every arc and a turn on the spot would sweep a corner into it) back straight up this far at
+    # backup_speed_mps, where the rear is free, before planning forward again. 0: stop and wait.
+    backup_m: float = 0.0
+    backup_speed_mps: float = 0.3
     # --- robot (Clearpath Jackal): rectangular footprint centred on the base origin
     footprint_length_m: float = 0.51  # along x
     footprint_width_m: float = 0.43  # along y

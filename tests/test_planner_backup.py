@@ -1,0 +1,125 @@
+"""The planner's backup recovery (PlannerConfig.backup_m): with no forward arc free it backs straight
+up while its rear is free, then plans forward again. Geometric planner, kinematic closed loop."""
+
+import dataclasses
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from hypothesis import given, settings
+from hypothesis import strategies as st
+from hypothesis.extra import numpy as hnp
+from planner_reference import ref_contact
+
+from vrlpap_jax.config import load_config
+from vrlpap_jax.planner import make_planner
+
+PCFG = dataclasses.replace(load_config("default").planner, backup_m=0.5, backup_speed_mps=0.3)
+IMAGE = jnp.zeros((1, 1, 3), jnp.uint8)  # geometric: the image is ignored
+PLANNER = make_planner(PCFG, None)
+STEP = jax.jit(PLANNER.step)
+STILL = jax.jit(make_planner(dataclasses.replace(PCFG, backup_m=0.0), None).step)
+
+
+def post_scan(pose: np.ndarray, centre: np.ndarray, radius: float) -> np.ndarray:
+    """Ranges on the planner's beams from a robot at pose to a round post (float64 ray casting)."""
+    angles = PCFG.lidar.angles() + pose[2]
+    d = np.stack([np.cos(angles), np.sin(angles)], -1)
+    m = pose[:2] - centre
+    b = d @ m
+    disc = b * b - (m @ m - radius * radius)
+    t = -b - np.sqrt(np.maximum(disc, 0))
+    return np.where((disc >= 0) & (t > 0), t, np.inf).astype(np.float32)
+
+
+def unicycle(pose, command, dt):
+    v, w = command
+    theta = pose[2] + 0.5 * w * dt
+    return pose + dt * np.array([v * np.cos(theta), v * np.sin(theta), w])
+
+
+def drive(step, pose, centre, radius, goal, ticks):
+    """Kinematic closed loop; returns the poses (ticks + 1, 3) and commands (ticks, 2)."""
+    state, poses, commands = PLANNER.init(), [pose], []
+    for _ in range(ticks):
+        state, command = step(None, state, IMAGE, jnp.asarray(pose, jnp.float32),
+                              jnp.asarray(post_scan(pose, centre, radius)), jnp.asarray(goal, jnp.float32))
+        pose = unicycle(pose, np.asarray(command, float), PCFG.control_period_s)
+        poses.append(pose)
+        commands.append(np.asarray(command, float))
+    return np.array(poses), np.array(commands)
+
+
+def gap_to_post(poses, centre, radius):
+    """Distance (T,) from the robot's footprint (no margin) to the post's surface."""
+    half = np.array([0.5 * PCFG.footprint_length_m, 0.5 * PCFG.footprint_width_m])
+    c, s = np.cos(poses[:, 2]), np.sin(poses[:, 2])
+    d = centre - poses[:, :2]
+    rel = np.stack([c * d[:, 0] + s * d[:, 1], -s * d[:, 0] + c * d[:, 1]], -1)
+    return np.linalg.norm(np.maximum(np.abs(rel) - half, 0), axis=-1) - radius
+
+
+# The robot faces a post whose surface is 0.34 m ahead of its centre, 0.035 m beyond the front of
+# its margin-grown footprint: no forward arc can move min_free_length_m (every one sweeps the front
+# into it), where a robot creeping up to an obstacle stops (a validation lap's stall: the tree's
+# surface 0.36 m from the robot's centre). The goal lies to its left, as on a route that turns there.
+POST, RADIUS, GOAL = np.array([0.54, 0.0]), 0.2, np.array([0.0, 5.0])
+
+
+def test_without_a_backup_the_robot_stays_stuck_against_the_post():
+    _, commands = drive(STILL, np.zeros(3), POST, RADIUS, GOAL, 40)
+    np.testing.assert_array_equal(commands, 0.0)
+
+
+def test_the_backup_frees_the_robot_and_it_reaches_the_goal_without_touching_the_post():
+    poses, commands = drive(STEP, np.zeros(3), POST, RADIUS, GOAL, 200)
+    reversed_m = -np.sum(np.minimum(commands[:, 0], 0.0)) * PCFG.control_period_s
+    assert PCFG.backup_m - PCFG.min_free_length_m <= reversed_m <= PCFG.backup_m + 0.05
+    assert np.all(commands[:, 0] >= -PCFG.backup_speed_mps - 1e-6)
+    assert np.all(commands[commands[:, 0] < 0, 1] == 0.0)  # straight back
+    assert np.linalg.norm(poses[-1, :2] - GOAL) < PCFG.goal_tolerance_m + 0.05
+    assert gap_to_post(poses, POST, RADIUS).min() > 0.0
+
+
+def test_no_backup_at_the_goal_or_with_the_rear_blocked():
+    behind = np.array([-0.35, 0.0])  # a second post, its surface 0.025 m behind the margin-grown footprint
+    pose = np.zeros(3)
+    scan = np.minimum(post_scan(pose, POST, RADIUS), post_scan(pose, behind, 0.02))
+    state = PLANNER.init()
+    for _ in range(5):
+        state, command = STEP(None, state, IMAGE, jnp.zeros(3), jnp.asarray(scan), jnp.asarray(GOAL, jnp.float32))
+        np.testing.assert_array_equal(np.asarray(command), 0.0)
+    state = PLANNER.init()
+    for _ in range(5):  # boxed in by the post, but at the goal: stop
+        state, command = STEP(None, state, IMAGE, jnp.zeros(3), jnp.asarray(post_scan(pose, POST, RADIUS)),
+                              jnp.asarray([0.05, 0.0], jnp.float32))
+        np.testing.assert_array_equal(np.asarray(command), 0.0)
+
+
+@settings(max_examples=25, deadline=None)
+@given(pts=hnp.arrays(np.float64, st.tuples(st.integers(1, 25), st.just(2)), elements=st.floats(-3, 3)),
+       left=st.floats(0.0, 0.5), v_now=st.floats(-0.3, 0.0))
+def test_never_backs_into_an_obstacle_inside_the_stopping_distance(pts, left, v_now):
+    """Whatever the scan and however much backup is left, a reverse command can stop before any
+    point behind (NumPy brute force on the mirrored footprint)."""
+    pts = pts[np.hypot(pts[:, 0], pts[:, 1]) > 0.01]
+    angles = PCFG.lidar.angles()
+    scan = np.full(len(angles), np.inf)
+    for x, y in pts:
+        k = int(np.argmin(np.abs(np.angle(np.exp(1j * (angles - np.arctan2(y, x)))))))
+        scan[k] = min(scan[k], np.hypot(x, y))
+    hit = np.isfinite(scan)
+    on_beams = np.stack([scan[hit] * np.cos(angles[hit]), scan[hit] * np.sin(angles[hit])], -1)
+    state = PLANNER.init().replace(command=jnp.array([v_now, 0.0], jnp.float32),
+                                   backup_left_m=jnp.asarray(left, jnp.float32))
+    state, command = STEP(None, state, IMAGE, jnp.zeros(3), jnp.asarray(scan, jnp.float32),
+                          jnp.asarray(GOAL, jnp.float32))
+    v = float(command[0])
+    assert v >= -PCFG.backup_speed_mps - 1e-6
+    if v < 0:
+        front, rear, hw = PCFG.footprint_box
+        stopping = v * v / (2 * PCFG.max_decel_mps2)
+        behind = on_beams[on_beams[:, 0] <= 0]  # a point ahead of the centre the rear moves away from
+        free = ref_contact(0.0, behind * [-1.0, 1.0], (rear, front, hw), stopping + 0.01, step=2e-3)
+        assert np.all(free >= stopping - 2e-3)
+        assert float(state.backup_left_m) < max(left, PCFG.backup_m)
