@@ -1,7 +1,9 @@
-"""The planner's backup recovery (PlannerConfig.backup_m): with no forward arc free it backs straight
-up while its rear is free, then plans forward again. Geometric planner, kinematic closed loop."""
+"""The planner's recovery (PlannerConfig.backup_m, backup_turn_within_rad): with no forward arc free it
+backs straight up while its rear is free, turns on the spot towards the goal, then plans forward
+again. Geometric planner, kinematic closed loop."""
 
 import dataclasses
+import math
 
 import jax
 import jax.numpy as jnp
@@ -14,11 +16,14 @@ from planner_reference import ref_contact
 from vrlpap_jax.config import load_config
 from vrlpap_jax.planner import make_planner
 
-PCFG = dataclasses.replace(load_config("default").planner, backup_m=0.5, backup_speed_mps=0.3)
+PCFG = dataclasses.replace(load_config("default").planner, backup_m=0.5, backup_speed_mps=0.3,
+                           backup_turn_within_rad=0.5)
 IMAGE = jnp.zeros((1, 1, 3), jnp.uint8)  # geometric: the image is ignored
 PLANNER = make_planner(PCFG, None)
 STEP = jax.jit(PLANNER.step)
 STILL = jax.jit(make_planner(dataclasses.replace(PCFG, backup_m=0.0), None).step)
+SHORT_NO_TURN = jax.jit(make_planner(dataclasses.replace(PCFG, backup_m=0.3, backup_turn_within_rad=math.pi),
+                                     None).step)
 
 
 def post_scan(pose: np.ndarray, centre: np.ndarray, radius: float) -> np.ndarray:
@@ -71,14 +76,28 @@ def test_without_a_backup_the_robot_stays_stuck_against_the_post():
     np.testing.assert_array_equal(commands, 0.0)
 
 
-def test_the_backup_frees_the_robot_and_it_reaches_the_goal_without_touching_the_post():
+def test_the_recovery_frees_the_robot_and_it_reaches_the_goal_without_touching_the_post():
     poses, commands = drive(STEP, np.zeros(3), POST, RADIUS, GOAL, 200)
     reversed_m = -np.sum(np.minimum(commands[:, 0], 0.0)) * PCFG.control_period_s
     assert PCFG.backup_m - PCFG.min_free_length_m <= reversed_m <= PCFG.backup_m + 0.05
     assert np.all(commands[:, 0] >= -PCFG.backup_speed_mps - 1e-6)
     assert np.all(commands[commands[:, 0] < 0, 1] == 0.0)  # straight back
+    spin = (commands[:, 0] == 0) & (commands[:, 1] != 0)
+    assert np.all(commands[spin, 1] == PCFG.turn_speed_radps)  # towards the goal, on its left
+    first_forward = np.argmax(commands[:, 0] > 0)
+    bearing = np.arctan2(GOAL[1] - poses[first_forward, 1], GOAL[0] - poses[first_forward, 0]) - poses[first_forward, 2]
+    assert spin.any() and abs(bearing) <= PCFG.backup_turn_within_rad + PCFG.turn_speed_radps * PCFG.control_period_s
     assert np.linalg.norm(poses[-1, :2] - GOAL) < PCFG.goal_tolerance_m + 0.05
     assert gap_to_post(poses, POST, RADIUS).min() > 0.0
+
+
+def test_a_short_backup_without_a_turn_drives_back_into_the_post():
+    """What the turn is for (a validation lap's stall): backed up 0.3 m and still facing the post,
+    the planner takes the arc back into it and backs up again and again."""
+    poses, commands = drive(SHORT_NO_TURN, np.zeros(3), POST, RADIUS, GOAL, 150)
+    backups = np.sum(np.diff((commands[:, 0] < 0).astype(int)) == 1) + (commands[0, 0] < 0)
+    assert backups >= 3
+    assert np.linalg.norm(poses[-1, :2] - GOAL) > 4.0
 
 
 def test_no_backup_at_the_goal_or_with_the_rear_blocked():
@@ -98,10 +117,11 @@ def test_no_backup_at_the_goal_or_with_the_rear_blocked():
 
 @settings(max_examples=25, deadline=None)
 @given(pts=hnp.arrays(np.float64, st.tuples(st.integers(1, 25), st.just(2)), elements=st.floats(-3, 3)),
-       left=st.floats(0.0, 0.5), v_now=st.floats(-0.3, 0.0))
-def test_never_backs_into_an_obstacle_inside_the_stopping_distance(pts, left, v_now):
-    """Whatever the scan and however much backup is left, a reverse command can stop before any
-    point behind (NumPy brute force on the mirrored footprint)."""
+       left=st.floats(0.0, 0.5), v_now=st.floats(-0.3, 0.0), turning=st.booleans())
+def test_never_backs_or_turns_into_an_obstacle(pts, left, v_now, turning):
+    """Whatever the scan and the recovery's state, a reverse command can stop before any point
+    behind (NumPy brute force on the mirrored footprint), and a turn on the spot has no point within
+    the footprint's reach."""
     pts = pts[np.hypot(pts[:, 0], pts[:, 1]) > 0.01]
     angles = PCFG.lidar.angles()
     scan = np.full(len(angles), np.inf)
@@ -111,13 +131,15 @@ def test_never_backs_into_an_obstacle_inside_the_stopping_distance(pts, left, v_
     hit = np.isfinite(scan)
     on_beams = np.stack([scan[hit] * np.cos(angles[hit]), scan[hit] * np.sin(angles[hit])], -1)
     state = PLANNER.init().replace(command=jnp.array([v_now, 0.0], jnp.float32),
-                                   backup_left_m=jnp.asarray(left, jnp.float32))
+                                   backup_left_m=jnp.asarray(left, jnp.float32), turning=jnp.asarray(turning))
     state, command = STEP(None, state, IMAGE, jnp.zeros(3), jnp.asarray(scan, jnp.float32),
                           jnp.asarray(GOAL, jnp.float32))
-    v = float(command[0])
+    v, omega = float(command[0]), float(command[1])
     assert v >= -PCFG.backup_speed_mps - 1e-6
+    front, rear, hw = PCFG.footprint_box
+    if v == 0 and omega != 0:
+        assert np.all(np.hypot(on_beams[:, 0], on_beams[:, 1]) > np.hypot(max(front, rear), hw))
     if v < 0:
-        front, rear, hw = PCFG.footprint_box
         stopping = v * v / (2 * PCFG.max_decel_mps2)
         behind = on_beams[on_beams[:, 0] <= 0]  # a point ahead of the centre the rear moves away from
         free = ref_contact(0.0, behind * [-1.0, 1.0], (rear, front, hw), stopping + 0.01, step=2e-3)

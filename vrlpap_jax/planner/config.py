@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import dataclasses
+import math
 
 from vrlpap_jax.lidar import LidarSpec
 from vrlpap_jax.validate import Relation, above, at_least, checked, each, validate_config, within
@@ -12,7 +13,7 @@ from vrlpap_jax.validate import Relation, above, at_least, checked, each, valida
          at_least(0.0, "max_curvature", "footprint_margin_m", "goal_tolerance_m", "uncertainty_cost", "backup_m"),
          above(0, "horizon_m", "horizon_s", "clearance_max_m", "min_free_length_m", "footprint_length_m",
                "footprint_width_m", "max_speed_mps", "max_accel_mps2", "max_decel_mps2", "max_angular_speed_radps",
-               "control_period_s", "costmap_resolution_m", "backup_speed_mps"),
+               "control_period_s", "costmap_resolution_m", "backup_speed_mps", "turn_speed_radps"),
          each(within(0, 1, "speed_options", low_open=True), non_empty=True),
          within(0, 1, "discount", low_open=True),  # a discount that never turns negative
          within(0, 0.5, "arc_blur"),  # a convex blend of neighbours
@@ -21,8 +22,11 @@ from vrlpap_jax.validate import Relation, above, at_least, checked, each, valida
                   lambda c: f"a number >= 2 * horizon_m + footprint_length_m = "
                             f"{2 * c.horizon_m + c.footprint_length_m:g} m (the arcs must fit)"),
          within(0, 1, "map_blend", low_open=True),
+         within(0, math.pi, "backup_turn_within_rad"),
          Relation("backup_speed_mps", lambda c: c.backup_speed_mps <= c.max_speed_mps,
-                  lambda c: f"a number <= max_speed_mps ({c.max_speed_mps:g})"))
+                  lambda c: f"a number <= max_speed_mps ({c.max_speed_mps:g})"),
+         Relation("turn_speed_radps", lambda c: c.turn_speed_radps <= c.max_angular_speed_radps,
+                  lambda c: f"a number <= max_angular_speed_radps ({c.max_angular_speed_radps:g})"))
 @dataclasses.dataclass(frozen=True)
 class PlannerConfig:
     """Arcs, cost weights, robot limits and the local cost map. Lengths in metres, angles in radians."""
@@ -48,6 +52,10 @@ class PlannerConfig:
     # backup_speed_mps, where the rear is free, before planning forward again. 0: stop and wait.
     backup_m: float = 0.0
     backup_speed_mps: float = 0.3
+    # ... then turn on the spot towards the goal until its bearing is within this (pi: no turn), at
+    # turn_speed_radps, while nothing lies within the footprint's reach.
+    backup_turn_within_rad: float = math.pi
+    turn_speed_radps: float = 1.0
     # --- robot (Clearpath Jackal): rectangular footprint centred on the base origin
     footprint_length_m: float = 0.51  # along x
     footprint_width_m: float = 0.43  # along y

@@ -60,7 +60,7 @@ class ArcScores:
 class PlannerState:
     """costmap: CostMap; pose: (3,) odometry pose at the last tick; command: (2,) last (v, omega);
     started: () False until the first tick; scores: ArcScores of the last tick; backup_left_m: ()
-    metres still to back up (config.backup_m)."""
+    metres still to back up (config.backup_m); turning: () turning on the spot after a backup."""
 
     costmap: CostMap
     pose: jax.Array
@@ -68,6 +68,7 @@ class PlannerState:
     started: jax.Array
     scores: ArcScores
     backup_left_m: jax.Array
+    turning: jax.Array
 
 
 def evaluate_arcs(config: PlannerConfig, points: jax.Array, hit: jax.Array, goal_base: jax.Array,
@@ -143,7 +144,8 @@ class Planner:
     def init(self) -> PlannerState:
         return PlannerState(costmap=init_costmap(self.config), pose=jnp.zeros(3, jnp.float32),
                             command=jnp.zeros(2, jnp.float32), started=jnp.asarray(False),
-                            scores=_empty_scores(self.config), backup_left_m=jnp.zeros((), jnp.float32))
+                            scores=_empty_scores(self.config), backup_left_m=jnp.zeros((), jnp.float32),
+                            turning=jnp.asarray(False))
 
     def update_costmap(self, params, costmap: CostMap, image: jax.Array, pose: jax.Array) -> CostMap:
         """Scores every valid patch of the frame with cost_fn and writes them into the map."""
@@ -183,11 +185,11 @@ class Planner:
         points, hit = scan_to_points(cfg.lidar, jnp.asarray(scan, jnp.float32))
         goal_base = world_to_base(pose, goal)
         scores = evaluate_arcs(cfg, points, hit, goal_base, sample_cost)
-        command, backup_left = self.backup(state, scores, points, hit, goal_base,
-                                           self.command(state.command[0], scores, goal_base))
+        command, backup_left, turning = self.recover(state, scores, points, hit, goal_base,
+                                                     self.command(state.command[0], scores, goal_base))
         scores = scores.replace(chosen=jnp.where(command[0] > 0, scores.chosen, -1))
         new_state = PlannerState(costmap=costmap, pose=pose, command=command, started=jnp.asarray(True),
-                                 scores=scores, backup_left_m=backup_left)
+                                 scores=scores, backup_left_m=backup_left, turning=turning)
         return new_state, command
 
     def _check_shapes(self, image, scan) -> None:
@@ -212,16 +214,18 @@ class Planner:
         return jnp.stack([v, v * curvature]).astype(jnp.float32)
 
 
-    def backup(self, state: PlannerState, scores: ArcScores, points: jax.Array, hit: jax.Array,
-               goal_base: jax.Array, forward: jax.Array) -> tuple[jax.Array, jax.Array]:
-        """(command (2,), metres still to back up ()): once no forward arc is free, back straight up
-        for config.backup_m while the rear is free, then `forward` again. The backup starts from
-        standstill (a tick after the forward command stopped) and keeps the same speed profile,
-        braking within the free length behind."""
+    def recover(self, state: PlannerState, scores: ArcScores, points: jax.Array, hit: jax.Array,
+                goal_base: jax.Array, forward: jax.Array) -> tuple[jax.Array, jax.Array, jax.Array]:
+        """(command (2,), metres still to back up (), turning ()): once no forward arc is free, back
+        straight up for config.backup_m while the rear is free, then turn on the spot towards the
+        goal until it lies within config.backup_turn_within_rad (while nothing is within the
+        footprint's reach), then `forward` again. The backup starts from standstill (a tick after
+        the forward command stopped) with the same speed profile, braking within the free length
+        behind."""
         cfg = self.config
         front, rear, half_width = cfg.footprint_box
         at_goal = jnp.linalg.norm(goal_base) <= cfg.goal_tolerance_m
-        stuck = ~scores.free & ~at_goal & (state.backup_left_m <= 0)
+        stuck = ~scores.free & ~at_goal & (state.backup_left_m <= 0) & ~state.turning
         left = jnp.where(stuck, cfg.backup_m, state.backup_left_m)
         # Backing up is driving the straight arc forward in the mirrored scan with the box mirrored;
         # points ahead of the centre (one may lie inside the margin at the front) it moves away from.
@@ -231,8 +235,17 @@ class Planner:
                            cfg.max_decel_mps2, cfg.control_period_s)
         reversing = ((left >= cfg.min_free_length_m) & ~at_goal & (state.command[0] <= 0)
                      & (behind >= cfg.min_free_length_m) & (speed > 0))
-        command = jnp.where(reversing, jnp.stack([-speed, jnp.zeros(())]), forward).astype(jnp.float32)
-        return command, jnp.where(reversing, left - speed * cfg.control_period_s, 0.0).astype(jnp.float32)
+        left_next = jnp.where(reversing, left - speed * cfg.control_period_s, 0.0)
+        # A turn on the spot sweeps the circle through the footprint's corners: free if it is empty.
+        reach = float(np.hypot(max(front, rear), half_width))
+        can_turn = ~jnp.any(hit & (jnp.linalg.norm(points, axis=-1) <= reach))
+        bearing = jnp.arctan2(goal_base[1], goal_base[0])
+        turning = (state.turning & ~reversing & ~at_goal & can_turn
+                   & (jnp.abs(bearing) > cfg.backup_turn_within_rad))
+        spin = jnp.stack([jnp.zeros(()), jnp.sign(bearing) * cfg.turn_speed_radps])
+        command = jnp.where(reversing, jnp.stack([-speed, jnp.zeros(())]), jnp.where(turning, spin, forward))
+        turn_next = turning | (reversing & (left_next < cfg.min_free_length_m))  # the backup is done: turn
+        return command.astype(jnp.float32), left_next.astype(jnp.float32), turn_next
 
 
 def make_planner(config: PlannerConfig, camera: Camera | None, cost_fn: CostFn | None = None,
