@@ -213,7 +213,6 @@ class Planner:
         v = jnp.where(go, v, 0.0)
         return jnp.stack([v, v * curvature]).astype(jnp.float32)
 
-
     def recover(self, state: PlannerState, scores: ArcScores, points: jax.Array, hit: jax.Array,
                 goal_base: jax.Array, forward: jax.Array) -> tuple[jax.Array, jax.Array, jax.Array]:
         """(command (2,), metres still to back up (), turning ()): once no forward arc is free, back
