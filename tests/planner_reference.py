@@ -25,3 +25,22 @@ def ref_contact(c: float, pts: np.ndarray, box, max_s: float, step: float = STEP
     bx, by = ct * d[..., 0] + st * d[..., 1], -st * d[..., 0] + ct * d[..., 1]
     inside = (bx >= -rear) & (bx <= front) & (np.abs(by) <= hw)
     return np.where(inside.any(0), s[np.argmax(inside, 0)], np.inf)
+
+
+def unicycle(pose: np.ndarray, command, dt: float) -> np.ndarray:
+    """The pose (3,) after holding (v, omega) for dt seconds (midpoint heading)."""
+    v, w = command
+    theta = pose[2] + 0.5 * w * dt
+    return np.array([pose[0] + v * dt * np.cos(theta), pose[1] + v * dt * np.sin(theta), pose[2] + w * dt])
+
+
+def circle_scan(lidar, pose: np.ndarray, centre: np.ndarray, radius: float) -> np.ndarray:
+    """Ranges (num_beams,) on a LidarSpec's beams from `pose` to a round post (exact ray-circle
+    intersection), float32 as a scan is given to the planner."""
+    angles = lidar.angles().astype(float) + pose[2]
+    d = np.stack([np.cos(angles), np.sin(angles)], -1)
+    m = pose[:2] - centre
+    b = d @ m
+    disc = b * b - (m @ m - radius * radius)
+    t = -b - np.sqrt(np.maximum(disc, 0))
+    return np.where((disc >= 0) & (t > 0), t, np.inf).astype(np.float32)

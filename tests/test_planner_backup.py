@@ -11,7 +11,7 @@ import numpy as np
 from hypothesis import given, settings
 from hypothesis import strategies as st
 from hypothesis.extra import numpy as hnp
-from planner_reference import ref_contact
+from planner_reference import circle_scan, ref_contact, unicycle
 
 from vrlpap_jax.config import load_config
 from vrlpap_jax.planner import make_planner
@@ -26,29 +26,12 @@ SHORT_NO_TURN = jax.jit(make_planner(dataclasses.replace(PCFG, backup_m=0.3, bac
                                      None).step)
 
 
-def post_scan(pose: np.ndarray, centre: np.ndarray, radius: float) -> np.ndarray:
-    """Ranges on the planner's beams from a robot at pose to a round post (float64 ray casting)."""
-    angles = PCFG.lidar.angles() + pose[2]
-    d = np.stack([np.cos(angles), np.sin(angles)], -1)
-    m = pose[:2] - centre
-    b = d @ m
-    disc = b * b - (m @ m - radius * radius)
-    t = -b - np.sqrt(np.maximum(disc, 0))
-    return np.where((disc >= 0) & (t > 0), t, np.inf).astype(np.float32)
-
-
-def unicycle(pose, command, dt):
-    v, w = command
-    theta = pose[2] + 0.5 * w * dt
-    return pose + dt * np.array([v * np.cos(theta), v * np.sin(theta), w])
-
-
 def drive(step, pose, centre, radius, goal, ticks):
     """Kinematic closed loop; returns the poses (ticks + 1, 3) and commands (ticks, 2)."""
     state, poses, commands = PLANNER.init(), [pose], []
     for _ in range(ticks):
-        state, command = step(None, state, IMAGE, jnp.asarray(pose, jnp.float32),
-                              jnp.asarray(post_scan(pose, centre, radius)), jnp.asarray(goal, jnp.float32))
+        scan = jnp.asarray(circle_scan(PCFG.lidar, pose, centre, radius))
+        state, command = step(None, state, IMAGE, jnp.asarray(pose, jnp.float32), scan, jnp.asarray(goal, jnp.float32))
         pose = unicycle(pose, np.asarray(command, float), PCFG.control_period_s)
         poses.append(pose)
         commands.append(np.asarray(command, float))
@@ -103,15 +86,15 @@ def test_a_short_backup_without_a_turn_drives_back_into_the_post():
 def test_no_backup_at_the_goal_or_with_the_rear_blocked():
     behind = np.array([-0.35, 0.0])  # a second post, its surface 0.025 m behind the margin-grown footprint
     pose = np.zeros(3)
-    scan = np.minimum(post_scan(pose, POST, RADIUS), post_scan(pose, behind, 0.02))
+    scan = np.minimum(circle_scan(PCFG.lidar, pose, POST, RADIUS), circle_scan(PCFG.lidar, pose, behind, 0.02))
     state = PLANNER.init()
     for _ in range(5):
         state, command = STEP(None, state, IMAGE, jnp.zeros(3), jnp.asarray(scan), jnp.asarray(GOAL, jnp.float32))
         np.testing.assert_array_equal(np.asarray(command), 0.0)
     state = PLANNER.init()
     for _ in range(5):  # boxed in by the post, but at the goal: stop
-        state, command = STEP(None, state, IMAGE, jnp.zeros(3), jnp.asarray(post_scan(pose, POST, RADIUS)),
-                              jnp.asarray([0.05, 0.0], jnp.float32))
+        scan = jnp.asarray(circle_scan(PCFG.lidar, pose, POST, RADIUS))
+        state, command = STEP(None, state, IMAGE, jnp.zeros(3), scan, jnp.asarray([0.05, 0.0], jnp.float32))
         np.testing.assert_array_equal(np.asarray(command), 0.0)
 
 

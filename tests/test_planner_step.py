@@ -10,7 +10,7 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 from hypothesis.extra import numpy as hnp
-from planner_reference import ref_contact
+from planner_reference import circle_scan, ref_contact, unicycle
 
 from vrlpap_jax.camera import jackal_calibration, scaled_calibration
 from vrlpap_jax.config import load_config
@@ -246,23 +246,6 @@ def test_geometric_mode_ignores_the_image(geometric, render):
     np.testing.assert_array_equal(commands[0], commands[2])
 
 
-def unicycle(pose, command, dt):
-    v, w = command
-    theta = pose[2] + 0.5 * w * dt
-    return np.array([pose[0] + v * dt * np.cos(theta), pose[1] + v * dt * np.sin(theta), pose[2] + w * dt])
-
-
-def circle_scan(pose, centre, radius):
-    """Ranges (num_beams,) from `pose` to a round post (exact ray-circle intersection)."""
-    angles = PCFG.lidar.angles().astype(float) + pose[2]
-    d = np.stack([np.cos(angles), np.sin(angles)], -1)
-    m = pose[:2] - centre
-    b = d @ m
-    disc = b * b - (m @ m - radius * radius)
-    t = -b - np.sqrt(np.maximum(disc, 0))
-    return np.where((disc >= 0) & (t > 0), t, np.inf).astype(np.float32)
-
-
 def test_closed_loop_drives_around_a_post_to_the_goal(planner, step, render):
     """Kinematic closed loop: pavement everywhere, a post of radius 0.3 m on the straight line to
     the goal; the robot gets around it without touching it and stops at the goal."""
@@ -272,8 +255,8 @@ def test_closed_loop_drives_around_a_post_to_the_goal(planner, step, render):
     min_gap = np.inf
     for _ in range(200):
         p = jnp.asarray(pose, jnp.float32)
-        state, command = step(PARAMS, state, render(tex, p), p, jnp.asarray(circle_scan(pose, post, radius)),
-                              jnp.asarray(goal, jnp.float32))
+        scan = jnp.asarray(circle_scan(PCFG.lidar, pose, post, radius))
+        state, command = step(PARAMS, state, render(tex, p), p, scan, jnp.asarray(goal, jnp.float32))
         pose = unicycle(pose, np.asarray(command, float), PCFG.control_period_s)
         # the footprint's distance to the post centre minus the radius (robot frame box distance)
         c, s = np.cos(pose[2]), np.sin(pose[2])
