@@ -222,6 +222,8 @@ class Planner:
         the forward command stopped) with the same speed profile, braking within the free length
         behind."""
         cfg = self.config
+        if cfg.backup_m <= 0:  # static: without a recovery the tick does none of its work
+            return forward, jnp.zeros((), jnp.float32), jnp.asarray(False)
         front, rear, half_width = cfg.footprint_box
         at_goal = jnp.linalg.norm(goal_base) <= cfg.goal_tolerance_m
         stuck = ~scores.free & ~at_goal & (state.backup_left_m <= 0) & ~state.turning
