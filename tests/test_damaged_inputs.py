@@ -54,6 +54,8 @@ def test_config_errors_name_the_field_the_value_and_the_range():
              "train.vis_steps=-3": "config field train.vis_steps = -3: expected an integer >= 0",
              "tiles.patch.size_px=0": "config field tiles.patch.size_px = 0: expected an integer >= 1",
              "planner.discount=1.5": "config field planner.discount = 1.5: expected a number in (0, 1]",
+             "planner.turn_beyond_rad=0.4": "config field planner.turn_beyond_rad = 0.4: expected a number >= "
+                                            "turn_within_rad (3.14159)",
              "sim.physics_hz=105": "config field sim.physics_hz = 105: expected a whole multiple of camera_hz (10)",
              "tiles.x_range_m=[3.0, 1.0]": "config field tiles.x_range_m = [3.0, 1.0]: expected a pair [low, high]",
              "seed=-1": "config field seed = -1: expected an integer >= 0 (a random seed)",

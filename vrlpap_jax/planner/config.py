@@ -22,7 +22,10 @@ from vrlpap_jax.validate import Relation, above, at_least, checked, each, valida
                   lambda c: f"a number >= 2 * horizon_m + footprint_length_m = "
                             f"{2 * c.horizon_m + c.footprint_length_m:g} m (the arcs must fit)"),
          within(0, 1, "map_blend", low_open=True),
-         within(0, math.pi, "backup_turn_within_rad"),
+         within(0, math.pi, "turn_within_rad", "turn_beyond_rad"),
+         Relation("turn_beyond_rad", lambda c: c.turn_beyond_rad >= c.turn_within_rad,
+                  lambda c: f"a number >= turn_within_rad ({c.turn_within_rad:g}): a turn that starts beyond it "
+                            "must be able to end"),
          Relation("backup_speed_mps", lambda c: c.backup_speed_mps <= c.max_speed_mps,
                   lambda c: f"a number <= max_speed_mps ({c.max_speed_mps:g})"),
          Relation("turn_speed_radps", lambda c: c.turn_speed_radps <= c.max_angular_speed_radps,
@@ -52,9 +55,13 @@ class PlannerConfig:
     # backup_speed_mps, where the rear is free, before planning forward again. 0: stop and wait.
     backup_m: float = 0.0
     backup_speed_mps: float = 0.3
-    # ... then turn on the spot towards the goal until its bearing is within this (pi: no turn), at
-    # turn_speed_radps, while nothing lies within the footprint's reach.
-    backup_turn_within_rad: float = math.pi
+    # --- turns on the spot towards the goal at turn_speed_radps, while nothing lies within the
+    # footprint's reach, until the goal's bearing is within turn_within_rad (pi: never turn). A turn
+    # follows a backup, or starts when the goal lies more than turn_beyond_rad off the heading (pi:
+    # never), after braking along the chosen arc: where the route doubles back at a lap's goal, every
+    # forward arc would take the robot round in a wide loop.
+    turn_within_rad: float = math.pi
+    turn_beyond_rad: float = math.pi
     turn_speed_radps: float = 1.0
     # --- robot (Clearpath Jackal): rectangular footprint centred on the base origin
     footprint_length_m: float = 0.51  # along x

@@ -13,6 +13,7 @@ in_axes=(None, 0, 0, 0, 0, 0))` plans for many robots at once.
 from __future__ import annotations
 
 import dataclasses
+import math
 from collections.abc import Callable
 
 import jax
@@ -37,6 +38,8 @@ CostFn = Callable[[object, jax.Array], jax.Array]
 # Positions farther than this from the odometry origin (metres) are clamped: float32 keeps
 # ~1 cm resolution up to here and the cost-map cell indices stay far inside int32.
 MAX_POSITION_M = 1e5
+# Slower than this the robot counts as stopped: a turn on the spot may start (float braking leaves ~1e-8).
+STOPPED_MPS = 1e-3
 
 
 @struct.dataclass
@@ -215,38 +218,53 @@ class Planner:
 
     def recover(self, state: PlannerState, scores: ArcScores, points: jax.Array, hit: jax.Array,
                 goal_base: jax.Array, forward: jax.Array) -> tuple[jax.Array, jax.Array, jax.Array]:
-        """(command (2,), metres still to back up (), turning ()): once no forward arc is free, back
-        straight up for config.backup_m while the rear is free, then turn on the spot towards the
-        goal until it lies within config.backup_turn_within_rad (while nothing is within the
-        footprint's reach), then `forward` again. The backup starts from standstill (a tick after
-        the forward command stopped) with the same speed profile, braking within the free length
-        behind."""
+        """(command (2,), metres still to back up (), turning ()): what the robot does instead of
+        `forward` when planning forward cannot help.
+
+        - Backup: once no forward arc is free, back straight up for config.backup_m while the rear
+          is free. It starts from standstill (a tick after the forward command stopped) with the
+          same speed profile, braking within the free length behind.
+        - Turn on the spot towards the goal, after a backup or once the goal lies more than
+          config.turn_beyond_rad off the heading, until its bearing is within config.turn_within_rad,
+          while nothing lies within the footprint's reach. Moving forward, the robot first brakes
+          along the chosen arc.
+        """
         cfg = self.config
-        if cfg.backup_m <= 0:  # static: without a recovery the tick does none of its work
+        backs_up, turns_to_goal = cfg.backup_m > 0, cfg.turn_beyond_rad < math.pi
+        if not (backs_up or turns_to_goal):  # static: without a recovery the tick does none of its work
             return forward, jnp.zeros((), jnp.float32), jnp.asarray(False)
         front, rear, half_width = cfg.footprint_box
         at_goal = jnp.linalg.norm(goal_base) <= cfg.goal_tolerance_m
-        stuck = ~scores.free & ~at_goal & (state.backup_left_m <= 0) & ~state.turning
-        left = jnp.where(stuck, cfg.backup_m, state.backup_left_m)
-        # Backing up is driving the straight arc forward in the mirrored scan with the box mirrored;
-        # points ahead of the centre (one may lie inside the margin at the front) it moves away from.
-        behind = free_path_length(jnp.zeros(()), points * jnp.asarray([-1.0, 1.0]), hit & (points[:, 0] <= 0),
-                                  (rear, front, half_width), left)
-        speed = next_speed(-state.command[0], behind, jnp.asarray(cfg.backup_speed_mps), cfg.max_accel_mps2,
-                           cfg.max_decel_mps2, cfg.control_period_s)
-        reversing = ((left >= cfg.min_free_length_m) & ~at_goal & (state.command[0] <= 0)
-                     & (behind >= cfg.min_free_length_m) & (speed > 0))
-        left_next = jnp.where(reversing, left - speed * cfg.control_period_s, 0.0)
+        if backs_up:
+            stuck = ~scores.free & ~at_goal & (state.backup_left_m <= 0) & ~state.turning
+            left = jnp.where(stuck, cfg.backup_m, state.backup_left_m)
+            # Backing up is driving the straight arc forward in the mirrored scan with the box mirrored;
+            # points ahead of the centre (one may lie inside the margin at the front) it moves away from.
+            behind = free_path_length(jnp.zeros(()), points * jnp.asarray([-1.0, 1.0]), hit & (points[:, 0] <= 0),
+                                      (rear, front, half_width), left)
+            back_speed = next_speed(-state.command[0], behind, jnp.asarray(cfg.backup_speed_mps), cfg.max_accel_mps2,
+                                    cfg.max_decel_mps2, cfg.control_period_s)
+            reversing = ((left >= cfg.min_free_length_m) & ~at_goal & (state.command[0] <= 0)
+                         & (behind >= cfg.min_free_length_m) & (back_speed > 0))
+            left_next = jnp.where(reversing, left - back_speed * cfg.control_period_s, 0.0)
+            backed_up = reversing & (left_next < cfg.min_free_length_m)
+        else:
+            back_speed = left_next = jnp.zeros(())
+            reversing = backed_up = jnp.asarray(False)
         # A turn on the spot sweeps the circle through the footprint's corners: free if it is empty.
         reach = float(np.hypot(max(front, rear), half_width))
         can_turn = ~jnp.any(hit & (jnp.linalg.norm(points, axis=-1) <= reach))
         bearing = jnp.arctan2(goal_base[1], goal_base[0])
-        turning = (state.turning & ~reversing & ~at_goal & can_turn
-                   & (jnp.abs(bearing) > cfg.backup_turn_within_rad))
+        goal_behind = jnp.abs(bearing) > cfg.turn_beyond_rad
+        turning = ((state.turning | goal_behind) & ~reversing & ~at_goal & can_turn
+                   & (jnp.abs(bearing) > cfg.turn_within_rad))
+        # Braking along the chosen arc: `forward` scaled down, its curvature kept.
+        braked = jnp.maximum(state.command[0] - cfg.max_decel_mps2 * cfg.control_period_s, 0.0)
+        brake = forward * jnp.minimum(braked / jnp.maximum(forward[0], 1e-6), 1.0)
         spin = jnp.stack([jnp.zeros(()), jnp.sign(bearing) * cfg.turn_speed_radps])
-        command = jnp.where(reversing, jnp.stack([-speed, jnp.zeros(())]), jnp.where(turning, spin, forward))
-        turn_next = turning | (reversing & (left_next < cfg.min_free_length_m))  # the backup is done: turn
-        return command.astype(jnp.float32), left_next.astype(jnp.float32), turn_next
+        turn = jnp.where(state.command[0] > STOPPED_MPS, brake, spin)
+        command = jnp.where(reversing, jnp.stack([-back_speed, jnp.zeros(())]), jnp.where(turning, turn, forward))
+        return command.astype(jnp.float32), left_next.astype(jnp.float32), turning | backed_up
 
 
 def make_planner(config: PlannerConfig, camera: Camera | None, cost_fn: CostFn | None = None,

@@ -535,7 +535,7 @@ def make_node(config, run_dir, calibration_file=None):  # noqa: C901
                 config.planner.lidar.num_beams, np.inf, np.float32)
             command = self.loop.tick(image, self.gate.odom_pose, scan, target)
             self.send(command)
-            self.stopped_because = "" if command[0] != 0 else "at the goal or no free arc"  # < 0: backing up
+            self.stopped_because = "" if np.any(command != 0) else "at the goal or no free arc"
             self.publish_arc(msg.header.stamp)
             if self.loop.ticks % self.settings.costmap_every == 0:
                 self.publish_costmap(msg.header.stamp)
