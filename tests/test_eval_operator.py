@@ -1,5 +1,7 @@
 """The safety operator on constructed runs."""
 
+import itertools
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -86,5 +88,43 @@ def test_a_lap_back_to_the_start_is_not_done_at_the_start():
     for v, t in zip(s, s / 1.0, strict=True):
         state, reason, _ = lap_step(state, lap, pose_on_reference(lap, jnp.float32(v)), jnp.float32(t), False, False)
         assert int(reason) == NO_INTERVENTION
-    # The last sample is the start itself (s = 0 or 80, a tie); the one before is 0.25 m short of the end.
-    assert float(state.best_progress_m) == pytest.approx(79.75, abs=1e-4)
+    # The last sample is the start itself (s = 0 or 80): the window behind leaves only the end.
+    assert float(state.best_progress_m) == pytest.approx(80.0, abs=1e-4)
+
+
+def spur_route(length_m=10.0, gap_m=0.6, spacing_m=0.25):
+    """A route in along y = 0 and back out along y = gap_m (a lap's goal at the end of a spur), its
+    points spacing_m apart, as planned routes are."""
+    x = np.arange(0.0, length_m + 1e-9, spacing_m)
+    return jnp.asarray(np.concatenate([np.stack([x, 0 * x], -1), np.stack([x[::-1], gap_m + 0 * x], -1)]), jnp.float32)
+
+
+def drive_along(route, config, xy, speed=1.0):
+    """The operator's reasons for a robot at the points xy (N, 2), one every (step / speed) s."""
+    op_step = jax.jit(lambda *a: operator_step(config, *a))
+    state, reasons, t = operator_init(), [], 0.0
+    for a, b in itertools.pairwise(xy):
+        t += float(np.linalg.norm(b - a)) / speed
+        state, reason, _ = op_step(state, route, jnp.asarray([*b, 0.0], jnp.float32), jnp.float32(t), False, False)
+        reasons.append(int(reason))
+    return reasons
+
+
+def test_driving_back_out_of_a_spur_is_progress():
+    """Out of a spur the robot drives nearer the way in (y = 0.2) than the way out (y = 0.6). Looked
+    for anywhere behind, its progress would be on the way in, shrinking: "no progress" after
+    stuck_s, though it follows its route out. The window behind keeps it on the way out."""
+    route = spur_route()
+    x = np.arange(0.0, 10.0, 0.1)
+    xy = np.concatenate([np.stack([x, 0 * x], -1), np.stack([x[::-1], 0.2 + 0 * x], -1)])
+    assert set(drive_along(route, CONFIG, xy)) == {NO_INTERVENTION}
+    unbounded = OperatorConfig(stuck_s=5.0, progress_m=0.5, recovery_ahead_m=1.0, window_behind_m=np.inf)
+    assert NO_PROGRESS in drive_along(route, unbounded, xy)
+
+
+def test_driving_back_along_the_way_in_is_no_progress():
+    """The window behind does not turn a robot driving the wrong way along its route into progress."""
+    route = jnp.asarray(np.stack([np.arange(0.0, 20.0, 0.25), np.zeros(80)], -1), jnp.float32)
+    x = np.concatenate([np.arange(0.0, 10.0, 0.1), np.arange(10.0, 0.0, -0.1)])
+    reasons = drive_along(route, CONFIG, np.stack([x, 0 * x], -1))
+    assert reasons[:99] == [NO_INTERVENTION] * 99 and NO_PROGRESS in reasons[99:]

@@ -5,8 +5,10 @@ An intervention happens on a collision, on entering unsafe terrain (shrubs, flow
 after `stuck_s` seconds without `progress_m` of progress along the route the robot follows (its
 global route; the reference for a planner steered straight to its goal). The operator then puts
 the robot back on that route, `recovery_ahead_m` past the farthest point it had reached, facing
-along it. Progress is the robot's projection onto the route at most `window_ahead_m` past the
-farthest so far, so a lap that ends at its start is driven, not done. Watching the robot's own
+along it. Progress is the robot's projection onto the route between `window_behind_m` behind and
+`window_ahead_m` past the farthest so far: a lap that ends at its start is driven, not done, and a
+robot driving back out of a spur (a route that doubles back at a goal) makes progress along the
+way out, not none along the nearby way in. Watching the robot's own
 route, not the demonstrator's, the operator steps in when the robot is stuck, not when it keeps
 to a route of its own.
 Pure JAX, so it runs inside a jitted closed loop.
@@ -27,13 +29,14 @@ REASONS = ("none", "collision", "unsafe terrain", "no progress")
 
 
 @checked(above(0, "stuck_s", "progress_m"),
-         at_least(0.0, "recovery_ahead_m"))
+         at_least(0.0, "recovery_ahead_m", "window_behind_m"))
 @dataclasses.dataclass(frozen=True)
 class OperatorConfig:
     stuck_s: float = 10.0  # seconds without progress before the operator steps in
     progress_m: float = 0.5  # progress along the route that resets the stuck timer
     recovery_ahead_m: float = 1.0  # the robot is put back this far past its farthest progress
     window_ahead_m: float = 30.0  # progress is looked for at most this far past the farthest (laps)
+    window_behind_m: float = 2.0  # ... and this far behind it (spurs), as the carrot follower looks
 
 
 class OperatorState(NamedTuple):
@@ -98,7 +101,7 @@ def operator_step(config: OperatorConfig, state: OperatorState, route: jax.Array
     NO_PROGRESS) and the pose (3,) the robot continues from: `pose` itself when there is no
     intervention, else the recovery pose on the route.
     """
-    s, _ = project_near(route, pose[:2], state.best_progress_m, jnp.inf, config.window_ahead_m)
+    s, _ = project_near(route, pose[:2], state.best_progress_m, config.window_behind_m, config.window_ahead_m)
     gained = s >= state.anchor_m + config.progress_m
     best = jnp.maximum(state.best_progress_m, s)
     anchor = jnp.where(gained, best, state.anchor_m)
