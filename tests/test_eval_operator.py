@@ -14,6 +14,7 @@ from sim.eval.operator import (
     NO_PROGRESS,
     UNSAFE_TERRAIN,
     OperatorConfig,
+    goal_arc_m,
     operator_init,
     operator_step,
     pose_on_reference,
@@ -99,14 +100,18 @@ def spur_route(length_m=10.0, gap_m=0.6, spacing_m=0.25):
     return jnp.asarray(np.concatenate([np.stack([x, 0 * x], -1), np.stack([x[::-1], gap_m + 0 * x], -1)]), jnp.float32)
 
 
-def drive_along(route, config, xy, speed=1.0):
-    """The operator's reasons for a robot at the points xy (N, 2), one every (step / speed) s."""
+def drive_along(route, config, xy, speed=1.0, goal=None, tolerance_m=0.6):
+    """The operator's reasons for a robot at the points xy (N, 2), one every (step / speed) s; with
+    a goal, progress counts up to it until the robot comes within tolerance_m, as in an episode."""
     op_step = jax.jit(lambda *a: operator_step(config, *a))
-    state, reasons, t = operator_init(), [], 0.0
+    state, reasons, t, reached = operator_init(), [], 0.0, goal is None
     for a, b in itertools.pairwise(xy):
         t += float(np.linalg.norm(b - a)) / speed
-        state, reason, _ = op_step(state, route, jnp.asarray([*b, 0.0], jnp.float32), jnp.float32(t), False, False)
+        goal_m = jnp.inf if reached else goal_arc_m(config, state, route, jnp.asarray(goal, jnp.float32))
+        state, reason, _ = op_step(state, route, jnp.asarray([*b, 0.0], jnp.float32), jnp.float32(t), False, False,
+                                   goal_m)
         reasons.append(int(reason))
+        reached = reached or np.linalg.norm(b - goal) < tolerance_m
     return reasons
 
 
@@ -120,6 +125,30 @@ def test_driving_back_out_of_a_spur_is_progress():
     assert set(drive_along(route, CONFIG, xy)) == {NO_INTERVENTION}
     unbounded = OperatorConfig(stuck_s=5.0, progress_m=0.5, recovery_ahead_m=1.0, window_behind_m=np.inf)
     assert NO_PROGRESS in drive_along(route, unbounded, xy)
+
+
+def test_on_the_way_into_a_spur_progress_stops_at_its_goal():
+    """On the way in the robot drives nearer the way out (y = 0.45). Progress looked for up to
+    30 m ahead jumps onto the way out and then waits there while the robot drives on to the goal,
+    turns and comes back: "no progress". Counted up to the goal, it is driven in and out."""
+    route = spur_route()
+    x = np.arange(0.0, 10.0, 0.1)
+    xy = np.concatenate([np.stack([x, 0.45 + 0 * x], -1), [[10.0, 0.0]] * 30,  # 3 s turning at the goal
+                         np.stack([x[::-1], 0.45 + 0 * x], -1)])
+    assert NO_PROGRESS in drive_along(route, CONFIG, xy)
+    assert set(drive_along(route, CONFIG, xy, goal=np.array([10.0, 0.0]))) == {NO_INTERVENTION}
+
+
+def test_an_intervention_before_a_goal_puts_the_robot_back_at_most_on_the_goal():
+    route = spur_route()
+    state = operator_init()
+    for x in np.arange(0.0, 9.71, 0.1):
+        state, _, _ = step(state, route, jnp.array([x, 0.0, 0.0], jnp.float32), jnp.float32(x), False, False,
+                           goal_arc_m(CONFIG, state, route, jnp.array([10.0, 0.0])))
+    state, reason, pose = step(state, route, jnp.array([9.7, 0.0, 0.0], jnp.float32), jnp.float32(9.8), True, False,
+                               goal_arc_m(CONFIG, state, route, jnp.array([10.0, 0.0])))
+    assert int(reason) == COLLISION
+    np.testing.assert_allclose(np.asarray(pose[:2]), [10.0, 0.0], atol=1e-5)  # 1 m ahead would be on the way out
 
 
 def test_driving_back_along_the_way_in_is_no_progress():

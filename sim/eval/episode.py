@@ -40,6 +40,7 @@ from sim.eval.operator import (
     NO_INTERVENTION,
     REASONS,
     OperatorConfig,
+    goal_arc_m,
     operator_init,
     operator_step,
     pose_on_reference,
@@ -243,8 +244,9 @@ def tick(sim: env.Sim, world: World, planner, params, spec: EpisodeSpec, inputs:
         reason = jnp.asarray(NO_INTERVENTION, jnp.int32)
         state, obs = env.sense(sim, world, moved)
     else:
+        goal_m = goal_arc_m(spec.operator, op, inputs.guide, inputs.goals[goal_i])
         op, reason, resume_pose = operator_step(spec.operator, op, inputs.guide, pose, moved.time_s, collision,
-                                                is_unsafe_at(world, pose[:2]))
+                                                is_unsafe_at(world, pose[:2]), goal_m)
         intervene = (reason != NO_INTERVENTION) & ~done
         reason = jnp.where(intervene, reason, NO_INTERVENTION)
         reset = env.reset_state(sim, world, resume_pose, moved.key).replace(time_s=moved.time_s)

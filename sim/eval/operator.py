@@ -5,10 +5,11 @@ An intervention happens on a collision, on entering unsafe terrain (shrubs, flow
 after `stuck_s` seconds without `progress_m` of progress along the route the robot follows (its
 global route; the reference for a planner steered straight to its goal). The operator then puts
 the robot back on that route, `recovery_ahead_m` past the farthest point it had reached, facing
-along it. Progress is the robot's projection onto the route between `window_behind_m` behind and
-`window_ahead_m` past the farthest so far: a lap that ends at its start is driven, not done, and a
-robot driving back out of a spur (a route that doubles back at a goal) makes progress along the
-way out, not none along the nearby way in. Watching the robot's own
+along it, at most up to its current goal. Progress is the robot's projection onto the route
+between `window_behind_m` behind and `window_ahead_m` past the farthest so far, and not past the
+current goal: a lap that ends at its start is driven, not done, and at a spur (a route that
+doubles back at a goal) the robot on the way in is not yet past the goal, and on the way out
+makes progress, not none along the nearby way in. Watching the robot's own
 route, not the demonstrator's, the operator steps in when the robot is stuck, not when it keeps
 to a route of its own.
 Pure JAX, so it runs inside a jitted closed loop.
@@ -93,15 +94,28 @@ def pose_on_reference(reference: jax.Array, s: jax.Array) -> jax.Array:
     return jnp.concatenate([xy, jnp.arctan2(seg[1], seg[0])[None]])
 
 
+def goal_arc_m(config: OperatorConfig, state: OperatorState, route: jax.Array, goal: jax.Array) -> jax.Array:
+    """() arc length of the robot's current goal (2,) on its route, looked for from window_behind_m
+    behind its progress on (a lap's last goal, back at its start, lies at the route's end)."""
+    return project_near(route, goal, state.best_progress_m, config.window_behind_m, jnp.inf)[0]
+
+
 def operator_step(config: OperatorConfig, state: OperatorState, route: jax.Array, pose: jax.Array, t: jax.Array,
-                  collided: jax.Array, on_unsafe: jax.Array) -> tuple[OperatorState, jax.Array, jax.Array]:
-    """One check of the operator; route (P, 2): the path the robot follows through its goals.
+                  collided: jax.Array, on_unsafe: jax.Array, goal_m: jax.Array | float = jnp.inf,
+                  ) -> tuple[OperatorState, jax.Array, jax.Array]:
+    """One check of the operator; route (P, 2): the path the robot follows through its goals;
+    goal_m: the current goal's arc length on it (`goal_arc_m`). Progress counts up to the goal
+    only: where the route doubles back at a goal, the way out passes near the way in, and the robot
+    on its way in is not yet past the goal.
 
     Returns the new state, the reason (int32: NO_INTERVENTION, COLLISION, UNSAFE_TERRAIN or
     NO_PROGRESS) and the pose (3,) the robot continues from: `pose` itself when there is no
-    intervention, else the recovery pose on the route.
+    intervention, else the recovery pose on the route (not past the goal).
     """
-    s, _ = project_near(route, pose[:2], state.best_progress_m, config.window_behind_m, config.window_ahead_m)
+    goal_m = jnp.maximum(goal_m, state.best_progress_m)
+    ahead_m = jnp.minimum(config.window_ahead_m, goal_m - state.best_progress_m)
+    s, _ = project_near(route, pose[:2], state.best_progress_m, config.window_behind_m, ahead_m)
+    s = jnp.minimum(s, goal_m)  # the window holds whole segments
     gained = s >= state.anchor_m + config.progress_m
     best = jnp.maximum(state.best_progress_m, s)
     anchor = jnp.where(gained, best, state.anchor_m)
@@ -111,8 +125,9 @@ def operator_step(config: OperatorConfig, state: OperatorState, route: jax.Array
                                                      jnp.where(stuck, NO_PROGRESS, NO_INTERVENTION)))
     reason = reason.astype(jnp.int32)
     intervene = reason != NO_INTERVENTION
-    recovery = pose_on_reference(route, best + config.recovery_ahead_m)
-    new_best = jnp.where(intervene, best + config.recovery_ahead_m, best)
+    resume_m = jnp.minimum(best + config.recovery_ahead_m, goal_m)
+    recovery = pose_on_reference(route, resume_m)
+    new_best = jnp.where(intervene, resume_m, best)
     new_state = OperatorState(new_best, jnp.where(intervene, new_best, anchor), jnp.where(intervene, t, last_t),
                               state.interventions + intervene)
     return new_state, reason, jnp.where(intervene, recovery, pose)
