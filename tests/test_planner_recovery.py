@@ -18,7 +18,7 @@ from vrlpap_jax.config import load_config
 from vrlpap_jax.planner import make_planner
 
 PCFG = dataclasses.replace(load_config("default").planner, backup_m=0.5, backup_speed_mps=0.3,
-                           turn_within_rad=0.5)
+                           turn_within_rad=0.5, turn_beyond_rad=math.pi)
 IMAGE = jnp.zeros((1, 1, 3), jnp.uint8)  # geometric: the image is ignored
 PLANNER = make_planner(PCFG, None)
 STEP = jax.jit(PLANNER.step)

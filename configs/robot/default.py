@@ -35,6 +35,11 @@ configs/robot/full.py, for a GPU. What is smaller here and why:
   terrain level with grass there (-0.01), 12 keeps the order (0.86, only corrections) with it 0.87
   above grass and the least sum of the two (docs/preferences.md, "The margin on six validation
   worlds"; before: 6, chosen on two worlds in "A wider margin for the new demos");
+- the planner's recovery (RECOVERY below): with no forward arc free, back up 0.5 m, then turn on the
+  spot towards the goal until within 0.5 rad; a goal more than 90 degrees off the heading is turned to
+  on the spot as well. Chosen on nine validation laps with two trained runs, both before and after
+  the operator's spur fix: the interventions 3 to 2, then 1 to 0, the share within 1 m unchanged
+  (docs/evaluation.md, "The recovery and a turn towards a goal behind");
 - planner.weight_preference 8 (with the evaluation's 6 m carrot), chosen on the validation worlds (campus
   and park seed 4242, texture seed 3, and their lap) among 8 and 16 x carrots 2, 4, 6 with a run of this
   config's training before 4000-step phases (not swept again since): the fewest interventions
@@ -42,6 +47,7 @@ configs/robot/full.py, for a GPU. What is smaller here and why:
 """
 
 import dataclasses
+import math
 
 from vrlpap_jax.balance import BalanceConfig
 from vrlpap_jax.calibration import CameraConfig
@@ -52,6 +58,9 @@ from vrlpap_jax.projection import PatchSpec, TileSpec
 from vrlpap_jax.training import TrainConfig
 from vrlpap_jax.triplets import TripletConfig
 
+# The planner's recovery (docs/planner.md): back up, turn on the spot to the goal, and turn to a goal behind.
+RECOVERY = {"backup_m": 0.5, "turn_within_rad": 0.5, "turn_beyond_rad": math.pi / 2}
+
 
 def get_config() -> RobotConfig:
     return dataclasses.replace(
@@ -60,7 +69,7 @@ def get_config() -> RobotConfig:
         tiles=TileSpec(x_range_m=(0.6, 4.2), y_range_m=(-2.0, 2.0), patch=PatchSpec(size_px=16, resolution_m=0.025)),
         model=ModelConfig(conv_features=(8, 16), dense_features=(64, 64), cost_features=(16, 16, 8),
                           cost_output="softplus", cost_head_init="zero"),
-        planner=PlannerConfig(samples_per_arc=40, weight_preference=8.0),
+        planner=PlannerConfig(samples_per_arc=40, weight_preference=8.0, **RECOVERY),
         triplets=TripletConfig(route_pairs_per_demo=200, route_mirrors=True),
         train=TrainConfig(batch_size=128, vis_steps=4000, cost_steps=4000, progress=False, route_weight=4.0,
                           undriven_weight=1.0, anchor_weight=2.0, new_margin_cost=12.0, joint_route_gradients=False,
