@@ -38,7 +38,8 @@ configs/robot/full.py, for a GPU. What is smaller here and why:
 - the planner's recovery (RECOVERY below): with no forward arc free, back up 0.5 m, then turn on the
   spot towards the goal until within 0.5 rad; a goal more than 90 degrees off the heading is turned to
   on the spot as well. Chosen on nine validation laps with two trained runs, both before and after
-  the operator's spur fix: the interventions 3 to 2, then 1 to 0, the share within 1 m unchanged
+  the operator's spur fix: the interventions 3 to 2, then 1 to 0, the share within 1 m 0.548 to 0.547, then
+  0.548 to 0.571
   (docs/evaluation.md, "The recovery and a turn towards a goal behind");
 - planner.weight_preference 8 (with the evaluation's 6 m carrot), chosen on the validation worlds (campus
   and park seed 4242, texture seed 3, and their lap) among 8 and 16 x carrots 2, 4, 6 with a run of this
