@@ -37,10 +37,9 @@ configs/robot/full.py, for a GPU. What is smaller here and why:
   worlds"; before: 6, chosen on two worlds in "A wider margin for the new demos");
 - the planner's recovery (RECOVERY below): with no forward arc free, back up 0.5 m, then turn on the
   spot towards the goal until within 0.5 rad; a goal more than 90 degrees off the heading is turned to
-  on the spot as well. Chosen on nine validation laps with two trained runs, both before and after
-  the operator's spur fix: the interventions 3 to 2, then 1 to 0, the share within 1 m 0.548 to 0.547, then
-  0.548 to 0.571
-  (docs/evaluation.md, "The recovery and a turn towards a goal behind");
+  on the spot as well. Chosen on nine validation laps with two trained runs, before and after the
+  operator's spur fix: interventions 3 to 2 and then 1 to 0, the mean share within 1 m 0.548 to 0.547
+  and then 0.548 to 0.571 (docs/evaluation.md, "The recovery and a turn towards a goal behind");
 - planner.weight_preference 8 (with the evaluation's 6 m carrot), chosen on the validation worlds (campus
   and park seed 4242, texture seed 3, and their lap) among 8 and 16 x carrots 2, 4, 6 with a run of this
   config's training before 4000-step phases (not swept again since): the fewest interventions
