@@ -103,6 +103,15 @@ def choices(config) -> list[str]:
         "4245, 5245, 6245), by the fewest interventions in all (2 against 3), then campus off-path time (a tie) "
         "(`python -m bench.validation_check --route-weights 2,4 --planners vrlpap`, with `--world-seed 5242` and "
         "`6242 --experiments extended`; docs/evaluation.md, 'The reference crosses open ground straight').",
+        f"- Edge margins: sim.demonstrator.edge_clearance_m = "
+        f"{config.sim.demonstrator.edge_clearance_m:g} m, eval.route.edge_clearance_m = "
+        f"{config.eval.route.edge_clearance_m:g} m; the planner's recovery: "
+        f"backup_m = {config.planner.backup_m:g} m, turn_within_rad = {config.planner.turn_within_rad:.2f}, "
+        f"turn_beyond_rad = {config.planner.turn_beyond_rad:.2f}. The default config's values (1.0 m; 0.5 m, 0.50, "
+        "1.57) were chosen on nine validation laps (park seeds 4245-12245, texture seed 3) with two trained runs, by "
+        "rules written before the laps: fewer interventions, and the share within 1 m at most 0.02 lower "
+        "(docs/evaluation.md, 'The map's edge on nine validation laps', 'The recovery and a turn towards a goal "
+        "behind').",
     ]
 
 
