@@ -121,9 +121,8 @@ def test_a_goal_behind_is_turned_to_on_the_spot_not_looped_round():
     loop_m = np.sum(np.linalg.norm(np.diff(loop[:, :2], axis=0), axis=1))
     assert path_m < 4.0 < 2 * 4.0 < loop_m
     spin = (commands[:, 0] == 0) & (commands[:, 1] != 0)
-    first_spin, first_forward = np.argmax(spin), np.argmax(spin)
-    while spin[first_forward]:
-        first_forward += 1
+    first_spin = np.argmax(spin)
+    first_forward = first_spin + np.argmin(spin[first_spin:])
     braking = commands[:first_spin]
     speeds = np.concatenate([[1.0], braking[:, 0]])
     assert np.all(np.diff(speeds) >= -PCFG.max_decel_mps2 * PCFG.control_period_s - 1e-5)
