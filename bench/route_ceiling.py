@@ -1,7 +1,7 @@
 """How close any route can come to the extended lap's reference: the ceiling of the within-1 m goal.
 
     python -m bench.route_ceiling --out DIR [--world-seeds 4242,5242,6242] [--texture-seed 3]
-        [--cells 0.5,0.25] [--run RUN]
+        [--cells 0.5,0.25] [--run RUN] [--set FIELD=VALUE ...]
 
 For the lap of each world seed (`sim.eval.evaluation.driving_experiment` "extended": the park of
 seed + 3, the validation texture samples unless told) it plans the occupancy route of
@@ -44,6 +44,8 @@ def parse_arguments(argv=None) -> argparse.Namespace:
     p.add_argument("--texture-seed", type=int, default=3, help="eval.texture_seed of the worlds")
     p.add_argument("--cells", default="0.5,0.25", help="route grid cell sides (m), comma-separated")
     p.add_argument("--run", type=Path, default=None, help="a trained run: also score VRL-PAP's own route")
+    p.add_argument("--set", action="append", default=[], metavar="FIELD=VALUE",
+                   help="experiment config override (e.g. eval.route.pull_tolerance=0.05), repeatable")
     return p.parse_args(argv)
 
 
@@ -62,7 +64,8 @@ def main(argv=None) -> int:
     from vrlpap_jax.geometry import points_every
     from vrlpap_jax.inference import load_run
 
-    config = closed_loop_config(load_experiment_config(args.config, [f"eval.texture_seed={args.texture_seed}"]))
+    overrides = [f"eval.texture_seed={args.texture_seed}", *args.set]
+    config = closed_loop_config(load_experiment_config(args.config, overrides))
     run = None if args.run is None else load_run(args.run)
     laps, legs = [], []
     for seed in (int(s) for s in args.world_seeds.split(",")):

@@ -7,6 +7,7 @@ cell of a planning grid is that cell's terrain cost:
 
     photo = Orthophoto(image, origin_m=(x0, y0), resolution_m=0.025)
     costs = cost_map(photo, centres, mask, run.patch, run.cost, run.params)   # (rows, cols)
+    costs = median_filtered(costs, mask, 3)                                     # optional: less noise
 
 Pixel [r, c] of `image` covers origin_m + (c, r) * resolution_m: rows run along +y, as the rows of
 a map grid do (a north-up picture is `image[::-1]`). Patches are world-axis aligned and laid out as
@@ -101,3 +102,26 @@ def cost_map(photo: Orthophoto, centres: np.ndarray, mask: np.ndarray, patch: Pa
     grid = np.zeros(np.shape(mask), np.float32)
     grid[np.asarray(mask, bool)] = out
     return grid
+
+
+def median_filtered(costs: np.ndarray, known: np.ndarray, size: int) -> np.ndarray:
+    """(rows, cols), of costs' float type: each known cell's median cost over the known cells of the size x size
+    neighbourhood around it (size odd); other cells as they were. One patch's learned cost scatters
+    within a terrain class (a texture's detail), so a route over the raw map weaves between cells
+    that score cheap by chance; the median removes that scatter and, unlike a blur, keeps a straight
+    edge between two classes where it was. size 1: the costs unchanged."""
+    costs, known = np.asarray(costs), np.asarray(known, bool)
+    costs = costs.astype(np.result_type(costs, np.float32))
+    if costs.ndim != 2 or known.shape != costs.shape:
+        raise VrlpapError(f"median_filtered: expected costs and known of one (rows, cols) shape, got "
+                          f"{costs.shape} and {known.shape}")
+    if size < 1 or size % 2 == 0:
+        raise VrlpapError(f"median_filtered size: expected an odd number of cells >= 1, got {size}")
+    if size == 1 or not known.any():
+        return costs.copy()
+    half = size // 2
+    padded = np.pad(np.where(known, costs, np.nan), half, constant_values=np.nan)
+    windows = np.lib.stride_tricks.sliding_window_view(padded, (size, size))[known]  # (N, size, size)
+    out = costs.copy()
+    out[known] = np.nanmedian(windows.reshape(len(windows), -1), axis=-1)  # each window holds its own cell
+    return out

@@ -77,6 +77,11 @@ def within(low, high, *fields: str, low_open: bool = False, high_open: bool = Fa
                 refused=high + 1)
 
 
+def odd_at_least(low: int, *fields: str) -> Rule:
+    """An odd integer >= low (a filter's width in cells)."""
+    return Rule(fields, lambda v: v >= low and v % 2 == 1, f"an odd integer >= {low}", refused=low + 1)
+
+
 def one_of(choices: Sequence[str], *fields: str) -> Rule:
     return Rule(fields, lambda v: v in choices, f"one of {', '.join(map(str, choices))}", refused="no-such-choice")
 

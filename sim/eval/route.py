@@ -28,7 +28,8 @@ from scipy.sparse.csgraph import dijkstra
 from sim.world.worlds import World, edge_distance_m, obstacle_distance, world_bounds
 from vrlpap_jax.errors import VrlpapError
 from vrlpap_jax.geometry import points_every
-from vrlpap_jax.validate import above, at_least, checked
+from vrlpap_jax.site_map import median_filtered
+from vrlpap_jax.validate import above, at_least, checked, odd_at_least
 
 # String pulling samples a shortcut's cost this often (x cell side): coarse cells need fine samples
 # where a shortcut crosses from cheap to dear ground.
@@ -39,7 +40,7 @@ HALF_NEIGHBOURHOOD = ((0, 1), (1, 0), (1, 1), (1, -1))
 
 
 @checked(above(0, "cell_m", "spacing_m"),
-         at_least(0.0, "clearance_m", "edge_clearance_m", "terrain_weight"))
+         at_least(0.0, "clearance_m", "edge_clearance_m", "terrain_weight"), odd_at_least(1, "cost_median_cells"))
 @dataclasses.dataclass(frozen=True)
 class RouteConfig:
     """The occupancy route of VRL-PAP, pure geometric and segmentation (no terrain annotation)."""
@@ -54,6 +55,9 @@ class RouteConfig:
     # metre costs 1 + terrain_weight x the cell's cost. 0: every planner gets the terrain-free route.
     # 2: chosen on the validation worlds (docs/evaluation.md, "The reference crosses open ground straight").
     terrain_weight: float = 2.0
+    # The planner's site cost is median-filtered over each free cell's k x k free neighbourhood first
+    # (`vrlpap_jax.site_map.median_filtered`): one patch's cost scatters within a class. 1: off.
+    cost_median_cells: int = 1
 
 
 def grid_graph_edges(mask: np.ndarray, cell_m: float,
@@ -97,14 +101,16 @@ def free_cells(world: World, config: RouteConfig) -> tuple[np.ndarray, np.ndarra
 def route_grid(world: World, config: RouteConfig = RouteConfig(),
                terrain_cost: Callable[[np.ndarray, np.ndarray], np.ndarray] | None = None):
     """The occupancy grid as a `sim.demos.demonstrator.CostGrid`: cost per metre 1 (+ terrain_weight x
-    the planner's own cost of the cell, `terrain_cost(mask, centres)` -> (rows, cols), where given and
-    `config.terrain_weight` > 0) on the free cells, forbidden elsewhere."""
+    the planner's own cost of the cell, `terrain_cost(mask, centres)` -> (rows, cols), median-filtered
+    over `cost_median_cells`, where given and `config.terrain_weight` > 0) on the free cells, forbidden
+    elsewhere."""
     from sim.demos.demonstrator import CostGrid  # here, not above: sim.config imports this module
 
     mask, centres = free_cells(world, config)
     per_metre = np.ones(mask.shape)
     if terrain_cost is not None and config.terrain_weight > 0:
-        per_metre = per_metre + config.terrain_weight * np.asarray(terrain_cost(mask, centres), np.float64)
+        cost = median_filtered(terrain_cost(mask, centres), mask, config.cost_median_cells)
+        per_metre = per_metre + config.terrain_weight * cost.astype(np.float64)
     zeros = np.zeros(mask.shape)
     return CostGrid(per_metre, ~mask, centres[0, 0] - 0.5 * config.cell_m, config.cell_m, zeros.astype(bool), zeros)
 
