@@ -7,6 +7,7 @@ makes a route dearer or takes it off the free cells."""
 from __future__ import annotations
 
 import itertools
+import warnings
 
 import cv2
 import jax.numpy as jnp
@@ -14,6 +15,7 @@ import numpy as np
 import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
+from scipy import ndimage
 from skimage.graph import MCP_Geometric
 
 from sim.demos.demonstrator import path_cost
@@ -33,7 +35,7 @@ from vrlpap_jax.camera import jackal_calibration, scaled_calibration
 from vrlpap_jax.errors import VrlpapError
 from vrlpap_jax.geometry import points_every, polyline_length
 from vrlpap_jax.projection import PatchSpec, patch_offsets, project_patch
-from vrlpap_jax.site_map import Orthophoto, cost_map, orthophoto_patches
+from vrlpap_jax.site_map import Orthophoto, cost_map, median_filtered, orthophoto_patches
 
 PATCH = PatchSpec(size_px=16, resolution_m=0.025)  # the default robot's patch
 CONFIG = RouteConfig(cell_m=0.5, clearance_m=0.5, spacing_m=0.25, terrain_weight=4.0)
@@ -117,6 +119,54 @@ def test_bad_orthophoto_and_centres_are_refused(photo):
         Orthophoto(np.zeros((8, 8, 3), np.uint8), (0.0, 0.0), 0.0)
     with pytest.raises(VrlpapError, match="centres"):
         cost_map(photo, np.zeros((4, 4)), np.ones((4, 4), bool), PATCH, lambda p, x: x[:, 0, 0, 0], None)
+
+
+@settings(max_examples=25, deadline=None)
+@given(st.integers(1, 24), st.integers(1, 24), st.sampled_from([1, 3, 5]), st.floats(0.0, 1.0),
+       st.integers(0, 2**31 - 1))
+def test_median_filter_is_scipys_median_over_the_known_cells(rows, cols, size, known_share, seed):
+    rng = np.random.default_rng(seed)
+    costs = rng.gamma(2.0, 1.0, (rows, cols)).astype(np.float32)
+    known = rng.random((rows, cols)) < known_share
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", RuntimeWarning)  # all-NaN windows of unknown cells
+        reference = ndimage.generic_filter(np.where(known, costs, np.nan), np.nanmedian, size=size,
+                                           mode="constant", cval=np.nan)
+    out = median_filtered(costs, known, size)
+    np.testing.assert_allclose(out[known], reference[known], rtol=1e-6)
+    np.testing.assert_array_equal(out[~known], costs[~known])
+
+
+def test_median_filter_removes_scatter_and_keeps_a_class_edge():
+    """A lone cheap cell inside dear ground is gone, and the straight edge between the two classes stays
+    where it was, to the cell (a 3x3 blur would move both sides' costs towards each other)."""
+    costs = np.where(np.arange(12)[None, :] < 5, 0.5, 2.0) * np.ones((10, 1))
+    costs[4, 8] = 0.1  # scatter: a patch of dear ground scored cheap
+    known = np.ones(costs.shape, bool)
+    known[7, 2] = False  # an obstacle's cell: neither filtered nor counted
+    out = median_filtered(costs, known, 3)
+    expected = np.where(np.arange(12)[None, :] < 5, 0.5, 2.0) * np.ones((10, 1))
+    expected[7, 2] = costs[7, 2]
+    np.testing.assert_array_equal(out, expected)
+    np.testing.assert_array_equal(median_filtered(costs, known, 1), costs)
+    with pytest.raises(VrlpapError, match="odd"):
+        median_filtered(costs, known, 2)
+    with pytest.raises(VrlpapError, match="shape"):
+        median_filtered(costs, known[:3], 3)
+
+
+def test_route_grid_prices_the_median_filtered_cost(campus):
+    rng = np.random.default_rng(5)
+
+    def noisy(mask, centres):
+        return striped_cost(mask, centres) + rng.random(mask.shape)
+
+    config = RouteConfig(**{**CONFIG.__dict__, "cost_median_cells": 3})
+    mask, centres = free_cells(campus, config)
+    grid = route_grid(campus, config, noisy)
+    rng = np.random.default_rng(5)  # the same draw again
+    expected = 1.0 + CONFIG.terrain_weight * median_filtered(noisy(mask, centres), mask, 3)
+    np.testing.assert_allclose(grid.cost[mask], expected[mask])
 
 
 def striped_cost(mask: np.ndarray, centres: np.ndarray) -> np.ndarray:

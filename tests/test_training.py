@@ -23,6 +23,7 @@ from vrlpap_jax.inference import load_run
 from vrlpap_jax.io.demo import write_demo
 from vrlpap_jax.io.images import write_image
 from vrlpap_jax.models import init_params, model_functions
+from vrlpap_jax.site_map import median_filtered
 from vrlpap_jax.testing import class_mean_costs, preference_demos, procedural_class_tiles
 from vrlpap_jax.training import (
     UNDRIVEN_VIEWS_FILE,
@@ -395,6 +396,12 @@ def check_site_cost(run, run_dir: Path, tmp_path: Path, rng: np.random.Generator
     expected = np.asarray(jax.jit(run.cost)(run.params, jnp.asarray(by_hand)))
     np.testing.assert_allclose([cost[r, c] for r, c in cells], expected, rtol=1e-4, atol=1e-5)
     assert main(argv) == 2  # exists
+    filtered = tmp_path / "site_median.npy"
+    assert main([*argv[:-1], str(filtered), "--median", "3"]) == 0
+    known = np.isfinite(cost)
+    np.testing.assert_allclose(np.load(filtered)[known], median_filtered(np.nan_to_num(cost), known, 3)[known],
+                               rtol=1e-6)
+    assert main([*argv[:-1], str(tmp_path / "even.npy"), "--median", "2"]) == 2
     assert main(["export-costmap", str(out), "--resolution", str(run.patch.size_m), "--out",
                  str(tmp_path / "nav2")]) == 0
     tiny = tmp_path / "tiny.png"

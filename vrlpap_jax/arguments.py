@@ -39,6 +39,7 @@ def _number_type(kind: type, expected: str, ok):
 
 positive_int = _number_type(int, "an integer >= 1", lambda v: v >= 1)
 non_negative_int = _number_type(int, "an integer >= 0", lambda v: v >= 0)
+odd_positive_int = _number_type(int, "an odd integer >= 1", lambda v: v >= 1 and v % 2 == 1)
 positive_float = _number_type(float, "a number > 0", lambda v: v > 0)
 non_negative_float = _number_type(float, "a number >= 0", lambda v: v >= 0)
 finite_float = _number_type(float, "a finite number", lambda v: True)

@@ -11,7 +11,14 @@ import shlex
 import sys
 from pathlib import Path
 
-from vrlpap_jax.arguments import add_overwrite_argument, check_output, finite_float, positive_float, positive_int
+from vrlpap_jax.arguments import (
+    add_overwrite_argument,
+    check_output,
+    finite_float,
+    odd_positive_int,
+    positive_float,
+    positive_int,
+)
 from vrlpap_jax.commands import add_config_arguments, config_from_args
 
 IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg", ".bmp")
@@ -130,6 +137,9 @@ def register_site_cost(sub) -> None:
     p.add_argument("--origin", type=finite_float, nargs=2, default=(0.0, 0.0), metavar=("X", "Y"),
                    help="map-frame position of the photo's lower-left corner (metres; default 0 0)")
     p.add_argument("--cell", type=positive_float, default=0.5, help="cost map cell side in metres (default 0.5)")
+    p.add_argument("--median", type=odd_positive_int, default=1, metavar="K",
+                   help="median-filter each cell's cost over its K x K neighbourhood (odd; default 1: off), as "
+                        "the evaluation's route does with eval.route.cost_median_cells")
     p.add_argument("--out", type=Path, required=True, help="output .npy cost map")
     add_overwrite_argument(p)
     p.set_defaults(run=run_site_cost)
@@ -142,7 +152,7 @@ def run_site_cost(args: argparse.Namespace) -> int:
     from vrlpap_jax.inference import load_run
     from vrlpap_jax.io.atomic import atomic_write_npy
     from vrlpap_jax.io.images import read_image
-    from vrlpap_jax.site_map import Orthophoto, cost_map, photo_cells
+    from vrlpap_jax.site_map import Orthophoto, cost_map, median_filtered, photo_cells
 
     check_output(args.out, args.overwrite, file=True)
     run = load_run(args.run_dir)
@@ -155,7 +165,8 @@ def run_site_cost(args: argparse.Namespace) -> int:
     if not 0.5 <= ratio <= 2.0:
         print(f"vrlpap site-cost: note: the photo has {args.resolution:g} m a pixel, the model's patches "
               f"{run.patch.resolution_m:g} m; patches are resampled bilinearly, so costs may be off", file=sys.stderr)
-    cost = np.where(inside, cost_map(photo, centres, inside, run.patch, run.cost, run.params), np.nan)
+    cost = median_filtered(cost_map(photo, centres, inside, run.patch, run.cost, run.params), inside, args.median)
+    cost = np.where(inside, cost, np.nan)
     atomic_write_npy(args.out, cost.astype(np.float32))
     x, y = args.origin
     print(f"wrote {args.out}: {cost.shape[1]}x{cost.shape[0]} cells of {args.cell:g} m, "
