@@ -30,8 +30,10 @@ def planner_setup(config, training: dict) -> list[str]:
              f"{ev.route.clearance_m:g} m clear, no terrain annotation), string-pulled")
     own = route
     if ev.route.terrain_weight > 0:
+        median = ev.route.cost_median_cells
+        filtered = f", median-filtered over {median} x {median} cells" if median > 1 else ""
         own = (f"the cheapest path over the same grid, a metre costing 1 + {ev.route.terrain_weight:g} x its own "
-               f"cost of an orthophoto of the site (no terrain annotation), string-pulled")
+               f"cost of an orthophoto of the site{filtered} (no terrain annotation), string-pulled")
     seg_costs = ", ".join(f"{k} {v:g}" for k, v in training.get("segmentation_costs", {}).items())
     return [
         f"- **vrlpap**: f_vis and J_c trained on {training['demos']} unlabelled demos "
@@ -112,6 +114,11 @@ def choices(config) -> list[str]:
         "rules written before the laps: fewer interventions, and the share within 1 m at most 0.02 lower "
         "(docs/evaluation.md, 'The map's edge on nine validation laps', 'The recovery and a turn towards a goal "
         "behind').",
+        f"- eval.route.cost_median_cells = {config.eval.route.cost_median_cells} (the site cost median-filtered over "
+        "that many cells a side before VRL-PAP's and segmentation's routes are planned; 1: off). The default "
+        "config's 3 was chosen on the nine validation laps and the validation campus and park with the main job's "
+        "trained run, by a rule written before the laps: no more interventions, the laps' share within 1 m 0.02 "
+        "higher (docs/evaluation.md, 'The site cost's scatter').",
     ]
 
 
