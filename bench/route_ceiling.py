@@ -45,7 +45,7 @@ def parse_arguments(argv=None) -> argparse.Namespace:
     p.add_argument("--cells", default="0.5,0.25", help="route grid cell sides (m), comma-separated")
     p.add_argument("--run", type=Path, default=None, help="a trained run: also score VRL-PAP's own route")
     p.add_argument("--set", action="append", default=[], metavar="FIELD=VALUE",
-                   help="experiment config override (e.g. eval.route.pull_tolerance=0.05), repeatable")
+                   help="experiment config override (e.g. eval.route.cost_median_cells=3), repeatable")
     return p.parse_args(argv)
 
 

@@ -105,8 +105,8 @@ def cost_map(photo: Orthophoto, centres: np.ndarray, mask: np.ndarray, patch: Pa
 
 
 def median_filtered(costs: np.ndarray, known: np.ndarray, size: int) -> np.ndarray:
-    """(rows, cols), of costs' float type: each known cell's median cost over the known cells of the size x size
-    neighbourhood around it (size odd); other cells as they were. One patch's learned cost scatters
+    """(rows, cols), of costs' float type: each known cell's median cost over the known cells of the
+    size x size neighbourhood around it (size odd); other cells as they were. One patch's learned cost scatters
     within a terrain class (a texture's detail), so a route over the raw map weaves between cells
     that score cheap by chance; the median removes that scatter and, unlike a blur, keeps a straight
     edge between two classes where it was. size 1: the costs unchanged."""
