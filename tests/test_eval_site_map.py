@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import itertools
 import warnings
+from unittest import mock
 
 import cv2
 import jax.numpy as jnp
@@ -31,6 +32,7 @@ from sim.eval.route import (
 from sim.eval.site_map import render_orthophoto
 from sim.world import render as rd
 from sim.world import worlds as wl
+from vrlpap_jax import site_map
 from vrlpap_jax.camera import jackal_calibration, scaled_calibration
 from vrlpap_jax.errors import VrlpapError
 from vrlpap_jax.geometry import points_every, polyline_length
@@ -135,6 +137,8 @@ def test_median_filter_is_scipys_median_over_the_known_cells(rows, cols, size, k
     out = median_filtered(costs, known, size)
     np.testing.assert_allclose(out[known], reference[known], rtol=1e-6)
     np.testing.assert_array_equal(out[~known], costs[~known])
+    with mock.patch.object(site_map, "MEDIAN_ROWS", 4):  # a large site's bands, at test size
+        np.testing.assert_array_equal(median_filtered(costs, known, size), out)
 
 
 def test_median_filter_removes_scatter_and_keeps_a_class_edge():

@@ -30,6 +30,8 @@ from vrlpap_jax.projection import PatchSpec, patch_offsets
 
 # Patches scored per jitted call: one compile per patch size, bounded memory for a large site.
 CHUNK = 4096
+# Grid rows median-filtered at once (`median_filtered`): bounded memory for a large site.
+MEDIAN_ROWS = 256
 
 
 @dataclasses.dataclass(frozen=True)
@@ -119,9 +121,10 @@ def median_filtered(costs: np.ndarray, known: np.ndarray, size: int) -> np.ndarr
         raise VrlpapError(f"median_filtered size: expected an odd number of cells >= 1, got {size}")
     if size == 1 or not known.any():
         return costs.copy()
-    half = size // 2
-    padded = np.pad(np.where(known, costs, np.nan), half, constant_values=np.nan)
-    windows = np.lib.stride_tricks.sliding_window_view(padded, (size, size))[known]  # (N, size, size)
+    padded = np.pad(np.where(known, costs, np.nan), size // 2, constant_values=np.nan)
+    windows = np.lib.stride_tricks.sliding_window_view(padded, (size, size))  # (rows, cols, size, size), a view
     out = costs.copy()
-    out[known] = np.nanmedian(windows.reshape(len(windows), -1), axis=-1)  # each window holds its own cell
-    return out
+    for r in range(0, costs.shape[0], MEDIAN_ROWS):  # in bands: a large site's windows would not fit in memory
+        band, keep = out[r:r + MEDIAN_ROWS], known[r:r + MEDIAN_ROWS]
+        band[keep] = np.nanmedian(windows[r:r + MEDIAN_ROWS][keep].reshape(-1, size * size), axis=-1)
+    return out  # each known cell's window holds the cell itself, so no median is of NaNs alone
