@@ -6,6 +6,7 @@ makes a route dearer or takes it off the free cells."""
 
 from __future__ import annotations
 
+import dataclasses
 import itertools
 import warnings
 from unittest import mock
@@ -160,17 +161,37 @@ def test_median_filter_removes_scatter_and_keeps_a_class_edge():
 
 
 def test_route_grid_prices_the_median_filtered_cost(campus):
-    rng = np.random.default_rng(5)
-
-    def noisy(mask, centres):
-        return striped_cost(mask, centres) + rng.random(mask.shape)
-
     config = RouteConfig(**{**CONFIG.__dict__, "cost_median_cells": 3})
     mask, centres = free_cells(campus, config)
-    grid = route_grid(campus, config, noisy)
-    rng = np.random.default_rng(5)  # the same draw again
-    expected = 1.0 + CONFIG.terrain_weight * median_filtered(noisy(mask, centres), mask, 3)
+    noisy = striped_cost(mask, centres) + np.random.default_rng(5).random(mask.shape)
+    grid = route_grid(campus, config, lambda m, c: noisy)
+    expected = 1.0 + CONFIG.terrain_weight * median_filtered(noisy, mask, 3)
     np.testing.assert_allclose(grid.cost[mask], expected[mask])
+
+
+@pytest.mark.parametrize("site_cell_m", [0.25, 1.0])
+def test_site_cells_size_the_priced_grid_only(campus, site_cell_m):
+    """site_cell_m sizes the grid a planner's cost prices (its cost asked at those cells' centres); the
+    terrain-free grid, with no cost or weight 0, keeps cell_m."""
+    config = RouteConfig(**{**CONFIG.__dict__, "site_cell_m": site_cell_m})
+    asked = []
+
+    def cost(mask, centres):
+        asked.append(centres)
+        return striped_cost(mask, centres)
+
+    priced = route_grid(campus, config, cost)
+    mask, centres = free_cells(campus, config, site_cell_m)
+    assert priced.cell_m == site_cell_m and priced.shape == mask.shape
+    np.testing.assert_array_equal(asked[0], centres)
+    np.testing.assert_array_equal(priced.forbidden, ~mask)
+    np.testing.assert_allclose(priced.centres(), centres)
+    coarse = free_cells(campus, CONFIG)[0]
+    for terrain_free in (route_grid(campus, config), route_grid(campus, dataclasses.replace(config, terrain_weight=0.0),
+                                                                 cost)):
+        assert terrain_free.cell_m == CONFIG.cell_m and terrain_free.shape == coarse.shape
+        assert np.all(terrain_free.cost[~terrain_free.forbidden] == 1.0)
+    assert len(asked) == 1  # weight 0 never asks for the cost
 
 
 def striped_cost(mask: np.ndarray, centres: np.ndarray) -> np.ndarray:
@@ -179,10 +200,11 @@ def striped_cost(mask: np.ndarray, centres: np.ndarray) -> np.ndarray:
     return np.where(np.abs(y - np.median(y)) < 1.0, 0.0, 2.0)
 
 
-def test_weighted_route_cost_matches_skimage(campus):
+@pytest.mark.parametrize("site_cell_m", [0.5, 0.25])
+def test_weighted_route_cost_matches_skimage(campus, site_cell_m):
     """Our Dijkstra over the cost-weighted free cells against scikit-image's MCP_Geometric (cost per
     cell = cost per metre, edge = length x the mean of its cells): the same cost between the same cells."""
-    grid = route_grid(campus, CONFIG, striped_cost)
+    grid = route_grid(campus, dataclasses.replace(CONFIG, site_cell_m=site_cell_m), striped_cost)
     nodes, adjacency = graph_of(grid)
     cells = np.stack(np.unravel_index(np.flatnonzero(~grid.forbidden), grid.shape), -1)
     mcp = MCP_Geometric(np.where(grid.forbidden, np.inf, grid.cost))
@@ -192,7 +214,7 @@ def test_weighted_route_cost_matches_skimage(campus):
         chain = shortest_chain(nodes, adjacency, nodes[i], nodes[j])
         ours = sum(adjacency[a, b] for a, b in itertools.pairwise(chain))
         cumulative, _ = mcp.find_costs([tuple(cells[i])], [tuple(cells[j])])
-        assert ours == pytest.approx(cumulative[tuple(cells[j])] * CONFIG.cell_m, rel=1e-9)
+        assert ours == pytest.approx(cumulative[tuple(cells[j])] * site_cell_m, rel=1e-9)
 
 
 @settings(max_examples=12, deadline=None)

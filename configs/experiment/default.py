@@ -26,10 +26,11 @@ from sim.eval.route import RouteConfig
 # The demonstrator and every planner's route keep this far inside the map's edge: the robot left
 # the map following routes laid along it (docs/evaluation.md, "The map's edge on nine validation laps").
 EDGE_CLEARANCE_M = 1.0
-# The site-map planners' route cost is median-filtered over 3 x 3 cells: one patch's learned cost scatters
-# within a class and the route wove between cells that scored cheap by chance (docs/evaluation.md, "The
-# site cost's scatter").
-COST_MEDIAN_CELLS = 3
+# The site-map planners route over cells of 0.25 m (the occupancy route keeps 0.5 m), their cost
+# median-filtered over 5 x 5 cells: one patch's learned cost scatters within a class, and the route wove
+# between cells that scored cheap by chance; at 0.5 m a 3 x 3 median did, but erased trails one cell wide
+# (docs/evaluation.md, "The site cost's scatter", "Finer route cells with a wider median").
+ROUTE = RouteConfig(edge_clearance_m=EDGE_CLEARANCE_M, site_cell_m=0.25, cost_median_cells=5)
 
 
 def get_config() -> ExperimentConfig:
@@ -43,5 +44,5 @@ def get_config() -> ExperimentConfig:
                         adapt_demos=3, adapt_demo_s=20.0, adapt_steps=300, adapt_cost_steps=300, adapt_joint_steps=1000,
                         adapt_trajectories=2, adapt_replay=True, adapt_across=True,
                         extended_world_size_m=140.0, extended_s=900.0, texture_seed=1,
-                        route=RouteConfig(edge_clearance_m=EDGE_CLEARANCE_M, cost_median_cells=COST_MEDIAN_CELLS)),
+                        route=ROUTE),
     )

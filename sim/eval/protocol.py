@@ -7,6 +7,8 @@ setup other than the one that ran.
 
 from __future__ import annotations
 
+import functools
+
 from sim.world.worlds import DEFAULT_FRICTION
 
 
@@ -32,7 +34,9 @@ def planner_setup(config, training: dict) -> list[str]:
     if ev.route.terrain_weight > 0:
         median = ev.route.cost_median_cells
         filtered = f", median-filtered over {median} x {median} cells" if median > 1 else ""
-        own = (f"the cheapest path over the same grid, a metre costing 1 + {ev.route.terrain_weight:g} x its own "
+        grid = ("the same grid" if ev.route.site_cell_m == ev.route.cell_m
+                else f"the same grid at {ev.route.site_cell_m:g} m cells")
+        own = (f"the cheapest path over {grid}, a metre costing 1 + {ev.route.terrain_weight:g} x its own "
                f"cost of an orthophoto of the site{filtered} (no terrain annotation), string-pulled")
     seg_costs = ", ".join(f"{k} {v:g}" for k, v in training.get("segmentation_costs", {}).items())
     return [
@@ -81,56 +85,74 @@ def protocol_changes(config) -> list[str]:
 
 def choices(config) -> list[str]:
     """How weights and thresholds were chosen (never on evaluation trajectories)."""
+    chosen = validated_config()
     return [
         "- Sensor noise (lidar σ, dropout rate), the wheels' speed error, the segmentation cost table and the "
-        "route's cell and clearance were set before any evaluation run, from the robot's size (footprint "
+        "occupancy route's cell and clearance were set before any evaluation run, from the robot's size (footprint "
         "about 0.5 m × 0.43 m) and the worlds' friction table; none was tuned. The slip gain was lowered from "
         "3 to 1 on a physics test (a 4 s drive on mud must stay within 0.3 m of the truth), not on an "
         "evaluation.",
         "- The learned and segmentation costs are put on the planner's scale with statistics of training "
         "tiles (frames of the training demos), never of evaluation worlds.",
         f"- planner.weight_preference = {config.planner.weight_preference:g} and eval.carrot_m = "
-        f"{config.eval.carrot_m:g} m{validated_note(config)}. The default config's pair "
-        f"({VALIDATED_WEIGHT:g}, {VALIDATED_CARROT_M:g} m) was chosen on the validation worlds (campus and park "
-        "seed 4242 with texture seed 3, and the lap of park seed 4245: neither training nor evaluation worlds) "
-        "among weights 8, 16 × carrots 2, 4, 6 m with a trained run of that config, by the fewest interventions "
-        "over the campus trajectories, the park trajectories and the lap "
+        f"{config.eval.carrot_m:g} m{run_note(config, 'planner.weight_preference', 'eval.carrot_m')}. The default "
+        f"config's pair ({chosen.planner.weight_preference:g}, {chosen.eval.carrot_m:g} m) was chosen on the "
+        "validation worlds (campus and park seed 4242 with texture seed 3, and the lap of park seed 4245: neither "
+        "training nor evaluation worlds) among weights 8, 16 × carrots 2, 4, 6 m with a trained run of that config, "
+        "by the fewest interventions over the campus trajectories, the park trajectories and the lap "
         "(`python -m bench.validation_check --weights 8,16 --carrots 2,4,6 --planners vrlpap`; the sweep's "
         "table is in docs/evaluation.md, 'How settings were chosen'). The full config's weight 8 comes from an "
         "earlier sweep of tiny runs (commit 7ae368a).",
-        f"- eval.route.terrain_weight = {config.eval.route.terrain_weight:g}{route_weight_note(config)}: the "
-        f"default {VALIDATED_ROUTE_WEIGHT:g} was chosen between 2 and 4 (4 had been chosen among 0, 2, 4, 8 at commit "
-        "e206672) with the main job's run at commit 558af30, after the demonstrator's references were made to cross "
-        "open ground straight: on the validation campus and park (seed 4242) and three validation laps (park seeds "
-        "4245, 5245, 6245), by the fewest interventions in all (2 against 3), then campus off-path time (a tie) "
+        f"- eval.route.terrain_weight = {config.eval.route.terrain_weight:g}"
+        f"{run_note(config, 'eval.route.terrain_weight')}: the default {chosen.eval.route.terrain_weight:g} was "
+        "chosen between 2 and 4 (4 had been chosen among 0, 2, 4, 8 at commit e206672) with the main job's run at "
+        "commit 558af30, after the demonstrator's references were made to cross open ground straight: on the "
+        "validation campus and park (seed 4242) and three validation laps (park seeds 4245, 5245, 6245), by the "
+        "fewest interventions in all (2 against 3), then campus off-path time (a tie) "
         "(`python -m bench.validation_check --route-weights 2,4 --planners vrlpap`, with `--world-seed 5242` and "
         "`6242 --experiments extended`; docs/evaluation.md, 'The reference crosses open ground straight').",
         f"- Edge margins: sim.demonstrator.edge_clearance_m = "
         f"{config.sim.demonstrator.edge_clearance_m:g} m, eval.route.edge_clearance_m = "
         f"{config.eval.route.edge_clearance_m:g} m; the planner's recovery: "
         f"backup_m = {config.planner.backup_m:g} m, turn_within_rad = {config.planner.turn_within_rad:.2f}, "
-        f"turn_beyond_rad = {config.planner.turn_beyond_rad:.2f}. The default config's values (1.0 m; 0.5 m, 0.50, "
-        "1.57) were chosen on nine validation laps (park seeds 4245-12245, texture seed 3) with two trained runs, by "
-        "rules written before the laps: fewer interventions, and the share within 1 m at most 0.02 lower "
-        "(docs/evaluation.md, 'The map's edge on nine validation laps', 'The recovery and a turn towards a goal "
-        "behind').",
-        f"- eval.route.cost_median_cells = {config.eval.route.cost_median_cells} (the site cost median-filtered over "
-        "that many cells a side before VRL-PAP's and segmentation's routes are planned; 1: off). The default "
-        "config's 3 was chosen on the nine validation laps and the validation campus and park with the main job's "
-        "trained run, by a rule written before the laps: no more interventions, the laps' share within 1 m 0.02 "
-        "higher (docs/evaluation.md, 'The site cost's scatter').",
+        f"turn_beyond_rad = {config.planner.turn_beyond_rad:.2f}{run_note(config, *EDGE_AND_RECOVERY)}. The "
+        f"default config's values ({chosen.sim.demonstrator.edge_clearance_m:g} m; {chosen.planner.backup_m:g} m, "
+        f"{chosen.planner.turn_within_rad:.2f}, {chosen.planner.turn_beyond_rad:.2f}) were chosen on nine "
+        "validation laps (park seeds 4245-12245, texture seed 3) with two trained runs, by rules written before the "
+        "laps: fewer interventions, and the share within 1 m at most 0.02 lower (docs/evaluation.md, 'The map's "
+        "edge on nine validation laps', 'The recovery and a turn towards a goal behind').",
+        f"- eval.route.site_cell_m = {config.eval.route.site_cell_m:g} m and eval.route.cost_median_cells = "
+        f"{config.eval.route.cost_median_cells}{run_note(config, *SITE_ROUTE)} "
+        "(VRL-PAP's and segmentation's route grid, its site cost median-filtered over that many cells a side "
+        f"before the route is planned; 1: off). The default config's {chosen.eval.route.site_cell_m:g} m and "
+        f"{chosen.eval.route.cost_median_cells} were chosen on the nine validation laps and the validation campus "
+        "and park with the main job's trained run, by rules written before the laps: no more interventions, the "
+        "laps' share within 1 m 0.02 higher than the setting before (docs/evaluation.md, 'The site cost's "
+        "scatter', 'Finer route cells with a wider median').",
     ]
 
 
-VALIDATED_WEIGHT, VALIDATED_CARROT_M = 8.0, 6.0  # the default config's pair, from the validation sweep
-VALIDATED_ROUTE_WEIGHT = 2.0  # the default eval.route.terrain_weight, from the validation sweep
+# The fields of a choices() line chosen together on the validation laps.
+SITE_ROUTE = ("eval.route.site_cell_m", "eval.route.cost_median_cells")
+EDGE_AND_RECOVERY = ("sim.demonstrator.edge_clearance_m", "eval.route.edge_clearance_m", "planner.backup_m",
+                     "planner.turn_within_rad", "planner.turn_beyond_rad")
 
 
-def validated_note(config) -> str:
-    same = (config.planner.weight_preference, config.eval.carrot_m) == (VALIDATED_WEIGHT, VALIDATED_CARROT_M)
-    return "" if same else " (set for this run, not the validated pair)"
+@functools.cache
+def validated_config():
+    """The default experiment config: every value the report calls validated is its value."""
+    from sim.config import load_experiment_config  # here, not above: sim.config imports the evaluation
+
+    return load_experiment_config("default")
 
 
-def route_weight_note(config) -> str:
-    same = config.eval.route.terrain_weight == VALIDATED_ROUTE_WEIGHT
-    return "" if same else " (set for this run, not the validated one)"
+def run_note(config, *fields: str) -> str:
+    """' (set for this run, ...)' where a dotted field differs from the default config's (validated) value."""
+    chosen = validated_config()
+
+    def value(c, path):
+        return functools.reduce(getattr, path.split("."), c)
+
+    same = all(value(config, f) == value(chosen, f) for f in fields)
+    return "" if same else " (set for this run, not the validated value)"
+

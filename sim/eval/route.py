@@ -7,7 +7,8 @@ long as the step, and the shortest path between the free cells nearest the start
 (`scipy.sparse.csgraph.dijkstra`), string-pulled (`occupancy_router`). With `terrain_weight` > 0
 a planner that scores ground patches weighs each edge by its own cost of the site map as well
 (`sim.eval.site_map`): a metre costs 1 + terrain_weight x the cell's cost, so its route keeps to
-the ground it learned is cheap.
+the ground it learned is cheap; its grid has cells of `site_cell_m` (finer cells follow a trail a
+coarse one averages with the ground beside it).
 The annotated geometric baseline keeps its annotated graph
 (`sim.eval.baselines.navigation_graph`). All four follow their route with the same carrot
 (`sim.eval.episode`, `EpisodeInputs.guide` and `carrot_m`): the local planner's goal is the route
@@ -39,7 +40,7 @@ PULL_STEP = 0.125
 HALF_NEIGHBOURHOOD = ((0, 1), (1, 0), (1, 1), (1, -1))
 
 
-@checked(above(0, "cell_m", "spacing_m"),
+@checked(above(0, "cell_m", "site_cell_m", "spacing_m"),
          at_least(0.0, "clearance_m", "edge_clearance_m", "terrain_weight"), odd_at_least(1, "cost_median_cells"))
 @dataclasses.dataclass(frozen=True)
 class RouteConfig:
@@ -58,6 +59,13 @@ class RouteConfig:
     # The planner's site cost is median-filtered over each free cell's k x k free neighbourhood first
     # (`vrlpap_jax.site_map.median_filtered`): one patch's cost scatters within a class. 1: off.
     cost_median_cells: int = 1
+    # The cell side of a grid priced by a planner's site cost (the terrain-free grid's is cell_m): the
+    # site map scores one patch per cell, and a trail one coarse cell wide averages with the ground beside it.
+    site_cell_m: float = 0.5
+
+    def grid_cell_m(self, priced: bool) -> float:
+        """The cell side of the route grid: site_cell_m where a terrain cost prices it, else cell_m."""
+        return self.site_cell_m if priced else self.cell_m
 
 
 def grid_graph_edges(mask: np.ndarray, cell_m: float,
@@ -87,12 +95,13 @@ def grid_graph_edges(mask: np.ndarray, cell_m: float,
     return np.stack([r, c], -1), adjacency
 
 
-def free_cells(world: World, config: RouteConfig) -> tuple[np.ndarray, np.ndarray]:
-    """(mask (rows, cols) bool of cells clear of every obstacle by clearance_m and edge_clearance_m
-    inside the map's edge, centres (rows, cols, 2))."""
+def free_cells(world: World, config: RouteConfig, cell_m: float | None = None) -> tuple[np.ndarray, np.ndarray]:
+    """(mask (rows, cols) bool of cells (of cell_m, default config.cell_m) clear of every obstacle by
+    clearance_m and edge_clearance_m inside the map's edge, centres (rows, cols, 2))."""
+    cell_m = config.cell_m if cell_m is None else cell_m
     x0, y0, x1, y1 = world_bounds(world)
-    xs = np.arange(x0 + 0.5 * config.cell_m, x1, config.cell_m)
-    ys = np.arange(y0 + 0.5 * config.cell_m, y1, config.cell_m)
+    xs = np.arange(x0 + 0.5 * cell_m, x1, cell_m)
+    ys = np.arange(y0 + 0.5 * cell_m, y1, cell_m)
     centres = np.stack(np.meshgrid(xs, ys), -1)
     clear = np.asarray(obstacle_distance(world, jnp.asarray(centres, jnp.float32))) >= config.clearance_m
     return clear & (edge_distance_m(world, centres) >= config.edge_clearance_m), centres
@@ -102,17 +111,19 @@ def route_grid(world: World, config: RouteConfig = RouteConfig(),
                terrain_cost: Callable[[np.ndarray, np.ndarray], np.ndarray] | None = None):
     """The occupancy grid as a `sim.demos.demonstrator.CostGrid`: cost per metre 1 (+ terrain_weight x
     the planner's own cost of the cell, `terrain_cost(mask, centres)` -> (rows, cols), median-filtered
-    over `cost_median_cells`, where given and `config.terrain_weight` > 0) on the free cells, forbidden
-    elsewhere."""
+    over `cost_median_cells`, where given and `config.terrain_weight` > 0, on cells of site_cell_m) on
+    the free cells, forbidden elsewhere."""
     from sim.demos.demonstrator import CostGrid  # here, not above: sim.config imports this module
 
-    mask, centres = free_cells(world, config)
+    priced = terrain_cost is not None and config.terrain_weight > 0
+    cell_m = config.grid_cell_m(priced)
+    mask, centres = free_cells(world, config, cell_m)
     per_metre = np.ones(mask.shape)
-    if terrain_cost is not None and config.terrain_weight > 0:
+    if priced:
         cost = median_filtered(terrain_cost(mask, centres), mask, config.cost_median_cells)
         per_metre = per_metre + config.terrain_weight * cost.astype(np.float64)
     zeros = np.zeros(mask.shape)
-    return CostGrid(per_metre, ~mask, centres[0, 0] - 0.5 * config.cell_m, config.cell_m, zeros.astype(bool), zeros)
+    return CostGrid(per_metre, ~mask, centres[0, 0] - 0.5 * cell_m, cell_m, zeros.astype(bool), zeros)
 
 
 def graph_of(grid) -> tuple[np.ndarray, csr_matrix]:
