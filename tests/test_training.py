@@ -214,6 +214,16 @@ def test_training_learns_the_demonstrated_preferences(run, setup):
     assert means[0] < means[2] and means[1] < means[2]
 
 
+def test_augmented_patches_reach_the_step_and_it_still_learns_the_preferences(run, setup, tmp_path):
+    cal, demos, worlds, config = setup
+    augmented = dataclasses.replace(config, train=dataclasses.replace(
+        config.train, augment_symmetries=True, augment_brightness=0.2))
+    out = train(augmented, demos, tmp_path / "augmented")
+    assert out.metrics[0]["loss_vis"] != run.metrics[0]["loss_vis"]  # the same draws, other pixels
+    means = class_mean_costs(load_run(out.run_dir), worlds, cal, config.tiles.patch)
+    assert means[0] < means[2] and means[1] < means[2]
+
+
 def test_resume_after_interruption_gives_the_uninterrupted_result(run, setup, tmp_path):
     _, demos, _, config = setup
     out = tmp_path / "interrupted"

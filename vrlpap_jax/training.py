@@ -45,6 +45,7 @@ from jax.sharding import Mesh, NamedSharding
 from jax.sharding import PartitionSpec as P
 
 from vrlpap_jax import checkpoint as ckpt
+from vrlpap_jax.augment import augmented
 from vrlpap_jax.balance import BalanceConfig, embedding_rows, in_chunks, neighbour_driven_share
 from vrlpap_jax.camera import Camera
 from vrlpap_jax.errors import ConfigError, VrlpapError
@@ -59,7 +60,7 @@ from vrlpap_jax.models import (
 )
 from vrlpap_jax.projection import PatchSpec, project_patches_from_frames
 from vrlpap_jax.triplets import RoutePairs, TripletDataset, TripletSet, UndrivenViews
-from vrlpap_jax.validate import Relation, above, at_least, checked, one_of
+from vrlpap_jax.validate import Relation, above, at_least, checked, one_of, within
 
 PHASES = ("vis", "cost", "joint")
 TRAINABLE = {"vis": ("vis",), "cost": ("cost",), "joint": ("vis", "cost")}
@@ -75,6 +76,7 @@ DISTANCE_EPS = 1e-12  # squared distances are floored here so the gradient of sq
          above(0, "learning_rate", "grad_clip_norm", "margin_vis", "margin_cost", "frame_scale"),
          at_least(0.0, "weight_decay", "cost_weight", "local_cost_weight", "route_weight", "route_margin",
                   "undriven_weight", "anchor_weight", "cost_min_separation", "new_margin_cost"),
+         within(0.0, 1.0, "augment_brightness", high_open=True),
          at_least(1, "route_batch", "undriven_batch", "anchor_batch"),
          one_of(("cosine", "constant"), "schedule"),
          one_of(("float32", "bfloat16"), "compute_dtype"))
@@ -122,6 +124,11 @@ class TrainConfig:
     # what they avoid is set that much above what they drive while the old triplets keep margin_cost.
     new_margin_cost: float = 0.0
     anchor_batch: int = 256  # triplets of each batch (every batch_size / anchor_batch-th) that L_a looks at
+    # Every patch a step cuts is seen under a random symmetry of the square and brightness gain in
+    # [1 - augment_brightness, 1 + augment_brightness] (vrlpap_jax/augment.py): ground from above has no
+    # up, and a class's look changes with the light and the texture sample. False / 0: off.
+    augment_symmetries: bool = False
+    augment_brightness: float = 0.0
 
 
 class TrainData(NamedTuple):
@@ -455,11 +462,18 @@ def make_train_call(fns: ModelFunctions, spec: PatchSpec, config: TrainConfig, p
         key = jax.random.fold_in(state.key, state.step)
         indices = jax.random.randint(key, (config.batch_size,), 0, data.frame_a.shape[0])
         indices = jax.lax.with_sharding_constraint(indices, batch_sharding)
+        def augment(patches, salt):
+            return augmented(jax.random.fold_in(key, salt), patches, config.augment_symmetries,
+                             config.augment_brightness)
+
         patches, validity = cut_batch(data, indices, spec)
+        patches = augment(patches, 3)
         routes = cut_route_batch(data, jax.random.fold_in(key, 1), config.route_batch, spec) \
             if phase != "vis" and config.route_weight > 0 else None
+        routes = routes if routes is None else (augment(routes[0], 4), *routes[1:])
         undriven = cut_undriven_batch(data, jax.random.fold_in(key, 2), config.undriven_batch, spec) \
             if phase != "vis" and config.undriven_weight > 0 and data.undriven.frame.shape[0] else None
+        undriven = undriven if undriven is None else (augment(undriven[0], 5), undriven[1])
         anchored = anchor_costs(fns, init_params, data, indices, patches, validity, config, spec.min_validity) \
             if init_params is not None and config.anchor_weight > 0 else None
 
