@@ -19,6 +19,7 @@ patch's resolution (`PatchSpec.resolution_m`).
 from __future__ import annotations
 
 import dataclasses
+import functools
 from collections.abc import Callable
 
 import jax
@@ -28,7 +29,7 @@ import numpy as np
 from vrlpap_jax.errors import VrlpapError
 from vrlpap_jax.projection import PatchSpec, patch_offsets
 
-# Patches scored per jitted call: one compile per patch size, bounded memory for a large site.
+# Patches scored per jitted call: bounded memory for a large site.
 CHUNK = 4096
 # Grid rows median-filtered at once (`median_filtered`): bounded memory for a large site.
 MEDIAN_ROWS = 256
@@ -95,15 +96,23 @@ def cost_map(photo: Orthophoto, centres: np.ndarray, mask: np.ndarray, patch: Pa
                           f"got {np.shape(centres)}")
     points = np.asarray(centres, np.float32)[np.asarray(mask, bool)]
     image, origin = jnp.asarray(photo.image, jnp.uint8), jnp.asarray(photo.origin_m, jnp.float32)
-    score = jax.jit(lambda img, p, xy: cost_fn(p, orthophoto_patches(img, origin, photo.resolution_m, xy, patch)))
     out = np.zeros(len(points), np.float32)
     for start in range(0, len(points), CHUNK):
         chunk = points[start:start + CHUNK]
         padded = np.concatenate([chunk, np.repeat(chunk[-1:], CHUNK - len(chunk), axis=0)])
-        out[start:start + len(chunk)] = np.asarray(score(image, params, jnp.asarray(padded)))[:len(chunk)]
+        scores = _scores(cost_fn, params, image, origin, float(photo.resolution_m), jnp.asarray(padded), patch)
+        out[start:start + len(chunk)] = np.asarray(scores)[:len(chunk)]
     grid = np.zeros(np.shape(mask), np.float32)
     grid[np.asarray(mask, bool)] = out
     return grid
+
+
+@functools.partial(jax.jit, static_argnames=("cost_fn", "resolution_m", "patch"))
+def _scores(cost_fn: Callable, params, image: jax.Array, origin: jax.Array, resolution_m: float, xy: jax.Array,
+            patch: PatchSpec) -> jax.Array:
+    """cost_fn's score of the patch around each of xy (CHUNK, 2); jitted once per cost function, patch
+    and photo size, so every route grid of a run after the first reuses the compiled call."""
+    return cost_fn(params, orthophoto_patches(image, origin, resolution_m, xy, patch))
 
 
 def median_filtered(costs: np.ndarray, known: np.ndarray, size: int) -> np.ndarray:

@@ -11,6 +11,8 @@ terrain label enters: the cost is the planner's own, from pixels.
 
 from __future__ import annotations
 
+import functools
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -27,15 +29,15 @@ def render_orthophoto(world: World, resolution_m: float, spec: RenderSpec = Rend
     """The world's ground from straight above, `resolution_m` metres a pixel, over its whole terrain map."""
     x0, y0, x1, y1 = world_bounds(world)
     cols, rows = int(np.ceil((x1 - x0) / resolution_m)), int(np.ceil((y1 - y0) / resolution_m))
-    xs = x0 + (np.arange(cols, dtype=np.float32) + 0.5) * resolution_m
-
-    @jax.jit
-    def band(w, ys):
-        xy = jnp.stack(jnp.meshgrid(jnp.asarray(xs), ys), -1)
-        return render_ground(w, xy, resolution_m, spec)
-
+    xs = jnp.asarray(x0 + (np.arange(cols, dtype=np.float32) + 0.5) * resolution_m)
     image = np.empty((rows, cols, 3), np.uint8)
     for r in range(0, rows, ROWS_PER_CALL):
         ys = y0 + (np.arange(r, r + ROWS_PER_CALL, dtype=np.float32) + 0.5) * resolution_m
-        image[r:r + ROWS_PER_CALL] = np.asarray(band(world, jnp.asarray(ys)))[:rows - r]
+        image[r:r + ROWS_PER_CALL] = np.asarray(_band(world, xs, jnp.asarray(ys), float(resolution_m), spec))[:rows - r]
     return Orthophoto(image, (x0, y0), resolution_m)
+
+
+@functools.partial(jax.jit, static_argnames=("resolution_m", "spec"))
+def _band(world: World, xs: jax.Array, ys: jax.Array, resolution_m: float, spec: RenderSpec) -> jax.Array:
+    """Rows ys x columns xs of the ground from above (jitted once per world kind and photo width)."""
+    return render_ground(world, jnp.stack(jnp.meshgrid(xs, ys), -1), resolution_m, spec)
