@@ -462,7 +462,8 @@ def make_train_call(fns: ModelFunctions, spec: PatchSpec, config: TrainConfig, p
         key = jax.random.fold_in(state.key, state.step)
         indices = jax.random.randint(key, (config.batch_size,), 0, data.frame_a.shape[0])
         indices = jax.lax.with_sharding_constraint(indices, batch_sharding)
-        def augment(patches, salt):
+
+        def augment(patches, salt):  # every cut patch under its own draw (identity when both are off)
             return augmented(jax.random.fold_in(key, salt), patches, config.augment_symmetries,
                              config.augment_brightness)
 
