@@ -134,12 +134,14 @@ def pad_polyline(points: np.ndarray, length: int) -> np.ndarray:
     return np.concatenate([points, np.repeat(points[..., -1:, :], length - n, axis=-2)], axis=-2)
 
 
-def episode_inputs(starts, goal_lists, guides, keys, carrot_m: float = 0.0) -> EpisodeInputs:
+def episode_inputs(starts, goal_lists, guides, keys, carrot_m: float = 0.0,
+                   guide_points: int | None = None) -> EpisodeInputs:
     """Stacks B episodes (host lists) into batched EpisodeInputs (carrot_m: the same for all).
     guides: each episode's route through its goals (for a planner steered to the goal, carrot_m 0,
-    only the operator reads it)."""
+    only the operator reads it). guide_points: pad every guide to this many points (None: the
+    longest's), so that batches of other routes keep one shape and share a compile."""
     g = max(len(x) for x in goal_lists)
-    p = max(len(x) for x in guides)
+    p = max(len(x) for x in guides) if guide_points is None else guide_points
     return EpisodeInputs(
         start=jnp.asarray(np.asarray(starts, np.float32)),
         goals=jnp.asarray(np.stack([pad_polyline(x, g) for x in goal_lists])),

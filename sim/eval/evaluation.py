@@ -262,10 +262,12 @@ class Bench:
 
 
 def task_inputs(bench: Bench, world: World, contender: Contender, tasks: list[Task], trials: int,
-                key: jax.Array, guides: list[np.ndarray] | None = None) -> tuple[EpisodeInputs, list]:
+                key: jax.Array, guides: list[np.ndarray] | None = None,
+                guide_points: int | None = None) -> tuple[EpisodeInputs, list]:
     """(Batched inputs of every task x trial, task-major; each task's guide) for `contender`; trial k of
     every task and contender draws the same key (paired trials). `guides`: the contender's routes
-    (`task_guides`) when the caller has them already; planned here otherwise."""
+    (`task_guides`) when the caller has them already; planned here otherwise. `guide_points`: the
+    length every guide is padded to (`episode_inputs`)."""
     if contender.carrot_m is None:
         guides = None
     elif guides is None:
@@ -273,7 +275,7 @@ def task_inputs(bench: Bench, world: World, contender: Contender, tasks: list[Ta
     pick = [(i, t) for i, t in enumerate(tasks) for _ in range(trials)]
     inputs = episode_inputs([t.start for _, t in pick], [t.goals for _, t in pick],
                             [t.reference if guides is None else guides[i] for i, t in pick],
-                            jax.random.split(key, len(pick)), contender.carrot_m or 0.0)
+                            jax.random.split(key, len(pick)), contender.carrot_m or 0.0, guide_points)
     return inputs, [None] * len(tasks) if guides is None else guides
 
 
@@ -285,11 +287,34 @@ def run_batch(bench: Bench, world: World, planner, params, inputs: EpisodeInputs
 
 
 def run_tasks(bench: Bench, world: World, contender: Contender, tasks: list[Task], trials: int, seconds: float,
-              key: jax.Array) -> list[list[dict]]:
-    """Every task x trial in one jitted vmap; returns summaries [task][trial]."""
-    inputs, guides = task_inputs(bench, world, contender, tasks, trials, key)
+              key: jax.Array, guides: list[np.ndarray] | None = None,
+              guide_points: int | None = None) -> list[list[dict]]:
+    """Every task x trial in one jitted vmap; returns summaries [task][trial] (guides, guide_points:
+    as `task_inputs`)."""
+    inputs, guides = task_inputs(bench, world, contender, tasks, trials, key, guides, guide_points)
     summaries = run_batch(bench, world, contender.planner, contender.params, inputs, seconds)
     return [[summaries[i * trials + k] | {"guide": guides[i]} for k in range(trials)] for i in range(len(tasks))]
+
+
+def run_contenders(bench: Bench, experiment: str, world: World, contenders: dict[str, Contender], tasks: list[Task],
+                   trials: int, seconds: float, key: jax.Array) -> tuple[dict[str, list[list[dict]]], dict[str, float]]:
+    """`run_tasks` for every contender on the same tasks and trials: ({name: summaries [task][trial]},
+    {name: wall seconds, its routes included}). Every route is planned first and all are padded to
+    one length, so that contenders sharing a planner (the geometric baselines; VRL-PAP before and
+    after fine-tuning) share one compile: routes of other lengths would compile the episode again."""
+    guides, wall = {}, {}
+    for name, contender in contenders.items():
+        t = time.time()
+        guides[name] = None if contender.carrot_m is None else task_guides(world, contender, tasks, bench.config)
+        wall[name] = time.time() - t
+    points = max(len(p) for g in guides.values() for p in (g or [t.reference for t in tasks]))
+    results = {}
+    for name, contender in contenders.items():
+        log(f"{experiment}: {name}, {len(tasks)} trajectories x {trials} trials")
+        t = time.time()
+        results[name] = run_tasks(bench, world, contender, tasks, trials, seconds, key, guides[name], points)
+        wall[name] += time.time() - t
+    return results, wall
 
 
 _RUNNERS: dict = {}
@@ -579,13 +604,10 @@ def campus_table(bench: Bench, trained: Trained) -> dict:
     """Step 3, Table 1: every planner on the campus trajectories, `eval.trials` trials each."""
     config, ev = bench.config, bench.config.eval
     campus, tasks, trials, seconds = driving_experiment(config, "campus", ev.world_seed)
-    table, runs = [], {}
-    for name in PLANNERS:
-        log(f"campus: {name}, {len(tasks)} trajectories x {trials} trials")
-        t = time.time()
-        results = run_tasks(bench, campus, trained.planners[name], tasks, trials, seconds, bench.keys["campus"])
-        bench.timings[f"campus_{name}_s"] = time.time() - t
-        runs[name] = results
+    runs, wall = run_contenders(bench, "campus", campus, trained.planners, tasks, trials, seconds, bench.keys["campus"])
+    bench.timings |= {f"campus_{name}_s": s for name, s in wall.items()}
+    table = []
+    for name, results in runs.items():
         for i, (task, summaries) in enumerate(zip(tasks, results, strict=True)):
             rows = [trial_metrics(s, task, campus, ev.within_m) for s in summaries]
             table.append({"planner": name, "trajectory": i + 1, **mean_std(rows, (*TABLE_METRICS, "reached")),
@@ -597,10 +619,9 @@ def park_cdf(bench: Bench, trained: Trained) -> dict:
     """Step 4: distance-to-reference CDF of every planner in a park, over driven motion only."""
     config, ev = bench.config, bench.config.eval
     park, tasks, trials, seconds = driving_experiment(config, "park", ev.world_seed)
+    runs, _ = run_contenders(bench, "park", park, trained.planners, tasks, trials, seconds, bench.keys["park"])
     results = {}
-    for name in PLANNERS:
-        log(f"park: {name}, {len(tasks)} trajectories x {trials} trials")
-        res = run_tasks(bench, park, trained.planners[name], tasks, trials, seconds, bench.keys["park"])
+    for name, res in runs.items():
         rows = [trial_metrics(s, t, park, ev.within_m) for r, t in zip(res, tasks, strict=True) for s in r]
         results[name] = cdf_summary(rows) | {"trajectories": [r[0]["trajectory"] for r in res]}
     return {"world": park, "tasks": tasks, "results": results}
@@ -676,12 +697,10 @@ def adaptability(bench: Bench, trained: Trained, tuned: dict | None = None,
                 "augmented": Contender("augmented", vrlpap.planner, {"model": tuned["run"].params, **stats},
                                        carrot_m=vrlpap.carrot_m, calibration=stats),
                 "segmentation": trained.planners["segmentation"]}
-    metrics, runs = {}, {}
-    for name in drive:
-        contender = planners[name]
-        log(f"adaptability: {name}")
-        res = run_tasks(bench, novel_world, contender, tasks, 1, ev.trajectory_s, bench.keys["adapt"])
-        runs[name] = res
+    runs, _ = run_contenders(bench, "adaptability", novel_world, {name: planners[name] for name in drive}, tasks, 1,
+                             ev.trajectory_s, bench.keys["adapt"])
+    metrics = {}
+    for name, res in runs.items():
         rows = [trial_metrics(r[0], t, novel_world, ev.within_m) for r, t in zip(res, tasks, strict=True)]
         metrics[name] = mean_std(rows, (*TABLE_METRICS, "novel_s", "reached"))
     metrics["fine_tune"] = tuned["metrics"]
@@ -696,12 +715,11 @@ def extended_run(bench: Bench, trained: Trained) -> dict:
     world, (task,), trials, seconds = driving_experiment(config, "extended", ev.world_seed)
     reference_m = polyline_length(task.reference)
     log(f"extended: {ev.extended_goals} goals, reference {reference_m:.0f} m")
-    runs, metrics = {}, {}
-    for name in PLANNERS:
-        log(f"extended: {name}")
-        run = run_tasks(bench, world, trained.planners[name], [task], trials, seconds, bench.keys["extended"])[0][0]
+    laps, _ = run_contenders(bench, "extended", world, trained.planners, [task], trials, seconds,
+                             bench.keys["extended"])
+    runs, metrics = {name: lap[0][0] for name, lap in laps.items()}, {}
+    for name, run in runs.items():
         m = trial_metrics(run, task, world, ev.within_m)
-        runs[name] = run
         metrics[name] = {"length_m": run["driven_m"], "reference_length_m": reference_m, "goals": ev.extended_goals,
                          "reached_all": run["reached"], "interventions": run["interventions"],
                          "intervention_reasons": run["intervention_reasons"],
