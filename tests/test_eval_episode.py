@@ -24,7 +24,6 @@ from sim.eval.evaluation import (
     evaluation_tasks,
     make_bench,
     run_contenders,
-    run_tasks,
 )
 from sim.eval.operator import UNSAFE_TERRAIN, OperatorConfig
 from sim.world import env
@@ -154,7 +153,7 @@ def test_a_batch_stops_once_all_are_done_and_logs_what_single_episodes_log(setup
 def test_contenders_that_share_a_planner_share_one_compile(tmp_path):
     """The two geometric baselines follow routes of different lengths (the annotated graph's, the
     occupancy grid's); `run_contenders` pads both to one, so one compiled program drives both, and
-    what a padded route drives is what the unpadded one drives."""
+    what a padded route drives is what the unpadded one drives (the same contender run alone)."""
     config = closed_loop_config(load_experiment_config("tiny"))
     bench = make_bench(config, tmp_path)
     world = make_world("campus", seed=3, size_m=20.0, max_obstacles=16, texture_px=64)
@@ -164,10 +163,11 @@ def test_contenders_that_share_a_planner_share_one_compile(tmp_path):
     contenders = {"annotated": Contender("annotated", geometric, None, carrot_m=carrot_m, route="annotated"),
                   "pure": Contender("pure", geometric, None, carrot_m=carrot_m)}
     key = jax.random.key(2)
-    runs, wall = run_contenders(bench, "test", world, contenders, tasks, 1, 4.0, key)
+    runs = run_contenders(bench, "test", world, contenders, tasks, 1, 4.0, key)
     routes = {name: run[0][0]["guide"] for name, run in runs.items()}
-    assert len(routes["annotated"]) != len(routes["pure"]) and set(wall) == set(contenders)
+    assert len(routes["annotated"]) != len(routes["pure"])
     assert episode_runner(bench.sim, geometric, episode_spec(config, 4.0))._cache_size() == 1
-    alone = run_tasks(bench, world, contenders["pure"], tasks, 1, 4.0, key, [routes["pure"]])[0][0]
+    alone = run_contenders(bench, "test", world, {"pure": contenders["pure"]}, tasks, 1, 4.0, key)["pure"][0][0]
+    np.testing.assert_array_equal(alone["guide"], routes["pure"])
     np.testing.assert_array_equal(alone["trajectory"], runs["pure"][0][0]["trajectory"])
     assert alone["interventions"] == runs["pure"][0][0]["interventions"]

@@ -286,35 +286,24 @@ def run_batch(bench: Bench, world: World, planner, params, inputs: EpisodeInputs
     return [episode_summary(jax.tree.map(lambda x, b=b: x[b], logs)) for b in range(len(inputs.start))]
 
 
-def run_tasks(bench: Bench, world: World, contender: Contender, tasks: list[Task], trials: int, seconds: float,
-              key: jax.Array, guides: list[np.ndarray] | None = None,
-              guide_points: int | None = None) -> list[list[dict]]:
-    """Every task x trial in one jitted vmap; returns summaries [task][trial] (guides, guide_points:
-    as `task_inputs`)."""
-    inputs, guides = task_inputs(bench, world, contender, tasks, trials, key, guides, guide_points)
-    summaries = run_batch(bench, world, contender.planner, contender.params, inputs, seconds)
-    return [[summaries[i * trials + k] | {"guide": guides[i]} for k in range(trials)] for i in range(len(tasks))]
-
-
 def run_contenders(bench: Bench, experiment: str, world: World, contenders: dict[str, Contender], tasks: list[Task],
-                   trials: int, seconds: float, key: jax.Array) -> tuple[dict[str, list[list[dict]]], dict[str, float]]:
-    """`run_tasks` for every contender on the same tasks and trials: ({name: summaries [task][trial]},
-    {name: wall seconds, its routes included}). Every route is planned first and all are padded to
-    one length, so that contenders sharing a planner (the geometric baselines; VRL-PAP before and
-    after fine-tuning) share one compile: routes of other lengths would compile the episode again."""
-    guides, wall = {}, {}
-    for name, contender in contenders.items():
-        t = time.time()
-        guides[name] = None if contender.carrot_m is None else task_guides(world, contender, tasks, bench.config)
-        wall[name] = time.time() - t
+                   trials: int, seconds: float, key: jax.Array) -> dict[str, list[list[dict]]]:
+    """Every contender on the same tasks x trials, each in one jitted vmap: {name: summaries
+    [task][trial]}. Every route is planned first and all are padded to one length, so that contenders
+    sharing a planner (the geometric baselines; VRL-PAP before and after fine-tuning) share one
+    compiled program: routes of another length would compile it again, and compiling is most of
+    what a rollout costs on the CPU."""
+    guides = {name: None if c.carrot_m is None else task_guides(world, c, tasks, bench.config)
+              for name, c in contenders.items()}
     points = max(len(p) for g in guides.values() for p in (g or [t.reference for t in tasks]))
     results = {}
-    for name, contender in contenders.items():
+    for name, c in contenders.items():
         log(f"{experiment}: {name}, {len(tasks)} trajectories x {trials} trials")
-        t = time.time()
-        results[name] = run_tasks(bench, world, contender, tasks, trials, seconds, key, guides[name], points)
-        wall[name] += time.time() - t
-    return results, wall
+        inputs, shown = task_inputs(bench, world, c, tasks, trials, key, guides[name], points)
+        summaries = run_batch(bench, world, c.planner, c.params, inputs, seconds)
+        results[name] = [[summaries[i * trials + k] | {"guide": shown[i]} for k in range(trials)]
+                         for i in range(len(tasks))]
+    return results
 
 
 _RUNNERS: dict = {}
@@ -459,7 +448,8 @@ def run_evaluation(config, out_dir: str | os.PathLike) -> dict:
     bench = make_bench(closed_loop_config(config), Path(out_dir))
     trained = train_contenders(bench)
     release_compiled()  # training's executables are not needed again
-    campus = campus_table(bench, trained)
+    with timed(bench, "campus_s"):
+        campus = campus_table(bench, trained)
     with timed(bench, "park_s"):
         park = park_cdf(bench, trained)
     with timed(bench, "adaptability_s"):  # fine_tune_s is part of it
@@ -604,8 +594,7 @@ def campus_table(bench: Bench, trained: Trained) -> dict:
     """Step 3, Table 1: every planner on the campus trajectories, `eval.trials` trials each."""
     config, ev = bench.config, bench.config.eval
     campus, tasks, trials, seconds = driving_experiment(config, "campus", ev.world_seed)
-    runs, wall = run_contenders(bench, "campus", campus, trained.planners, tasks, trials, seconds, bench.keys["campus"])
-    bench.timings |= {f"campus_{name}_s": s for name, s in wall.items()}
+    runs = run_contenders(bench, "campus", campus, trained.planners, tasks, trials, seconds, bench.keys["campus"])
     table = []
     for name, results in runs.items():
         for i, (task, summaries) in enumerate(zip(tasks, results, strict=True)):
@@ -619,7 +608,7 @@ def park_cdf(bench: Bench, trained: Trained) -> dict:
     """Step 4: distance-to-reference CDF of every planner in a park, over driven motion only."""
     config, ev = bench.config, bench.config.eval
     park, tasks, trials, seconds = driving_experiment(config, "park", ev.world_seed)
-    runs, _ = run_contenders(bench, "park", park, trained.planners, tasks, trials, seconds, bench.keys["park"])
+    runs = run_contenders(bench, "park", park, trained.planners, tasks, trials, seconds, bench.keys["park"])
     results = {}
     for name, res in runs.items():
         rows = [trial_metrics(s, t, park, ev.within_m) for r, t in zip(res, tasks, strict=True) for s in r]
@@ -697,8 +686,8 @@ def adaptability(bench: Bench, trained: Trained, tuned: dict | None = None,
                 "augmented": Contender("augmented", vrlpap.planner, {"model": tuned["run"].params, **stats},
                                        carrot_m=vrlpap.carrot_m, calibration=stats),
                 "segmentation": trained.planners["segmentation"]}
-    runs, _ = run_contenders(bench, "adaptability", novel_world, {name: planners[name] for name in drive}, tasks, 1,
-                             ev.trajectory_s, bench.keys["adapt"])
+    runs = run_contenders(bench, "adaptability", novel_world, {name: planners[name] for name in drive}, tasks, 1,
+                          ev.trajectory_s, bench.keys["adapt"])
     metrics = {}
     for name, res in runs.items():
         rows = [trial_metrics(r[0], t, novel_world, ev.within_m) for r, t in zip(res, tasks, strict=True)]
@@ -715,8 +704,7 @@ def extended_run(bench: Bench, trained: Trained) -> dict:
     world, (task,), trials, seconds = driving_experiment(config, "extended", ev.world_seed)
     reference_m = polyline_length(task.reference)
     log(f"extended: {ev.extended_goals} goals, reference {reference_m:.0f} m")
-    laps, _ = run_contenders(bench, "extended", world, trained.planners, [task], trials, seconds,
-                             bench.keys["extended"])
+    laps = run_contenders(bench, "extended", world, trained.planners, [task], trials, seconds, bench.keys["extended"])
     runs, metrics = {name: lap[0][0] for name, lap in laps.items()}, {}
     for name, run in runs.items():
         m = trial_metrics(run, task, world, ev.within_m)
