@@ -104,6 +104,22 @@ def test_configs_load_override_and_round_trip(tmp_path):
         load_config("does-not-exist")
 
 
+def test_an_override_of_a_field_that_is_none_now_takes_its_annotated_type():
+    """eval.texture_seed (int | None) is None in the tiny config and sim.world_size_m (float | None) is
+    20: "null" / "none" sets either to None, and an override of a field that is None reads the value
+    as its annotation's type."""
+    from sim.config import load_experiment_config
+
+    cfg = load_experiment_config("tiny")
+    assert cfg.eval.texture_seed is None and cfg.sim.world_size_m == 20.0
+    changed = apply_overrides(cfg, ["eval.texture_seed=3", "sim.world_size_m=none"])
+    assert changed.eval.texture_seed == 3 and changed.sim.world_size_m is None
+    back = apply_overrides(changed, ["eval.texture_seed=null", "sim.world_size_m=20"])
+    assert back == cfg and type(back.sim.world_size_m) is float
+    with pytest.raises(ConfigError, match="expected an integer"):
+        apply_overrides(cfg, ["eval.texture_seed=abc"])
+
+
 # --------------------------------------------------------------------------- demo format
 
 CAL = scaled_calibration(jackal_calibration(), 0.125)  # 160x90

@@ -101,11 +101,19 @@ def load_config(name_or_path: str = "default", overrides: typing.Sequence[str] =
     return apply_overrides(config, overrides)
 
 
-def _coerce(value: str, current, field: str):  # noqa: C901  # one branch per config field type
+def _coerce(value: str, current, hint, field: str):  # noqa: C901  # one branch per config field type
+    """The override `value` read as the field's type: that of its current value, or where that is None,
+    the non-None type of its annotation `hint` (`int | None` reads "3" as 3). "null" or "none" sets a
+    field that may be None to None."""
     try:
         parsed = yaml.safe_load(value)
     except yaml.YAMLError as e:
         raise ConfigError(f"override {field}={value}: not a valid value ({e})") from e
+    others = [a for a in typing.get_args(hint) if a is not type(None)]
+    if len(others) < len(typing.get_args(hint)) and (parsed is None or value.strip().lower() == "none"):
+        return None
+    if current is None and len(others) == 1:
+        current = _PROTOTYPES.get(typing.get_origin(others[0]) or others[0])
     if isinstance(current, bool):
         if not isinstance(parsed, bool):
             raise ConfigError(f"override {field}={value}: expected true or false")
@@ -127,6 +135,10 @@ def _coerce(value: str, current, field: str):  # noqa: C901  # one branch per co
     raise ConfigError(f"override {field}: cannot override a field of type {type(current).__name__}")
 
 
+# A value of each type an override can take, standing in for a field that is None now.
+_PROTOTYPES = {bool: False, int: 0, float: 0.0, str: "", tuple: ()}
+
+
 def _replace_path(obj, keys: list[str], value: str, full: str):
     if not dataclasses.is_dataclass(obj):
         raise ConfigError(f"override {full}: {'.'.join(keys)} is not inside a config section")
@@ -134,7 +146,10 @@ def _replace_path(obj, keys: list[str], value: str, full: str):
     if keys[0] not in names:
         raise ConfigError(f"override {full}: unknown field {keys[0]!r} (fields: {', '.join(sorted(names))})")
     current = getattr(obj, keys[0])
-    new = _coerce(value, current, full) if len(keys) == 1 else _replace_path(current, keys[1:], value, full)
+    if len(keys) == 1:
+        new = _coerce(value, current, typing.get_type_hints(type(obj))[keys[0]], full)
+    else:
+        new = _replace_path(current, keys[1:], value, full)
     return dataclasses.replace(obj, **{keys[0]: new})
 
 
