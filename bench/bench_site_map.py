@@ -34,9 +34,8 @@ def main(argv=None) -> int:
     from sim.config import load_experiment_config
     from sim.eval.evaluation import eval_world
     from sim.eval.route import route_grid
-    from sim.eval.site_map import render_orthophoto
+    from sim.eval.site_map import site_cost_fn
     from vrlpap_jax.models import init_params, model_functions
-    from vrlpap_jax.site_map import cost_map
 
     config = load_experiment_config("default")
     patch = config.tiles.patch
@@ -44,9 +43,7 @@ def main(argv=None) -> int:
     cost_fn = model_functions(patch.size_px, config.model).cost
     params = init_params(jax.random.key(0), patch.size_px, config.model)
 
-    def cost(mask, centres):
-        photo = render_orthophoto(world, patch.resolution_m / patch.supersample, config.sim.render)
-        return cost_map(photo, centres, mask, patch, cost_fn, params)
+    cost = site_cost_fn(world, patch, cost_fn, params, config.sim.render)
 
     def seconds(route):
         start = time.perf_counter()

@@ -225,6 +225,20 @@ def test_unsafe_and_costs_defaults(campus):
     assert friction["grass"] < friction["concrete"]
 
 
+def test_host_point_lookups_match_the_eager_ones_and_compile_once_per_size_class():
+    """at_host_points pads the points to a power of two: the jitted lookup gives what the eager one
+    does, for any number of points and leading shape, and 100 or 120 points share one compile."""
+    w = wl.make_world("campus", seed=0, size_m=20.0, texture_px=16)
+    rng = np.random.default_rng(0)
+    for shape in [(0, 2), (1, 2), (100, 2), (120, 2), (3, 50, 2)]:
+        xy = rng.uniform(-10, 10, shape).astype(np.float32)
+        for fn in (wl.cost_at, wl.terrain_at):
+            np.testing.assert_array_equal(wl.at_host_points(fn, w, xy), np.asarray(fn(w, jnp.asarray(xy))))
+    before = wl._at_points._cache_size()
+    wl.at_host_points(wl.cost_at, w, rng.uniform(-10, 10, (110, 2)))  # the bucket of 100 and 120: no compile
+    assert wl._at_points._cache_size() == before
+
+
 def test_cost_overrides_apply():
     w = wl.make_world("park-novel", seed=0, costs={"novel": 0.05, "grass": 4.0}, texture_px=16)
     cost = dict(zip(w.class_names, np.asarray(w.class_costs), strict=True))

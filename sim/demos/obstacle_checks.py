@@ -17,23 +17,19 @@ from __future__ import annotations
 
 from collections.abc import Callable, Sequence
 
-import jax
-import jax.numpy as jnp
 import numpy as np
 
-from sim.world.worlds import World, obstacle_distance
+from sim.world.worlds import World, at_host_points, obstacle_distance
 
 
 def obstacle_check(world: World, start_xy: np.ndarray, clearance_m: float) -> Callable[[np.ndarray], bool]:
     """is_free(states (M, 3) in the shifted odometry frame) -> every state >= clearance_m from obstacles."""
-    distance = jax.jit(lambda xy: obstacle_distance(world, xy))
     offset = np.asarray(start_xy, np.float64)
 
     def is_free(states: np.ndarray) -> bool:
         xy = np.asarray(states, np.float64)[:, :2] + offset
-        # Padded with its last point to a power of two: one compile per size class, not per path length.
-        xy = np.concatenate([xy, np.repeat(xy[-1:], (1 << max(len(xy) - 1, 1).bit_length()) - len(xy), axis=0)])
-        return bool(np.min(np.asarray(distance(jnp.asarray(xy, jnp.float32)))) >= clearance_m)
+        # one compile per size class of paths and kind of world, not per path length and world
+        return bool(np.min(at_host_points(obstacle_distance, world, xy)) >= clearance_m)
 
     return is_free
 

@@ -66,9 +66,18 @@ from sim.eval.metrics import (
     within_fraction,
 )
 from sim.eval.route import occupancy_router, route_through, shortest_route
-from sim.eval.site_map import render_orthophoto
+from sim.eval.site_map import site_cost_fn
 from sim.world import env
-from sim.world.worlds import NOVEL_CLASS, WORLD_NAMES, World, cost_at, make_world, terrain_at, world_class_names
+from sim.world.worlds import (
+    NOVEL_CLASS,
+    WORLD_NAMES,
+    World,
+    at_host_points,
+    cost_at,
+    make_world,
+    terrain_at,
+    world_class_names,
+)
 from vrlpap_jax.calibration import calibration_from_config
 from vrlpap_jax.config import save_config
 from vrlpap_jax.errors import VrlpapError
@@ -77,7 +86,6 @@ from vrlpap_jax.io.atomic import atomic_write_text
 from vrlpap_jax.planner import make_planner
 from vrlpap_jax.projection import TileSpec, tile_frame
 from vrlpap_jax.provenance import git_commit
-from vrlpap_jax.site_map import cost_map
 
 PLANNERS = ("vrlpap", "segmentation", "annotated_geometric", "pure_geometric")
 TABLE_METRICS = ("hausdorff_m", "hausdorff_max_m", "off_path_s", "interventions", "cost_ratio")
@@ -237,15 +245,9 @@ def task_guides(world: World, contender: Contender, tasks: list[Task], config) -
 def site_cost(world: World, contender: Contender, config):
     """The contender's own cost of each free cell of the route grid, from an orthophoto of the world
     (`sim.eval.site_map`); None for a planner without a terrain cost."""
-    planner, patch = contender.planner, config.tiles.patch
-    if planner.geometric:
-        return None
-
-    def cost(mask: np.ndarray, centres: np.ndarray) -> np.ndarray:
-        photo = render_orthophoto(world, patch.resolution_m / patch.supersample, config.sim.render)
-        return cost_map(photo, centres, mask, patch, planner.cost_fn, contender.params)
-
-    return cost
+    planner = contender.planner
+    return None if planner.geometric else site_cost_fn(world, config.tiles.patch, planner.cost_fn, contender.params,
+                                                        config.sim.render)
 
 
 @dataclasses.dataclass
@@ -331,7 +333,7 @@ def trial_metrics(summary: dict, task: Task, world: World, within_m: float) -> d
     carries are cut out of Hausdorff, the CDF, the share within `within_m` and the off-path time.
     cost_ratio: the person's cost of the run over the reference's (`run_cost_ratio`, hidden costs)."""
     ref = task.reference
-    ref_classes = np.asarray(terrain_at(world, jnp.asarray(ref)))
+    ref_classes = at_host_points(terrain_at, world, ref)
     avoided = avoided_classes(ref_classes, np.asarray(world.class_costs))
     driven = driven_metrics(summary["pieces"], ref, within_m)
     m = {k: driven[k] for k in ("hausdorff_m", "hausdorff_max_m")}
@@ -343,7 +345,7 @@ def trial_metrics(summary: dict, task: Task, world: World, within_m: float) -> d
     m["within_1m_fraction"] = driven["within_fraction"]
     m["cdf"] = driven["cdf"]
     m["cost_ratio"] = run_cost_ratio(summary["pieces"], ref,
-                                     lambda xy: np.asarray(cost_at(world, jnp.asarray(xy, jnp.float32))))
+                                     lambda xy: at_host_points(cost_at, world, xy))
     if NOVEL_CLASS in world.class_names:
         novel = world.class_names.index(NOVEL_CLASS)
         m["novel_s"] = driven_off_path_seconds(summary["times_s"], summary["terrain"],

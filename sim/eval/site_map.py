@@ -19,7 +19,8 @@ import numpy as np
 
 from sim.world.render import RenderSpec, render_ground
 from sim.world.worlds import World, world_bounds
-from vrlpap_jax.site_map import Orthophoto
+from vrlpap_jax.projection import PatchSpec
+from vrlpap_jax.site_map import Orthophoto, cost_map
 
 # Image rows rendered per jitted call (bounded memory for a 140 m park at 2.5 cm a pixel).
 ROWS_PER_CALL = 256
@@ -41,3 +42,15 @@ def render_orthophoto(world: World, resolution_m: float, spec: RenderSpec = Rend
 def _band(world: World, xs: jax.Array, ys: jax.Array, resolution_m: float, spec: RenderSpec) -> jax.Array:
     """Rows ys x columns xs of the ground from above (jitted once per world kind and photo width)."""
     return render_ground(world, jnp.stack(jnp.meshgrid(xs, ys), -1), resolution_m, spec)
+
+
+def site_cost_fn(world: World, patch: PatchSpec, cost_fn, params, spec: RenderSpec = RenderSpec()):
+    """A route grid's pricing (`sim.eval.route.route_grid`): cost(mask, centres) -> the cost model's
+    `cost_fn(params, patches)` of the patch around each centre of an orthophoto of `world` at the
+    patch's resolution (rendered when the grid asks)."""
+
+    def cost(mask: np.ndarray, centres: np.ndarray) -> np.ndarray:
+        photo = render_orthophoto(world, patch.resolution_m / patch.supersample, spec)
+        return cost_map(photo, centres, mask, patch, cost_fn, params)
+
+    return cost

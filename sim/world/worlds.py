@@ -185,6 +185,22 @@ def cost_at(world: World, xy_world: jax.Array) -> jax.Array:
     return (1 - w) * world.class_costs[a] + w * world.class_costs[b]
 
 
+@functools.partial(jax.jit, static_argnums=0)
+def _at_points(fn, world: World, xy_world: jax.Array) -> jax.Array:
+    return fn(world, xy_world)
+
+
+def at_host_points(fn, world: World, xy_world: np.ndarray) -> np.ndarray:
+    """fn(world, points) (`cost_at`, `terrain_at`, ...) at host points (..., 2), jitted over their number
+    padded to a power of two: called eagerly, its ops compile again for every new number of points
+    (about 1 s on the CPU for each trajectory an evaluation scores)."""
+    points = np.asarray(xy_world, np.float32)
+    flat = points.reshape(-1, 2)
+    padded = np.zeros((max(64, 1 << max(len(flat) - 1, 0).bit_length()), 2), np.float32)
+    padded[:len(flat)] = flat
+    return np.asarray(_at_points(fn, world, jnp.asarray(padded)))[:len(flat)].reshape(points.shape[:-1])
+
+
 # A hybrid cell counts as unsafe when an unsafe class has at least this share of it.
 UNSAFE_SHARE = 0.25
 
