@@ -38,6 +38,7 @@ BENCHMARKS = {
                "--steps-per-call", "50", "--finetune-steps", "500", "--dtype", "bfloat16"]),
     "render": ("bench_render", [], ["--batch", "1", "16", "64"]),
     "site_map": ("bench_site_map", ["--size-m", "60", "--repeats", "1"], []),
+    "rollouts": ("bench_rollouts", [], []),
     "demos": ("bench_demos", ["--worlds", "1", "--scales", "0.5", "--seconds", "3"],
               ["--worlds", "1", "256", "2048", "--scales", "0.5", "1.0", "--seconds", "10", "--episode", "20",
                "--no-disk"]),
