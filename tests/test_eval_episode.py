@@ -150,12 +150,11 @@ def test_a_batch_stops_once_all_are_done_and_logs_what_single_episodes_log(setup
         assert one["interventions"] == ref["interventions"] and one["reached"]
 
 
-def test_contenders_that_share_a_planner_share_one_compile(tmp_path):
-    """The two geometric baselines follow routes of different lengths (the annotated graph's, the
-    occupancy grid's); `run_contenders` pads both to one, so one compiled program drives both, and
-    what a padded route drives is what the unpadded one drives (the same contender run alone)."""
+@pytest.fixture(scope="module")
+def geometric_baselines(tmp_path_factory):
+    """The two geometric baselines (one planner) on one campus task, run by `run_contenders`."""
     config = closed_loop_config(load_experiment_config("tiny"))
-    bench = make_bench(config, tmp_path)
+    bench = make_bench(config, tmp_path_factory.mktemp("bench"))
     world = make_world("campus", seed=3, size_m=20.0, max_obstacles=16, texture_px=64)
     tasks = evaluation_tasks(world, config, 1, 3, 4.0)
     geometric = make_planner(config.planner, None, None, config.tiles)
@@ -164,10 +163,24 @@ def test_contenders_that_share_a_planner_share_one_compile(tmp_path):
                   "pure": Contender("pure", geometric, None, carrot_m=carrot_m)}
     key = jax.random.key(2)
     runs = run_contenders(bench, "test", world, contenders, tasks, 1, 4.0, key)
+    return bench, world, tasks, contenders, key, runs
+
+
+def test_contenders_that_share_a_planner_share_one_compile(geometric_baselines):
+    """The two geometric baselines follow routes of different lengths (the annotated graph's, the
+    occupancy grid's); `run_contenders` pads both to one, so one compiled program drives both."""
+    bench, _, _, contenders, _, runs = geometric_baselines
     routes = {name: run[0][0]["guide"] for name, run in runs.items()}
     assert len(routes["annotated"]) != len(routes["pure"])
-    assert episode_runner(bench.sim, geometric, episode_spec(config, 4.0))._cache_size() == 1
+    runner = episode_runner(bench.sim, contenders["pure"].planner, episode_spec(bench.config, 4.0))
+    assert runner._cache_size() == 1
+
+
+@pytest.mark.slow  # a second compile (another route length); the main job's results repeat to the digit too
+def test_a_padded_route_drives_what_the_unpadded_one_does(geometric_baselines):
+    """Pure geometric run alone (its routes unpadded) drives what it drove padded beside annotated."""
+    bench, world, tasks, contenders, key, runs = geometric_baselines
     alone = run_contenders(bench, "test", world, {"pure": contenders["pure"]}, tasks, 1, 4.0, key)["pure"][0][0]
-    np.testing.assert_array_equal(alone["guide"], routes["pure"])
+    np.testing.assert_array_equal(alone["guide"], runs["pure"][0][0]["guide"])
     np.testing.assert_array_equal(alone["trajectory"], runs["pure"][0][0]["trajectory"])
     assert alone["interventions"] == runs["pure"][0][0]["interventions"]
